@@ -37,7 +37,10 @@ def build_parser(argv: list[str]) -> tuple[argparse.ArgumentParser, str | None]:
     for name, (module_name, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         if name == chosen:
-            module = importlib.import_module(module_name)
+            try:
+                module = importlib.import_module(module_name)
+            except ImportError as exc:
+                parser.exit(2, f"htp {name}: cannot load {module_name}: {exc}\n")
             module.add_arguments(p)
             p.set_defaults(_run=module.run)
     return parser, chosen
