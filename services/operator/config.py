@@ -1,0 +1,81 @@
+"""Operator parameters: guidance depth, the synthetic pilot's human model, the operator core.
+
+Frozen dataclasses with units beside every field.  The defaults follow the paper: a click
+ray is cut at ``speed * t_pred`` with ``t_pred = 1.0 s`` (section V-B, "fresh users"), and
+the synthetic pilot models a fresh user (reaction 0.3-0.6 s, 1-3 clicks per second).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+
+def _check_range(name: str, lo: float, hi: float, *, positive: bool = True) -> None:
+    if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi or (positive and lo <= 0):
+        raise ValueError(f"{name} must be a finite range lo <= hi{' with lo > 0' if positive else ''}, "
+                         f"got ({lo!r}, {hi!r})")
+
+
+@dataclass(frozen=True)
+class GuidanceConfig:
+    """How a click becomes a 3-D guidance point (paper, section V-B)."""
+
+    t_pred: float = 1.0          # s, prediction time: depth = speed * t_pred
+    min_depth: float = 2.5       # m, depth floor (a hovering drone still gets a usable point)
+    max_depth: float = 20.0      # m, depth cap (keeps the point inside the local horizon)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.t_pred) and self.t_pred > 0):
+            raise ValueError(f"t_pred must be > 0 s, got {self.t_pred!r}")
+        if not (math.isfinite(self.min_depth) and self.min_depth >= 0):
+            raise ValueError(f"min_depth must be >= 0 m, got {self.min_depth!r}")
+        if not (math.isfinite(self.max_depth) and self.max_depth >= self.min_depth):
+            raise ValueError(f"max_depth must be >= min_depth ({self.min_depth} m), got {self.max_depth!r}")
+
+
+@dataclass(frozen=True)
+class PilotConfig:
+    """The synthetic pilot's model of a fresh user watching the FPV frame.
+
+    Every random quantity is drawn from the pilot's seeded generator.  Pixel sizes are in
+    pixels of the frame the pilot looks at.
+    """
+
+    reaction_delay_s: tuple[float, float] = (0.3, 0.6)   # s, uniform: frame seen -> click issued
+    click_rate_hz: tuple[float, float] = (1.0, 3.0)      # Hz, uniform per decision: 1/interval
+    pixel_noise_px: float = 3.0      # px, std of the Gaussian aim error (each axis)
+    min_gate_pixels: int = 12        # px count: fewer gate pixels = the gate is not seen
+    min_opening_pixels: int = 6      # px count: fewer visible opening pixels = no clear target
+    clearance_frac: float = 0.3      # of the opening's apparent width: wanted gap to an obstacle
+    obstacle_in_way_frac: float = 0.12   # of the image width: an obstacle this wide near the aim blocks it
+    side_margin_frac: float = 0.6    # of the blocking obstacle's apparent width: how far beside it to click
+    center_band_frac: float = 0.25   # of the image width: half-width of the "way ahead" band
+
+    def __post_init__(self) -> None:
+        _check_range("reaction_delay_s", *self.reaction_delay_s, positive=False)
+        if self.reaction_delay_s[0] < 0:
+            raise ValueError(f"reaction_delay_s must be >= 0, got {self.reaction_delay_s!r}")
+        _check_range("click_rate_hz", *self.click_rate_hz)
+        if not (math.isfinite(self.pixel_noise_px) and self.pixel_noise_px >= 0):
+            raise ValueError(f"pixel_noise_px must be >= 0, got {self.pixel_noise_px!r}")
+        if self.min_gate_pixels < 1 or self.min_opening_pixels < 1:
+            raise ValueError("min_gate_pixels and min_opening_pixels must be >= 1")
+        for name in ("clearance_frac", "obstacle_in_way_frac", "side_margin_frac", "center_band_frac"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be >= 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class OperatorConfig:
+    """The operator core: which frames it remembers and what it asks the planner for."""
+
+    mode: str = "htp"            # replan mode sent to the planner: "htp" or "non_hg"
+    frame_ring: int = 64         # frames remembered (at 15 Hz: about 4 s), so a late click finds its frame
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("htp", "non_hg"):
+            raise ValueError(f"mode must be 'htp' or 'non_hg', got {self.mode!r}")
+        if self.frame_ring < 1:
+            raise ValueError(f"frame_ring must be >= 1, got {self.frame_ring!r}")

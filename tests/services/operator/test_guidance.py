@@ -1,0 +1,65 @@
+"""Click -> guidance geometry: the point lies on the pixel's ray, at speed * t_pred."""
+import math
+
+import numpy as np
+import pytest
+
+from common.camera import PinholeCamera
+from common.geometry import Pose, quat_from_rotvec, quat_to_rot
+from services.operator.guidance import click_to_guidance, guidance_depth
+
+CAM = PinholeCamera.from_fov(640, 480, math.radians(90))
+
+
+def random_pose(rng):
+    return Pose(rng.uniform(0, 20, 3), quat_from_rotvec(rng.normal(0, 1.5, 3)))
+
+
+def test_centre_click_lands_on_optical_axis_at_speed_times_t_pred():
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        pose = random_pose(rng)
+        speed, t_pred = rng.uniform(3, 8), rng.uniform(0.5, 1.5)
+        u, v = CAM.cx / CAM.width, CAM.cy / CAM.height
+        p = click_to_guidance(u, v, CAM, pose, speed, t_pred=t_pred, min_depth=0.0)
+        axis = quat_to_rot(pose.q) @ np.array([0.0, 0.0, 1.0])
+        np.testing.assert_allclose(p, pose.p + speed * t_pred * axis, atol=1e-9)
+
+
+def test_any_click_projects_back_to_its_pixel_at_the_cut_distance():
+    rng = np.random.default_rng(2)
+    for _ in range(50):
+        pose = random_pose(rng)
+        u, v = rng.uniform(0, 1, 2)
+        speed = rng.uniform(0, 10)
+        p = click_to_guidance(u, v, CAM, pose, speed, t_pred=1.0, min_depth=2.5)
+        assert np.linalg.norm(p - pose.p) == pytest.approx(max(speed, 2.5))
+        px, depth = CAM.project(pose.inverse_transform(p[None]))
+        assert depth[0] > 0
+        np.testing.assert_allclose(px[0], [u * CAM.width, v * CAM.height], atol=1e-6)
+
+
+def test_depth_is_floored_and_capped():
+    assert guidance_depth(0.0, 1.0, min_depth=2.5) == 2.5
+    assert guidance_depth(4.3, 1.0, min_depth=2.5) == pytest.approx(4.3)
+    assert guidance_depth(30.0, 1.0, min_depth=2.5, max_depth=12.0) == 12.0
+
+
+@pytest.mark.parametrize("u, v", [(-0.01, 0.5), (0.5, 1.01), (math.nan, 0.5), (0.5, math.inf), ("a", 0.5)])
+def test_bad_clicks_are_rejected(u, v):
+    with pytest.raises(ValueError):
+        click_to_guidance(u, v, CAM, Pose.identity(), 5.0)
+
+
+@pytest.mark.parametrize("speed, t_pred, min_depth", [(-1.0, 1.0, 2.5), (math.nan, 1.0, 2.5), (5.0, 0.0, 2.5),
+                                                      (5.0, 1.0, -1.0)])
+def test_bad_depth_parameters_are_rejected(speed, t_pred, min_depth):
+    with pytest.raises(ValueError):
+        click_to_guidance(0.5, 0.5, CAM, Pose.identity(), speed, t_pred=t_pred, min_depth=min_depth)
+
+
+def test_bad_pose_is_rejected():
+    with pytest.raises(ValueError):
+        click_to_guidance(0.5, 0.5, CAM, {"p": [0, 0, 0], "q": [2, 0, 0, 0]}, 5.0)
+    with pytest.raises(ValueError):
+        click_to_guidance(0.5, 0.5, CAM, {"p": [0, math.nan, 0], "q": [1, 0, 0, 0]}, 5.0)

@@ -1,0 +1,149 @@
+"""The synthetic pilot: reproducible from its seed, aims through the next gate's opening,
+around obstacles; the replay pilot re-issues recorded clicks at their times."""
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from services.operator.config import PilotConfig
+from services.operator.pilot import ClickIntent, ReplayPilot, SyntheticPilot, gate_aim
+
+H, W = 120, 160
+
+
+@dataclass
+class Frame:
+    t: float
+    seq: int
+    object_ids: np.ndarray
+
+
+def ring(ids, gate, top, left, size, bar):
+    """Draw gate ``gate``'s square frame (outer ``size`` px, bars ``bar`` px) into ids."""
+    ids[top:top + size, left:left + size] = 100 + gate
+    ids[top + bar:top + size - bar, left + bar:left + size - bar] = 0
+    return (top + bar, top + size - bar, left + bar, left + size - bar)   # opening rows/cols (half-open)
+
+
+def inside(click, box, shape=(H, W)):
+    r0, r1, c0, c1 = box
+    x, y = click.u * shape[1], click.v * shape[0]
+    return c0 <= x <= c1 and r0 <= y <= r1
+
+
+def two_gate_frame():
+    ids = np.ones((H, W), np.int32)
+    ids[: H // 2] = 0                    # sky above the horizon
+    box0 = ring(ids, 0, 30, 20, 40, 5)
+    box1 = ring(ids, 1, 40, 100, 30, 4)
+    return ids, box0, box1
+
+
+def fly(pilot, ids, t_end=6.0, rate=15.0, start_seq=0, t0=0.0):
+    clicks = []
+    for k in range(int(t_end * rate)):
+        clicks += pilot.observe(Frame(t0 + k / rate, start_seq + k, ids))
+    return clicks + pilot.poll(1e9)
+
+
+def test_same_seed_same_clicks_other_seed_other_clicks():
+    ids, _, _ = two_gate_frame()
+    a, b, c = (fly(SyntheticPilot(s), ids) for s in (7, 7, 8))
+    assert a == b
+    assert [(x.t, x.u, x.v) for x in a] != [(x.t, x.u, x.v) for x in c]
+
+
+def test_clicks_inside_the_next_gates_opening_and_follows_gate_passes():
+    ids, box0, box1 = two_gate_frame()
+    pilot = SyntheticPilot(3, PilotConfig(pixel_noise_px=1.0))
+    first = fly(pilot, ids, t_end=3.0)
+    assert first and all(c.gate == 0 and inside(c, box0) for c in first)
+    pilot.on_event({"kind": "gate_passed", "gate": 0})
+    later = fly(pilot, ids, t_end=3.0, start_seq=100, t0=10.0)
+    assert later and all(c.gate == 1 and inside(c, box1) for c in later)
+
+
+def test_the_aim_is_the_openings_centre_not_the_bars():
+    ids, box0, _ = two_gate_frame()
+    aim = gate_aim(ids, 0)
+    r0, r1, c0, c1 = box0
+    assert aim.intent is ClickIntent.GATE
+    assert aim.x == pytest.approx((c0 + c1 - 1) / 2, abs=1.0)
+    assert aim.y == pytest.approx((r0 + r1 - 1) / 2, abs=1.0)
+
+
+def test_timing_follows_reaction_delay_and_click_rate():
+    ids, _, _ = two_gate_frame()
+    cfg = PilotConfig()
+    pilot = SyntheticPilot(11, cfg)
+    seen = {}
+    clicks = []
+    for k in range(300):
+        f = Frame(k / 30.0, k, ids)
+        seen[k] = f.t
+        clicks += pilot.observe(f)
+    assert len(clicks) > 5
+    for c in clicks:
+        delay = c.t - seen[c.frame_seq]
+        assert cfg.reaction_delay_s[0] <= delay <= cfg.reaction_delay_s[1]
+    decided = np.array([seen[c.frame_seq] for c in clicks])
+    gaps = np.diff(decided)
+    assert np.all(gaps >= 1.0 / cfg.click_rate_hz[1] - 1e-9)
+    assert np.all(gaps <= 1.0 / cfg.click_rate_hz[0] + 1.0 / 30 + 1e-9)
+    assert [c.seq for c in clicks] == list(range(len(clicks)))
+
+
+def test_an_obstacle_in_the_opening_is_clicked_around():
+    ids, box0, _ = two_gate_frame()
+    r0, r1, c0, c1 = box0
+    ids[:, c0 + 4:c0 + 16] = 200        # a pole in front of the gate, left of the opening's centre
+    aim = gate_aim(ids, 0)
+    assert aim.intent is ClickIntent.AVOID
+    assert ids[int(aim.y), int(aim.x)] < 100
+    assert c0 + 16 <= aim.x < c1 and r0 <= aim.y < r1   # in the free part of the opening
+
+
+def test_a_hidden_gate_behind_a_near_obstacle_gives_a_click_beside_it():
+    ids = np.ones((H, W), np.int32)
+    ids[:, 60:100] = 200                # a big box fills the way ahead, the gate is behind it
+    aim = gate_aim(ids, 0)
+    assert aim is not None and aim.intent is ClickIntent.AVOID
+    assert not (60 <= aim.x < 100)
+    assert aim.x < 60 - 0.3 * 40 or aim.x >= 100 + 0.3 * 40
+
+
+def test_nothing_in_view_means_no_click():
+    ids = np.ones((H, W), np.int32)
+    pilot = SyntheticPilot(0)
+    assert fly(pilot, ids, t_end=2.0) == []
+
+
+def test_finished_stops_clicking():
+    ids, _, _ = two_gate_frame()
+    pilot = SyntheticPilot(0, n_gates=2)
+    pilot.on_event({"kind": "gate_passed", "gate": 1})
+    assert pilot.finished and fly(pilot, ids, t_end=2.0) == []
+
+
+def test_replay_reissues_recorded_clicks_at_their_times(tmp_path):
+    recorded = [{"t": 0.5, "u": 0.2, "v": 0.4, "seq": 0}, {"t": 1.25, "u": 0.7, "v": 0.5, "seq": 1}]
+    path = tmp_path / "session.json"
+    path.write_text(json.dumps({"clicks": recorded}))
+    pilot = ReplayPilot(path)
+    ids = np.zeros((H, W), np.int32)
+    got = []
+    for k in range(40):
+        for c in pilot.observe(Frame(k * 0.1, k, ids)):
+            got.append((k, c))
+    assert [c.seq for _, c in got] == [0, 1]
+    assert [(c.u, c.v, c.t) for _, c in got] == [(0.2, 0.4, 0.5), (0.7, 0.5, 1.25)]
+    for k, c in got:                     # issued on the first frame at or after its time, on that frame
+        assert k * 0.1 >= c.t - 1e-9 > (k - 1) * 0.1 - 1e-9 and c.frame_seq == k and c.source == "replay"
+
+
+def test_replay_rejects_bad_records():
+    with pytest.raises(ValueError):
+        ReplayPilot([{"t": 0.1, "u": 1.5, "v": 0.5}])
+    with pytest.raises(ValueError):
+        ReplayPilot([{"u": 0.5, "v": 0.5}])
