@@ -248,3 +248,19 @@ def test_operator_of_another_namespace_cannot_steer_this_one(deployment, session
     assert inbox.wait_for(b"guidance-from-operator")
     time.sleep(0.3)
     assert inbox.items == [b"guidance-from-operator"]
+
+
+def _alive(session: zenoh.Session) -> set[str]:
+    return {str(r.ok.key_expr) for r in session.liveliness().get(f"{ROOT}/alive/*", timeout=2.0) if r.ok is not None}
+
+
+def test_liveliness_tokens_only_under_the_own_name(sessions):
+    sim, planner = sessions("sim"), sessions("planner")
+    own = sim.liveliness().declare_token(f"{ROOT}/alive/sim")
+    forged = sim.liveliness().declare_token(f"{ROOT}/alive/planner")  # the sim posing as a live planner
+    _settle()
+    try:
+        assert _alive(planner) == {f"{ROOT}/alive/sim"}
+    finally:
+        own.undeclare()
+        forged.undeclare()
