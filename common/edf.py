@@ -165,6 +165,64 @@ class TileLayout:
         return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
 
 
+class TileSlotMap:
+    """Dense int32 map from tile indices (3 ints, any sign) to pool slots.
+
+    Covers the bounding box of the tiles set so far (grown with a margin, so a map
+    built tile by tile reallocates O(log n) times); tiles outside it read ``default``.
+    Lookups are vectorized (:meth:`get`), which lets the EDF query and the occupancy
+    grid address every tile's voxels in one fancy-indexing step.
+    """
+
+    def __init__(self, default: int = 0):
+        self.default = int(default)
+        self.lo = np.zeros(3, dtype=np.int64)  # tile index of map cell (0, 0, 0)
+        self.map = np.full((0, 0, 0), self.default, dtype=np.int32)
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.map.nbytes)
+
+    def get(self, tiles: np.ndarray) -> np.ndarray:
+        """Slots (...) int32 of tile indices (..., 3); ``default`` outside the map."""
+        tiles = np.asarray(tiles, dtype=np.int64)
+        if self.map.size == 0:
+            return np.full(tiles.shape[:-1], self.default, dtype=np.int32)
+        cell = tiles - self.lo
+        inside = np.all((cell >= 0) & (cell < self.map.shape), axis=-1)
+        cell = np.where(inside[..., None], cell, 0)
+        return np.where(inside, self.map[cell[..., 0], cell[..., 1], cell[..., 2]], self.default).astype(np.int32)
+
+    def get_one(self, tile: Sequence[int]) -> int:
+        cell = np.asarray(tile, dtype=np.int64) - self.lo
+        if self.map.size == 0 or np.any(cell < 0) or np.any(cell >= self.map.shape):
+            return self.default
+        return int(self.map[tuple(cell)])
+
+    def set_one(self, tile: Sequence[int], slot: int) -> None:
+        key = np.asarray(tile, dtype=np.int64)
+        self._ensure(key)
+        self.map[tuple(key - self.lo)] = slot
+
+    def _ensure(self, key: np.ndarray) -> None:
+        shape = np.asarray(self.map.shape, dtype=np.int64)
+        if self.map.size and np.all(key >= self.lo) and np.all(key < self.lo + shape):
+            return
+        if self.map.size == 0:
+            lo, hi = key, key + 1
+        else:
+            lo = np.minimum(self.lo, key)
+            hi = np.maximum(self.lo + shape, key + 1)
+            margin = np.maximum(2, (hi - lo) // 4)
+            lo = np.where(key < self.lo, lo - margin, lo)
+            hi = np.where(key >= self.lo + shape, hi + margin, hi)
+        grown = np.full(tuple(hi - lo), self.default, dtype=np.int32)
+        if self.map.size:
+            off = self.lo - lo
+            grown[off[0] : off[0] + shape[0], off[1] : off[1] + shape[1], off[2] : off[2] + shape[2]] = self.map
+        self.map, self.lo = grown, lo
+
+
 @dataclass(frozen=True)
 class TileUpdate:
     """One tile's new content: ``index`` (ix, iy, iz), ``version`` (per tile, increasing),
@@ -310,8 +368,7 @@ class TiledEdf:
         self._pool[_SLOT_UNOBSERVED] = QUANT_MAX if self.unobserved is Unobserved.FREE else 0
         self._pool[_SLOT_FREE] = QUANT_MAX
         self._free_slots: list[int] = list(range(len(self._pool) - 1, _N_CONST_SLOTS - 1, -1))
-        self._slot_lo = np.zeros(3, dtype=np.int64)  # tile index of slot-map cell (0, 0, 0)
-        self._slot_map = np.zeros((0, 0, 0), dtype=np.int32)
+        self._slots = TileSlotMap(default=_SLOT_UNOBSERVED)
         self._versions: dict[tuple[int, int, int], int] = {}
         self._scale = np.float32(self.d_max / QUANT_MAX)
 
@@ -416,7 +473,7 @@ class TiledEdf:
     @property
     def memory_bytes(self) -> int:
         """Bytes of the pool and slot map."""
-        return int(self._pool.nbytes + self._slot_map.nbytes)
+        return int(self._pool.nbytes + self._slots.nbytes)
 
     def set_tile(self, index: Sequence[int], distances: np.ndarray, version: int) -> bool:
         """Store float distances (T, T, T) m for tile ``index``; returns False (and changes
@@ -435,17 +492,15 @@ class TiledEdf:
         held = self._versions.get(key)
         if held is not None and version <= held:
             return False
-        self._ensure_slot_map(np.asarray(key, dtype=np.int64))
-        cell = tuple(np.asarray(key, dtype=np.int64) - self._slot_lo)
-        slot = int(self._slot_map[cell])
+        slot = self._slots.get_one(key)
         if codes.min() == QUANT_MAX:
             if slot >= _N_CONST_SLOTS:
                 self._free_slots.append(slot)
-            self._slot_map[cell] = _SLOT_FREE
+            self._slots.set_one(key, _SLOT_FREE)
         else:
             if slot < _N_CONST_SLOTS:
                 slot = self._allocate_slot()
-                self._slot_map[cell] = slot
+                self._slots.set_one(key, slot)
             self._pool[slot] = codes
         self._versions[key] = int(version)
         return True
@@ -472,11 +527,10 @@ class TiledEdf:
         key = (int(index[0]), int(index[1]), int(index[2]))
         if self._versions.pop(key, None) is None:
             return False
-        cell = tuple(np.asarray(key, dtype=np.int64) - self._slot_lo)
-        slot = int(self._slot_map[cell])
+        slot = self._slots.get_one(key)
         if slot >= _N_CONST_SLOTS:
             self._free_slots.append(slot)
-        self._slot_map[cell] = _SLOT_UNOBSERVED
+        self._slots.set_one(key, _SLOT_UNOBSERVED)
         return True
 
     def reset(self) -> None:
@@ -488,8 +542,7 @@ class TiledEdf:
         key = (int(index[0]), int(index[1]), int(index[2]))
         if key not in self._versions:
             return None
-        cell = tuple(np.asarray(key, dtype=np.int64) - self._slot_lo)
-        return dequantize(self._pool[int(self._slot_map[cell])], self.d_max)
+        return dequantize(self._pool[self._slots.get_one(key)], self.d_max)
 
     def _allocate_slot(self) -> int:
         if not self._free_slots:
@@ -499,25 +552,6 @@ class TiledEdf:
             self._pool = grown
             self._free_slots = list(range(2 * old - 1, old - 1, -1))
         return self._free_slots.pop()
-
-    def _ensure_slot_map(self, key: np.ndarray) -> None:
-        shape = np.asarray(self._slot_map.shape, dtype=np.int64)
-        if self._slot_map.size and np.all(key >= self._slot_lo) and np.all(key < self._slot_lo + shape):
-            return
-        if self._slot_map.size == 0:
-            lo, hi = key, key + 1
-        else:
-            lo = np.minimum(self._slot_lo, key)
-            hi = np.maximum(self._slot_lo + shape, key + 1)
-            # Grow by a margin so a map built tile by tile reallocates O(log n) times.
-            margin = np.maximum(2, (hi - lo) // 4)
-            lo = np.where(key < self._slot_lo, lo - margin, lo)
-            hi = np.where(key >= self._slot_lo + shape, hi + margin, hi)
-        grown = np.zeros(tuple(hi - lo), dtype=np.int32)
-        if self._slot_map.size:
-            off = self._slot_lo - lo
-            grown[off[0] : off[0] + shape[0], off[1] : off[1] + shape[1], off[2] : off[2] + shape[2]] = self._slot_map
-        self._slot_map, self._slot_lo = grown, lo
 
     # ----------------------------------------------------------------- query
     def _corner_values(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -535,15 +569,7 @@ class TiledEdf:
         t = lay.tile_size
         tile = idx // t
         local = idx - tile * t
-        cell = tile - self._slot_lo
-        shape = self._slot_map.shape
-        if self._slot_map.size:
-            inside = np.all((cell >= 0) & (cell < shape), axis=-1)
-            cell = np.where(inside[..., None], cell, 0)
-            slot = self._slot_map[cell[..., 0], cell[..., 1], cell[..., 2]]
-            slot = np.where(inside, slot, _SLOT_UNOBSERVED)
-        else:
-            slot = np.zeros(idx.shape[:2], dtype=np.int32)
+        slot = self._slots.get(tile).astype(np.int64)
         flat = ((slot * t + local[..., 0]) * t + local[..., 1]) * t + local[..., 2]
         values = self._pool.reshape(-1)[flat].astype(np.float64) * float(self._scale)
         return frac, values
