@@ -813,11 +813,122 @@ class TrajectoryMsg(Message):
 
 
 # --------------------------------------------------------------------------------------
+# Extension messages (not in the contract table; unknown keys to older tools)
+# --------------------------------------------------------------------------------------
+def _float_map(obj, where: str, max_items: int = 64) -> dict[str, float]:
+    m = _as_map(obj or {}, where)
+    if len(m) > max_items:
+        raise _err(ErrorCode.OVERSIZE, where, f"{len(m)} entries, at most {max_items}")
+    return {_as_str(k, where, max_len=64): _as_float(v, f"{where}.{k}") for k, v in m.items()}
+
+
+@dataclass(frozen=True, eq=False)
+class Metrics(Message):
+    """A node's measurements since its previous Metrics message (key ``metrics/<service>``):
+    ``latency_ms`` name -> samples (ms, wall clock), ``counters`` name -> totals so far.
+    ``htp fly`` gathers these into the flight report."""
+
+    KEY: ClassVar[str] = "metrics"
+    MAX_BYTES: ClassVar[int] = 8 * 1024 * 1024
+    t: float
+    seq: int
+    service: str
+    latency_ms: dict = field(default_factory=dict)
+    counters: dict = field(default_factory=dict)
+    applied: tuple = ()          # (trajectory seq, sim time s applied) pairs (the sim)
+    stamp_ns: int = 0
+
+    def to_wire(self) -> dict:
+        return {"t": float(self.t), "stamp_ns": int(self.stamp_ns), "seq": int(self.seq), "service": self.service,
+                "latency_ms": {k: [float(x) for x in v] for k, v in self.latency_ms.items()},
+                "counters": {k: int(v) for k, v in self.counters.items()},
+                "applied": [[int(a), float(b)] for a, b in self.applied]}
+
+    @classmethod
+    def from_wire(cls, d: dict, limits: Limits) -> "Metrics":
+        w = "metrics"
+        lat = {}
+        for k, v in _as_map(d.get("latency_ms") or {}, f"{w}.latency_ms").items():
+            name = _as_str(k, f"{w}.latency_ms", max_len=64)
+            if not isinstance(v, list) or len(v) > 1_000_000:
+                raise _err(ErrorCode.WRONG_TYPE, f"{w}.latency_ms.{name}", "expected a list of numbers")
+            lat[name] = [_as_float(x, f"{w}.latency_ms.{name}") for x in v]
+        counters = {_as_str(k, f"{w}.counters", max_len=64): _as_int(v, f"{w}.counters.{k}")
+                    for k, v in _as_map(d.get("counters") or {}, f"{w}.counters").items()}
+        applied_raw = d.get("applied") or []
+        if not isinstance(applied_raw, list):
+            raise _err(ErrorCode.WRONG_TYPE, f"{w}.applied", "expected a list of [seq, t] pairs")
+        applied = []
+        for a in applied_raw:
+            if not isinstance(a, list) or len(a) != 2:
+                raise _err(ErrorCode.WRONG_TYPE, f"{w}.applied", "expected [seq, t] pairs")
+            applied.append((_as_int(a[0], f"{w}.applied"), _as_float(a[1], f"{w}.applied", lo=0.0)))
+        return cls(t=_time(d, w, limits), seq=_seq(d, w), service=_as_str(_get(d, "service", w), f"{w}.service",
+                   max_len=64), latency_ms=lat, counters=counters, applied=tuple(applied), stamp_ns=_stamp(d, w))
+
+
+@dataclass(frozen=True, eq=False)
+class PlannerLog(Message):
+    """One replan as the planner ran it (key ``planner/log``), whether or not it produced a
+    trajectory: ``reason`` (guidance / obstacle), ``status``, optimizer figures, the request
+    it answered (``request_seq``) and the published trajectory's seq (``trajectory_seq``)."""
+
+    KEY: ClassVar[str] = "planner/log"
+    t: float
+    seq: int
+    reason: str
+    status: str
+    request_seq: int | None = None
+    trajectory_seq: int | None = None
+    opt_ms: float = 0.0
+    iterations: int = 0
+    evaluations: int = 0
+    segment: tuple[int, int] | None = None
+    costs: dict = field(default_factory=dict)
+    guidance: np.ndarray | None = None
+    stamp_ns: int = 0
+
+    def to_wire(self) -> dict:
+        return {"t": float(self.t), "stamp_ns": int(self.stamp_ns), "seq": int(self.seq), "reason": str(self.reason),
+                "status": str(getattr(self.status, "value", self.status)),
+                "request_seq": self.request_seq, "trajectory_seq": self.trajectory_seq,
+                "opt_ms": float(self.opt_ms), "iterations": int(self.iterations),
+                "evaluations": int(self.evaluations),
+                "segment": None if self.segment is None else [int(self.segment[0]), int(self.segment[1])],
+                "costs": {k: float(v) for k, v in self.costs.items() if math.isfinite(float(v))},
+                "guidance": None if self.guidance is None else _vlist(self.guidance)}
+
+    @classmethod
+    def from_wire(cls, d: dict, limits: Limits) -> "PlannerLog":
+        w = "planner_log"
+        rs, ts, seg, g = d.get("request_seq"), d.get("trajectory_seq"), d.get("segment"), d.get("guidance")
+        if seg is not None and (not isinstance(seg, list) or len(seg) != 2):
+            raise _err(ErrorCode.WRONG_TYPE, f"{w}.segment", "expected [first_ctrl, last_ctrl]")
+        return cls(t=_time(d, w, limits), seq=_seq(d, w), reason=_as_str(_get(d, "reason", w), f"{w}.reason", max_len=64),
+                   status=_as_str(_get(d, "status", w), f"{w}.status", max_len=64),
+                   request_seq=None if rs is None else _as_int(rs, f"{w}.request_seq"),
+                   trajectory_seq=None if ts is None else _as_int(ts, f"{w}.trajectory_seq"),
+                   opt_ms=_as_float(d.get("opt_ms", 0.0), f"{w}.opt_ms", lo=0.0),
+                   iterations=_as_int(d.get("iterations", 0), f"{w}.iterations"),
+                   evaluations=_as_int(d.get("evaluations", 0), f"{w}.evaluations"),
+                   segment=None if seg is None else (_as_int(seg[0], f"{w}.segment"), _as_int(seg[1], f"{w}.segment")),
+                   costs=_float_map(d.get("costs"), f"{w}.costs"),
+                   guidance=None if g is None else _vec(g, f"{w}.guidance", 3), stamp_ns=_stamp(d, w))
+
+
+# Keys under which the operator republishes what it asked and what came back, so that a
+# recording of htp/<ns>/** holds the replan requests (for `htp replay --offline`).
+OPERATOR_REQUEST_KEY = "operator/request"
+OPERATOR_REPLY_KEY = "operator/reply"
+
+
+# --------------------------------------------------------------------------------------
 # Encode / decode
 # --------------------------------------------------------------------------------------
 M = TypeVar("M", bound=Message)
 
-STREAM_TYPES: tuple[type[Message], ...] = (State, DepthCloud, FpvFrame, Event, EdfTile, Click, Guidance, TrajectoryMsg)
+STREAM_TYPES: tuple[type[Message], ...] = (State, DepthCloud, FpvFrame, Event, EdfTile, Click, Guidance, TrajectoryMsg,
+                                           Metrics, PlannerLog)
 
 
 def encode(msg: Message, stamp_ns: int | None = None) -> bytes:
@@ -869,6 +980,10 @@ def decode(cls: type[M], data, limits: Limits = DEFAULT_LIMITS) -> M:
 
 def type_for_key(key_suffix: str) -> type[Message] | None:
     """The message class for a key suffix after ``htp/<ns>/`` (``map/edf/1/2/0`` -> EdfTile)."""
+    if key_suffix == OPERATOR_REQUEST_KEY:
+        return ReplanRequest
+    if key_suffix == OPERATOR_REPLY_KEY:
+        return ReplanReply
     for cls in STREAM_TYPES + (ReplanRequest,):
         if key_suffix == cls.KEY or key_suffix.startswith(cls.KEY + "/"):
             return cls

@@ -221,6 +221,8 @@ class Keys:
         """The key of a message class (EdfTile: the wildcard over all tiles)."""
         if cls is msgs.EdfTile:
             return self.edf_all
+        if cls is msgs.Metrics:
+            return self.metrics_all
         if cls.KEY is None:
             raise ValueError(f"{cls.__name__} has no key")
         return self.key(cls.KEY)
@@ -236,6 +238,14 @@ class Keys:
     trajectory = property(lambda self: self.key("planner/trajectory"))
     everything = property(lambda self: self.key("**"))
     alive_all = property(lambda self: self.key("alive/*"))
+
+    metrics_all = property(lambda self: self.key("metrics/*"))
+    planner_log = property(lambda self: self.key(msgs.PlannerLog.KEY))
+    operator_request = property(lambda self: self.key(msgs.OPERATOR_REQUEST_KEY))
+    operator_reply = property(lambda self: self.key(msgs.OPERATOR_REPLY_KEY))
+
+    def metrics(self, service: str) -> str:
+        return self.key(f"metrics/{check_ns(service)}")
 
     def edf_tile(self, ix: int, iy: int, iz: int) -> str:
         return self.key(f"map/edf/{int(ix)}/{int(iy)}/{int(iz)}")

@@ -48,6 +48,11 @@ def examples(seed=0) -> list[m.Message]:
                       stamp_ns=21),
         m.TrajectoryMsg(t=4.1, seq=2, trajectory=_spline(), reason=m.TrajectoryReason.GUIDANCE, replan_seq=5,
                         trigger_stamp_ns=19, stamp_ns=23),
+        m.Metrics(t=5.0, seq=3, service="mapper", latency_ms={"depth_to_tile": [1.5, 2.5]}, counters={"tiles": 4},
+                  applied=((2, 4.2),), stamp_ns=25),
+        m.PlannerLog(t=4.1, seq=2, reason="guidance", status="ok", request_seq=5, trajectory_seq=2, opt_ms=12.5,
+                     iterations=22, evaluations=40, segment=(3, 8), costs={"total": 2.0}, guidance=np.array([1.0, 2, 3]),
+                     stamp_ns=27),
     ]
 
 
@@ -133,6 +138,8 @@ REQUIRED = {
     m.ReplanRequest: ["seq", "stamp_ns", "mode"],
     m.ReplanReply: ["seq", "stamp_ns", "status"],
     m.TrajectoryMsg: ["t", "stamp_ns", "seq", "trajectory"],
+    m.Metrics: ["t", "stamp_ns", "seq", "service"],
+    m.PlannerLog: ["t", "stamp_ns", "seq", "reason", "status"],
 }
 
 
