@@ -68,8 +68,9 @@ class Grant:
     queryables: tuple[str, ...] = ()
 
 
-# The least each service needs (DESIGN.md key table).  Each service may also put its
-# own status on ``status/<identity>`` and hold the liveliness token ``alive/<identity>``.
+# The least each service needs (DESIGN.md key table).  Each service may also put its own
+# metrics on ``metrics/<identity>`` (common.transport.MetricsReporter) and hold the
+# liveliness token ``alive/<identity>``.
 GRANTS: dict[str, Grant] = {
     "sim": Grant(puts=("sim/**",)),
     "mapper": Grant(puts=("map/**",), queryables=("map/**",)),
@@ -140,7 +141,7 @@ def access_control(ns: str) -> dict:
     for identity in SERVICE_IDENTITIES:
         grant = GRANTS[identity]
         own: list[str] = []
-        puts = [f"{root}/{k}" for k in grant.puts] + [f"{root}/status/{identity}"]
+        puts = [f"{root}/{k}" for k in grant.puts] + [f"{root}/metrics/{identity}"]
         rules.append({"id": f"{identity}-puts", "permission": "allow", "flows": ["ingress"],
                       "messages": ["put", "delete"], "key_exprs": puts})
         own.append(f"{identity}-puts")

@@ -264,3 +264,37 @@ def test_liveliness_tokens_only_under_the_own_name(sessions):
     finally:
         own.undeclare()
         forged.undeclare()
+
+
+def test_services_join_through_common_transport_with_their_bundle(deployment):
+    """The services' own transport (common/transport.py) loads a bundle's config: the
+    operator's typed guidance reaches the planner, the sim's does not."""
+    import argparse
+
+    import numpy as np
+
+    from common import messages as msgs
+    from common.transport import Bus, transport_config_from_args
+
+    out, _, _ = deployment
+
+    def tc(identity):
+        args = argparse.Namespace(connect=None, listen=None, ns=NS, config=out / identity / "zenoh.json5",
+                                  zenoh_mode="client")
+        return transport_config_from_args(args)
+
+    got: list[msgs.Guidance] = []
+    with Bus.open(tc("planner"), "planner") as planner, Bus.open(tc("operator"), "operator") as operator, \
+            Bus.open(tc("sim"), "sim") as sim:
+        planner.subscribe(msgs.Guidance, lambda g, key, ns: got.append(g))
+        operator.declare_alive()
+        sim.declare_alive()
+        _settle()
+        sim.publisher(msgs.Guidance).send(msgs.Guidance(t=1.0, seq=66, p=np.array([1.0, 1.0, 1.0]), click_seq=1))
+        operator.publisher(msgs.Guidance).send(msgs.Guidance(t=1.0, seq=7, p=np.array([1.0, 1.0, 1.0]), click_seq=1))
+        deadline = time.monotonic() + 5.0
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(0.3)
+        assert [g.seq for g in got] == [7]
+        assert {"operator", "sim"} <= planner.alive_services(timeout=2.0)
