@@ -83,7 +83,7 @@ def check_ns(ns: str) -> str:
 
 def add_transport_arguments(parser: argparse.ArgumentParser, *, router: bool = False) -> None:
     """The shared transport flags of every service command (``--connect``, ``--listen``,
-    ``--ns``, ``--config``)."""
+    ``--ns``, ``--zenoh-config``)."""
     g = parser.add_argument_group("transport (zenoh)")
     g.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; "
@@ -93,7 +93,8 @@ def add_transport_arguments(parser: argparse.ArgumentParser, *, router: bool = F
                         + (f"default: {DEFAULT_ROUTER_ENDPOINT})" if router else "default: none)"))
     g.add_argument("--ns", default=os.environ.get("HTP_NS", DEFAULT_NS),
                    help=f"vehicle namespace: keys are htp/<ns>/... (default: {DEFAULT_NS})")
-    g.add_argument("--config", type=Path, default=None, metavar="PATH",
+    names = ("--zenoh-config", "--config") if router else ("--zenoh-config",)
+    g.add_argument(*names, dest="zenoh_config", type=Path, default=None, metavar="PATH",
                    help="zenoh JSON5 config file (e.g. deploy/configs/vehicle.json5); flags override it")
     if not router:
         g.add_argument("--zenoh-mode", choices=("auto", "peer", "client"), default="auto",
@@ -109,7 +110,7 @@ def transport_config_from_args(args: argparse.Namespace, *, router: bool = False
     """
     connect = tuple(args.connect or ())
     listen = tuple(args.listen or ())
-    if args.config is None and not connect and not listen:
+    if args.zenoh_config is None and not connect and not listen:
         if router:
             listen = (DEFAULT_ROUTER_ENDPOINT,)
         else:
@@ -120,7 +121,7 @@ def transport_config_from_args(args: argparse.Namespace, *, router: bool = False
         mode = getattr(args, "zenoh_mode", "auto") or "auto"
         if mode == "auto":
             mode = "client" if connect and not listen else "peer"
-    return TransportConfig(mode=mode, connect=connect, listen=listen, ns=args.ns, config_file=args.config)
+    return TransportConfig(mode=mode, connect=connect, listen=listen, ns=args.ns, config_file=args.zenoh_config)
 
 
 def transport_args(tc: TransportConfig) -> list[str]:
@@ -133,7 +134,7 @@ def transport_args(tc: TransportConfig) -> list[str]:
     for ep in tc.listen:
         out += ["--listen", ep]
     if tc.config_file is not None:
-        out += ["--config", str(tc.config_file)]
+        out += ["--zenoh-config", str(tc.config_file)]
     return out
 
 
@@ -599,3 +600,56 @@ def wait_for_services(session, ns: str, services, timeout: float, poll: float = 
             return set()
         time.sleep(poll)
     return missing
+
+
+class MetricsReporter:
+    """Collects a node's latency samples (ms) and counters and publishes them as
+    :class:`common.messages.Metrics` on ``htp/<ns>/metrics/<service>`` every ``period`` s and
+    on :meth:`flush` (call it at shutdown).  Thread-safe."""
+
+    def __init__(self, bus: Bus, period: float = 1.0):
+        self.bus = bus
+        self.period = period
+        self._pub = bus.publisher(bus.keys.metrics(bus.service), label="metrics", reliable_block=True)
+        self._lock = threading.Lock()
+        self._latency: dict[str, list[float]] = {}
+        self._applied: list[tuple[int, float]] = []
+        self.counters: Counter = Counter()
+        self.t = 0.0            # latest sim time the node knows (s)
+        self._seq = 0
+        self._thread: threading.Thread | None = None
+
+    def latency(self, name: str, ms: float) -> None:
+        if ms == ms and abs(ms) != float("inf"):
+            with self._lock:
+                self._latency.setdefault(name, []).append(float(ms))
+
+    def count(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self.counters[name] += n
+
+    def applied(self, trajectory_seq: int, t: float) -> None:
+        with self._lock:
+            self._applied.append((int(trajectory_seq), float(t)))
+
+    def flush(self) -> None:
+        with self._lock:
+            lat, self._latency = self._latency, {}
+            applied, self._applied = self._applied, []
+            counters = dict(self.counters)
+            seq = self._seq
+            self._seq += 1
+        msg = msgs.Metrics(t=max(0.0, float(self.t)), seq=seq, service=self.bus.service, latency_ms=lat,
+                           counters=counters, applied=tuple(applied))
+        try:
+            self._pub.send(msg)
+        except Exception as exc:  # the session may be closing
+            log.debug("metrics flush failed: %s", exc)
+
+    def start(self, shutdown: Shutdown) -> None:
+        def loop():
+            while not shutdown.wait(self.period):
+                self.flush()
+
+        self._thread = threading.Thread(target=loop, name=f"{self.bus.service}-metrics", daemon=True)
+        self._thread.start()

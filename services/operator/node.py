@@ -1,0 +1,254 @@
+"""``htp operator``: the operator service — OperatorCore plus a pilot on the bus.
+
+Subscribes ``sim/fpv``, ``sim/state`` and ``sim/event``.  A pilot clicks: ``synthetic``
+(a seeded model of a fresh user, looking at the frames' object ids), ``replay:PATH`` (the
+clicks of a recorded session, re-issued at their sim times), ``console`` (the browser
+console; its URL is logged and printed) or ``none``.  Each click becomes guidance through
+the core; the node publishes ``operator/click`` and ``operator/guidance``, sends the replan
+request as a get on ``planner/replan`` (non-blocking) and records the reply.  For recording,
+each request and reply is republished on ``operator/request`` / ``operator/reply``.
+
+Latency measured here: ``click_to_reply`` (ms) = reply arrival - click stamp.  With
+``--session-out PATH`` the session log (clicks, guidance, replies) is written as JSON at exit.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import threading
+import time
+from pathlib import Path
+
+from common import messages as msgs
+from common.transport import Bus, MetricsReporter, Shutdown, add_transport_arguments, transport_config_from_args
+
+log = logging.getLogger("htp.operator")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default=None, help="scenario TOML (gate count, world box, console map)")
+    parser.add_argument("--mode", choices=("htp", "non_hg"), default="htp", help="replan mode asked of the planner")
+    parser.add_argument("--pilot", default="synthetic", help="synthetic | replay:PATH | console | none")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic pilot")
+    parser.add_argument("--console-bind", default="127.0.0.1", help="console HTTP bind address")
+    parser.add_argument("--console-port", type=int, default=8080, help="console HTTP port (0 = any free)")
+    parser.add_argument("--console-token", default=None, help="console access token (required off loopback)")
+    parser.add_argument("--replan-timeout", type=float, default=2.0, help="s to wait for a replan reply")
+    parser.add_argument("--session-out", type=Path, default=None, help="write the session log (JSON) here at exit")
+    add_transport_arguments(parser)
+
+
+def make_pilot(spec: str, seed: int, n_gates: int | None):
+    """``synthetic`` | ``replay:PATH`` | ``console`` | ``none`` -> a pilot object (or None
+    for console/none: console clicks arrive through the server's callback)."""
+    from services.operator.config import PilotConfig
+    from services.operator.pilot import ReplayPilot, SyntheticPilot
+
+    if spec == "synthetic":
+        return SyntheticPilot(seed, PilotConfig(), n_gates=n_gates)
+    if spec.startswith("replay:"):
+        path = spec.split(":", 1)[1]
+        if not path:
+            raise SystemExit("--pilot replay:PATH needs a path")
+        return ReplayPilot(path)
+    if spec in ("console", "none"):
+        return None
+    raise SystemExit(f"--pilot must be synthetic, replay:PATH, console or none, got {spec!r}")
+
+
+class _Latest:
+    """Newest-only slot for a stream (frames, states) from zenoh threads to the main loop."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self.value = None
+        self.version = 0
+
+    def put(self, msg, _key=None, _recv_ns=None) -> None:
+        with self._lock:
+            self.value = msg
+            self.version += 1
+
+    def get(self):
+        with self._lock:
+            return self.value, self.version
+
+
+class _ConsoleClick:
+    """A browser click in the shape OperatorCore.click takes."""
+
+    def __init__(self, t, seq, u, v, frame_seq):
+        self.t, self.seq, self.u, self.v, self.frame_seq = t, seq, u, v, frame_seq
+        self.source = "console"
+
+
+def run(args) -> int:
+    from services.operator.config import OperatorConfig
+    from services.operator.core import ClickStatus, OperatorCore
+
+    scenario = None
+    limits = msgs.DEFAULT_LIMITS
+    if args.scenario:
+        from common.scenario import load_scenario
+
+        scenario = load_scenario(args.scenario)
+        limits = msgs.Limits.for_world(scenario.world_size, margin=10.0)
+    pilot = make_pilot(args.pilot, args.seed, None if scenario is None else len(scenario.gates))
+    core = OperatorCore(OperatorConfig(mode=args.mode))
+    core_lock = threading.Lock()
+    tc = transport_config_from_args(args)
+    shutdown = Shutdown()
+    with Bus.open(tc, "operator", limits=limits) as bus:
+        metrics = MetricsReporter(bus)
+        pub_click = bus.publisher(msgs.Click, reliable_block=True)
+        pub_guid = bus.publisher(msgs.Guidance, reliable_block=True)
+        pub_req = bus.publisher(bus.keys.operator_request, label="operator/request", reliable_block=True)
+        pub_rep = bus.publisher(bus.keys.operator_reply, label="operator/reply", reliable_block=True)
+        fpv, state = _Latest(), _Latest()
+        events: queue.Queue = queue.Queue()
+        console_clicks: queue.Queue = queue.Queue()
+        gates_passed: set[int] = set()
+        collisions = [0]
+        console = None
+
+        def on_fpv(msg: msgs.FpvFrame, key, recv_ns):
+            fpv.put(msg)
+            if console is not None:
+                console.publish_frame(msg.image, {"seq": msg.seq, "t": msg.t, "width": msg.width,
+                                                  "height": msg.height, "format": msg.format,
+                                                  "stamp_ns": msg.stamp_ns})
+
+        def on_event(msg: msgs.Event, key, recv_ns):
+            events.put(msg)
+
+        bus.subscribe(msgs.FpvFrame, on_fpv)
+        bus.subscribe(msgs.State, state.put)
+        bus.subscribe(msgs.Event, on_event)
+
+        if args.pilot == "console":
+            from services.operator.console.server import ConsoleServer
+
+            def on_console_click(u, v, frame_seq):
+                console_clicks.put((float(u), float(v), None if frame_seq is None else int(frame_seq)))
+
+            console = ConsoleServer(args.console_bind, args.console_port, on_click=on_console_click,
+                                    on_command=lambda name: log.info("console command: %s", name),
+                                    token=args.console_token).start()
+            print(f"htp operator console: {console.url}", flush=True)
+
+        def on_reply(reply, recv_ns):
+            if reply.ok is None:
+                metrics.count("replan_errors")
+                err = reply.err.payload.to_bytes() if reply.err is not None else b""
+                log.warning("replan error reply: %s", _err_text(err))
+                return
+            payload = reply.ok.payload.to_bytes()
+            try:
+                rep = msgs.decode(msgs.ReplanReply, payload, limits)
+            except msgs.DecodeError as exc:
+                metrics.count("bad_replies")
+                log.warning("undecodable replan reply: %s", exc)
+                return
+            latest_state, _ = state.get()
+            with core_lock:
+                record = core.on_reply(rep, received_ns=recv_ns, t=None if latest_state is None else latest_state.t)
+            if record.latency_ms is not None:
+                metrics.latency("click_to_reply", record.latency_ms)
+            metrics.count(f"replies_{record.status}")
+            bus.session.put(bus.keys.operator_reply, payload)
+            bus.stats.add("published", "operator/reply")
+
+        def send_click(click) -> None:
+            with core_lock:
+                outcome = core.click(click)
+            if outcome.click is not None:
+                pub_click.send(outcome.click, stamp_ns=outcome.click.stamp_ns)
+            metrics.count("clicks")
+            if outcome.status is not ClickStatus.OK:
+                metrics.count("clicks_rejected")
+                log.info("click not used: %s", outcome.message)
+                return
+            pub_guid.send(outcome.guidance, stamp_ns=outcome.guidance.stamp_ns)
+            payload = msgs.encode(outcome.request)
+            pub_req.send(outcome.request, stamp_ns=outcome.request.stamp_ns)
+            bus.get_async(bus.keys.replan, on_reply, payload=payload, timeout=args.replan_timeout, label="replan")
+
+        bus.declare_alive()
+        bus.start_stats_log(shutdown)
+        metrics.start(shutdown)
+        log.info("operator up: pilot %s, mode %s", args.pilot, args.mode)
+        seen_fpv = 0
+        console_seq = 0
+        next_status = 0.0
+        try:
+            while not shutdown.wait(0.005):
+                latest_state, _ = state.get()
+                t_now = None if latest_state is None else latest_state.t
+                if latest_state is not None:
+                    with core_lock:
+                        core.on_state(latest_state)
+                    metrics.t = t_now
+                while not events.empty():
+                    ev = events.get_nowait()
+                    if pilot is not None:
+                        pilot.on_event(ev)
+                    if ev.kind is msgs.EventKind.GATE_PASSED and ev.gate is not None:
+                        gates_passed.add(ev.gate)
+                    if ev.kind is msgs.EventKind.COLLISION:
+                        collisions[0] += 1
+                frame, version = fpv.get()
+                clicks = []
+                if frame is not None and version != seen_fpv:
+                    seen_fpv = version
+                    with core_lock:
+                        core.on_fpv(frame)
+                    if pilot is not None:
+                        clicks = pilot.observe(frame, t=max(frame.t, t_now or frame.t))
+                elif pilot is not None and t_now is not None:
+                    clicks = pilot.poll(t_now)
+                while not console_clicks.empty():
+                    u, v, frame_seq = console_clicks.get_nowait()
+                    clicks.append(_ConsoleClick(t_now or 0.0, console_seq, u, v, frame_seq))
+                    console_seq += 1
+                for click in clicks:
+                    send_click(click)
+                if console is not None and time.monotonic() >= next_status:
+                    next_status = time.monotonic() + 0.2
+                    _publish_status(console, core, latest_state, scenario, gates_passed, collisions[0], args.mode)
+        finally:
+            metrics.flush()
+            if console is not None:
+                console.stop()
+            if args.session_out is not None:
+                with core_lock:
+                    session = core.session()
+                args.session_out.parent.mkdir(parents=True, exist_ok=True)
+                args.session_out.write_text(json.dumps(session, indent=1) + "\n", encoding="utf-8")
+                log.info("session log written to %s", args.session_out)
+            log.info("operator stopping (%s); %s", shutdown.reason or "done", bus.stats.summary())
+    return 0
+
+
+def _err_text(payload: bytes) -> str:
+    try:
+        d = msgs.unpack(payload)
+        return f"{d.get('error')}: {d.get('message')}"
+    except msgs.DecodeError:
+        return repr(payload[:80])
+
+
+def _publish_status(console, core, state, scenario, gates_passed, collisions, mode) -> None:
+    import numpy as np
+
+    last = core.replies[-1] if core.replies else None
+    n_gates = None if scenario is None else len(scenario.gates)
+    next_gate = next((i for i in range(n_gates or 0) if i not in gates_passed), None)
+    console.publish_status({
+        "speed": None if state is None else float(np.linalg.norm(state.v)),
+        "next_gate": next_gate, "gates_passed": len(gates_passed), "gates_total": n_gates,
+        "collisions": collisions, "planner_status": None if last is None else last.status,
+        "last_replan_ms": None if last is None else last.opt_ms, "mode": mode,
+        "t": None if state is None else float(state.t), "replans": len(core.replies),
+    })

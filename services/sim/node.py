@@ -1,0 +1,187 @@
+"""``htp sim``: the simulator service — SimCore on the bus.
+
+Publishes ``sim/state`` (100 Hz), ``sim/depth`` (20 Hz), ``sim/fpv`` (~15 Hz) and
+``sim/event``; subscribes ``planner/trajectory`` and hands the newest one to the vehicle
+controller at the next step.  The clock starts once a first trajectory has arrived (and the
+services named by ``--wait-for`` are up), then runs at ``--rtf`` sim seconds per wall second
+(0 = as fast as the machine allows).  After a terminal event (finished, timeout, out of
+bounds) it stops stepping and stays up until SIGINT/SIGTERM (or exits with
+``--exit-on-finish``).
+
+Latency measured here: ``replan_to_applied`` (ms) = wall time the vehicle took a trajectory
+over - the trajectory's ``trigger_stamp_ns`` (the replan request or obstacle tile that caused it).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import threading
+import time
+
+from common import messages as msgs
+from common.scenario import load_scenario
+from common.transport import (Bus, MetricsReporter, Shutdown, add_transport_arguments, transport_config_from_args,
+                              wait_for_services)
+
+log = logging.getLogger("htp.sim")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", required=True, help="scenario TOML (path or bundled name)")
+    parser.add_argument("--total-time", type=float, default=None, help="mission total time, s (default: scenario)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--rtf", type=float, default=1.0,
+                        help="real-time factor: sim seconds per wall second (0 = as fast as possible)")
+    parser.add_argument("--wait-for", default="", metavar="SERVICES",
+                        help="comma-separated services whose liveliness tokens must be up before the clock starts")
+    parser.add_argument("--exit-on-finish", action="store_true", help="exit after a terminal event")
+    parser.add_argument("--linger", type=float, default=1.0,
+                        help="with --exit-on-finish: wall seconds to keep publishing metrics after the end")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override a SimConfig field (repeatable), e.g. --set fpv_width=320")
+    add_transport_arguments(parser)
+
+
+def _sim_config(overrides: list[str]):
+    from services.sim.config import SimConfig
+
+    kwargs = {}
+    names = {f.name: f for f in dataclasses.fields(SimConfig)}
+    for item in overrides:
+        name, _, raw = item.partition("=")
+        if name not in names:
+            raise SystemExit(f"--set {item}: SimConfig has no field {name!r} (fields: {', '.join(names)})")
+        default = getattr(SimConfig(), name)
+        if isinstance(default, bool):
+            kwargs[name] = raw.lower() in ("1", "true", "yes")
+        elif isinstance(default, int):
+            kwargs[name] = int(raw)
+        elif isinstance(default, float) or default is None:
+            kwargs[name] = float(raw)
+        elif isinstance(default, tuple):
+            kwargs[name] = tuple(float(x) for x in raw.split(","))
+        else:
+            kwargs[name] = raw
+    return SimConfig(**kwargs)
+
+
+class _Inbox:
+    """The newest trajectory message, handed from the zenoh thread to the sim loop."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._msg: msgs.TrajectoryMsg | None = None
+        self.arrived = threading.Event()
+
+    def put(self, msg: msgs.TrajectoryMsg, _key: str, _recv_ns: int) -> None:
+        with self._lock:
+            if self._msg is None or msg.seq >= self._msg.seq or msg.reason == msgs.TrajectoryReason.INITIAL:
+                self._msg = msg
+        self.arrived.set()
+
+    def take(self) -> msgs.TrajectoryMsg | None:
+        with self._lock:
+            msg, self._msg = self._msg, None
+        return msg
+
+
+def to_depth_msg(frame) -> msgs.DepthCloud:
+    return msgs.DepthCloud(t=float(frame.t), seq=int(frame.seq), pose=msgs.PoseMsg.of(frame.pose),
+                           points=frame.points, range_max=float(frame.range_max))
+
+
+def to_fpv_msg(frame, fmt: str = "jpeg", quality: int = 85) -> msgs.FpvFrame:
+    from services.sim.sensors import encode_image
+
+    cam = frame.camera
+    return msgs.FpvFrame(t=float(frame.t), seq=int(frame.seq), width=int(cam.width), height=int(cam.height),
+                         K=tuple(float(k) for k in cam.K), pose=msgs.PoseMsg.of(frame.pose), format=fmt,
+                         image=encode_image(frame.rgb, fmt, quality), object_ids=frame.object_ids.astype("<u2"))
+
+
+def to_event_msg(ev, seq: int) -> msgs.Event:
+    return msgs.Event(t=float(ev.t), kind=msgs.EventKind(getattr(ev.kind, "value", ev.kind)), gate=ev.gate,
+                      detail=str(ev.detail or ""), seq=seq)
+
+
+def run(args) -> int:
+    from services.sim.core import SimCore
+
+    scenario = load_scenario(args.scenario)
+    if args.total_time is not None:
+        scenario = scenario.with_total_time(args.total_time)
+    config = _sim_config(args.set)
+    core = SimCore(scenario, config, seed=args.seed)
+    tc = transport_config_from_args(args)
+    shutdown = Shutdown()
+    limits = msgs.Limits.for_world(scenario.world_size, margin=10.0)
+    with Bus.open(tc, "sim", limits=limits) as bus:
+        metrics = MetricsReporter(bus)
+        pub_state = bus.publisher(msgs.State, express=True)
+        pub_depth = bus.publisher(msgs.DepthCloud, reliable_block=True)
+        pub_fpv = bus.publisher(msgs.FpvFrame)
+        pub_event = bus.publisher(msgs.Event, reliable_block=True)
+        inbox = _Inbox()
+        bus.subscribe(msgs.TrajectoryMsg, inbox.put)
+        bus.declare_alive()
+        bus.start_stats_log(shutdown)
+        metrics.start(shutdown)
+        log.info("sim up: %s, %d gates, rtf %s", scenario.name, len(scenario.gates), args.rtf)
+
+        waits = {s for s in args.wait_for.split(",") if s}
+        if waits:
+            missing = wait_for_services(bus.session, tc.ns, waits, timeout=120.0, stop=shutdown)
+            if missing:
+                log.error("services %s never came up; starting anyway", sorted(missing))
+        while not inbox.arrived.wait(0.1):
+            if shutdown.requested:
+                return 0
+        log.info("first trajectory received; clock starts")
+        try:
+            _loop(core, config, args, bus, metrics, inbox, shutdown, pub_state, pub_depth, pub_fpv, pub_event)
+        finally:
+            metrics.flush()
+            log.info("sim stopping (%s); %s", shutdown.reason or "done", bus.stats.summary())
+    return 0
+
+
+def _loop(core, config, args, bus, metrics, inbox, shutdown, pub_state, pub_depth, pub_fpv, pub_event) -> None:
+    dt = 1.0 / config.state_hz
+    state_seq = event_seq = 0
+    wall0 = time.monotonic()
+    t0 = core.t
+    while not shutdown.requested:
+        msg = inbox.take()
+        if msg is not None:
+            core.set_trajectory(msg.trajectory)
+            metrics.applied(msg.seq, core.t)
+            metrics.count("trajectories_applied")
+            if msg.trigger_stamp_ns:
+                metrics.latency("replan_to_applied", (time.time_ns() - msg.trigger_stamp_ns) / 1e6)
+        if core.done:
+            if args.exit_on_finish:
+                metrics.flush()
+                shutdown.wait(args.linger)
+                return
+            shutdown.wait(0.05)
+            continue
+        core.step(dt)
+        state = core.state()
+        metrics.t = state.t
+        pub_state.send(msgs.State.of(state, seq=state_seq))
+        state_seq += 1
+        if core.depth_due():
+            pub_depth.send(to_depth_msg(core.depth_frame()))
+        if core.fpv_due():
+            pub_fpv.send(to_fpv_msg(core.fpv_frame(), config.fpv_format, config.fpv_jpeg_quality))
+        for ev in core.events():
+            pub_event.send(to_event_msg(ev, event_seq))
+            event_seq += 1
+            log.info("event t=%.2f %s gate=%s %s", ev.t, getattr(ev.kind, "value", ev.kind), ev.gate, ev.detail)
+        if args.rtf > 0:
+            lag = (state.t - t0) / args.rtf - (time.monotonic() - wall0)
+            if lag > 0:
+                time.sleep(lag)
+            elif lag < -1.0:
+                metrics.count("late_steps")
