@@ -298,3 +298,46 @@ def test_services_join_through_common_transport_with_their_bundle(deployment):
         time.sleep(0.3)
         assert [g.seq for g in got] == [7]
         assert {"operator", "sim"} <= planner.alive_services(timeout=2.0)
+
+
+def test_htp_router_command_serves_the_secured_config(tmp_path):
+    """``htp router --config router/zenoh.json5`` as its own process enforces the policy."""
+    import subprocess
+    import sys
+
+    port = _free_port()
+    bundles = certs.generate(tmp_path, ns=NS, port=port, identities=("router", "planner", "operator", "sim"))
+    log_path = tmp_path / "router.log"
+    with open(log_path, "wb") as log_file:
+        proc = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--config", str(bundles["router"].config),
+                                 "--ns", NS], stdout=log_file, stderr=subprocess.STDOUT,
+                                cwd=Path(__file__).resolve().parents[2])
+    sessions: list[zenoh.Session] = []
+    try:
+        deadline = time.monotonic() + 15.0
+        planner = None
+        while planner is None:
+            try:
+                planner = _open(_config(bundles["planner"].config))
+            except zenoh.ZError:
+                assert proc.poll() is None and time.monotonic() < deadline, log_path.read_text()
+                time.sleep(0.2)
+        sessions.append(planner)
+        inbox = Inbox()
+        planner.declare_subscriber(f"{ROOT}/operator/guidance", inbox)
+        operator, sim = _open(_config(bundles["operator"].config)), _open(_config(bundles["sim"].config))
+        sessions += [operator, sim]
+        _settle()
+        sim.put(f"{ROOT}/operator/guidance", b"guidance-from-sim")
+        operator.put(f"{ROOT}/operator/guidance", b"guidance-from-operator")
+        assert inbox.wait_for(b"guidance-from-operator")
+        time.sleep(0.3)
+        assert inbox.items == [b"guidance-from-operator"]
+        alive = {str(r.ok.key_expr) for r in operator.liveliness().get(f"{ROOT}/alive/*", timeout=2.0)
+                 if r.ok is not None}
+        assert f"{ROOT}/alive/router" in alive
+    finally:
+        for s in sessions:
+            s.close()
+        proc.terminate()
+        proc.wait(10)
