@@ -1,0 +1,264 @@
+"""``htp fly``: fly one mission to its end and write the flight report.
+
+Default deployment: separate processes over Zenoh.  ``htp fly`` picks a free loopback port,
+starts a router on it, then the mapper, planner, operator and sim (each its own process,
+one log file each), joins the bus itself as a collector, waits for every liveliness token,
+and runs until the sim reports a terminal event (finished, timeout, out of bounds) or the
+wall-clock timeout.  It then stops the services (each publishes its final metrics) and
+builds the report with ``deploy.report``: events, the flown path, every replan (from
+``planner/log``), clicks, and the latencies each node measured from message stamps:
+
+- ``click_to_reply``: click stamp -> replan reply received, at the operator;
+- ``depth_to_tile``: depth cloud stamp -> tile published, at the mapper;
+- ``tile_to_planner``: tile stamp -> tile applied to the planner's map;
+- ``replan_to_applied``: replan trigger stamp -> trajectory taken over by the sim.
+
+``--lockstep`` runs the same cores in one process instead (deploy/lockstep.py).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import socket
+import threading
+import time
+from pathlib import Path
+
+from common import messages as msgs
+from common.scenario import load_scenario
+from common.transport import Bus, Shutdown, TransportConfig, free_port, wait_for_services
+from deploy.up import ProcessGroup, service_specs
+
+log = logging.getLogger("htp.fly")
+
+TERMINAL = {"finished", "timeout", "out_of_bounds"}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", required=True, help="scenario TOML (path or bundled name)")
+    parser.add_argument("--mode", choices=("htp", "non_hg"), default="htp")
+    parser.add_argument("--pilot", default="synthetic", help="synthetic | replay:PATH | console | none")
+    parser.add_argument("--total-time", type=float, default=None, help="mission total time, s (default: scenario)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--lockstep", action="store_true", help="run the cores in one process, in lockstep")
+    parser.add_argument("--report", type=Path, default=Path("out/flight.json"), help="flight report JSON")
+    parser.add_argument("--rtf", type=float, default=1.0, help="sim real-time factor (process deployment)")
+    parser.add_argument("--timeout", type=float, default=None,
+                        help="wall-clock limit, s (default: 3 x total time / rtf + 120)")
+    parser.add_argument("--logs", type=Path, default=None, help="service logs directory (default: next to the report)")
+    parser.add_argument("--record", type=Path, default=None, help="also record the session into this MCAP file")
+    parser.add_argument("--record-exclude", action="append", default=None, metavar="SUFFIX",
+                        help="keys left out of --record (default: sim/fpv and sim/depth)")
+    parser.add_argument("--connect", default=None, metavar="ENDPOINT",
+                        help="use a running router at ENDPOINT instead of starting one on a free port")
+    parser.add_argument("--console-port", type=int, default=0, help="console port for --pilot console (0 = free)")
+    parser.add_argument("--sim-set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="SimConfig override passed to the sim (repeatable)")
+
+
+def run(args) -> int:
+    if args.lockstep:
+        from deploy import lockstep
+
+        return lockstep.run(args)
+    report = fly_processes(args)
+    if report is None:
+        return 1
+    print_summary(report, args.report)
+    return 0 if report.get("finished") else 3
+
+
+class Collector:
+    """Everything ``htp fly`` hears on the bus during a flight, kept for the report."""
+
+    def __init__(self, bus: Bus):
+        from deploy.report import FlightLog
+
+        self.log = FlightLog()
+        self.lock = threading.Lock()
+        self.ended = threading.Event()
+        self.end_kind: str | None = None
+        self.t_last = 0.0
+        self.planner_logs: list[msgs.PlannerLog] = []
+        self.applied: dict[int, float] = {}
+        self.trajectories = 0
+        bus.subscribe(msgs.Event, self._on_event)
+        bus.subscribe(msgs.State, self._on_state)
+        bus.subscribe(msgs.PlannerLog, self._on_planner_log)
+        bus.subscribe(msgs.Metrics, self._on_metrics)
+        bus.subscribe(msgs.Click, self._on_click)
+        bus.subscribe(msgs.TrajectoryMsg, self._on_trajectory)
+
+    def _on_event(self, ev: msgs.Event, key, recv_ns) -> None:
+        with self.lock:
+            self.log.event(ev.t, ev.kind.value, ev.gate, ev.detail)
+        log.info("event t=%.2f %s gate=%s %s", ev.t, ev.kind.value, ev.gate, ev.detail)
+        if ev.kind.value in TERMINAL:
+            self.end_kind = ev.kind.value
+            self.ended.set()
+
+    def _on_state(self, st: msgs.State, key, recv_ns) -> None:
+        with self.lock:
+            self.log.sample(st.t, st.p, st.v)
+            self.t_last = max(self.t_last, st.t)
+
+    def _on_planner_log(self, pl: msgs.PlannerLog, key, recv_ns) -> None:
+        with self.lock:
+            self.planner_logs.append(pl)
+
+    def _on_metrics(self, m: msgs.Metrics, key, recv_ns) -> None:
+        with self.lock:
+            for name, samples in m.latency_ms.items():
+                for ms in samples:
+                    self.log.latency(name, ms)
+            for seq, t in m.applied:
+                self.applied.setdefault(seq, t)
+            for name, value in m.counters.items():
+                self.log.counters[f"{m.service}.{name}"] = value
+
+    def _on_click(self, c: msgs.Click, key, recv_ns) -> None:
+        with self.lock:
+            self.log.click({"t": c.t, "seq": c.seq, "u": c.u, "v": c.v, "source": c.source.value,
+                            "frame_seq": c.frame_seq})
+
+    def _on_trajectory(self, tr: msgs.TrajectoryMsg, key, recv_ns) -> None:
+        with self.lock:
+            self.trajectories += 1
+
+    def finish(self) -> None:
+        """Turn the planner logs into replan records (with the time the sim applied them)."""
+        with self.lock:
+            for pl in sorted(self.planner_logs, key=lambda p: (p.t, p.seq)):
+                applied = None if pl.trajectory_seq is None else self.applied.get(pl.trajectory_seq)
+                self.log.replan(pl.t, pl.reason, pl.status, pl.opt_ms, pl.iterations, pl.evaluations, pl.segment,
+                                pl.costs, applied, None if pl.guidance is None else pl.guidance.tolist())
+            self.log.count("trajectories_published", self.trajectories)
+
+
+def _wait_port(port: int, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            s.settimeout(0.2)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return True
+        time.sleep(0.05)
+    return False
+
+
+def mean_speed(scenario) -> float | None:
+    """Reference length / total time (m/s), the report's ``mean_speed_mps``."""
+    try:
+        from common.reference import build_reference
+
+        ref = build_reference(scenario, scenario.total_time_s)
+        return ref.length() / scenario.total_time_s
+    except Exception as exc:  # the report still has everything else
+        log.warning("could not compute the reference's mean speed: %s", exc)
+        return None
+
+
+def fly_processes(args) -> dict | None:
+    """Fly one mission through the process deployment; returns the report (also written)."""
+    from deploy.report import build_report, write_report
+
+    scenario = load_scenario(args.scenario)
+    if args.total_time is not None:
+        scenario = scenario.with_total_time(args.total_time)
+    rtf = args.rtf if args.rtf > 0 else 1.0
+    timeout = args.timeout if args.timeout is not None else 3.0 * scenario.total_time_s / rtf + 120.0
+    log_dir = args.logs or Path(args.report).with_suffix("").parent / f"{Path(args.report).stem}-logs"
+    ns = f"fly{free_port() % 10000}"
+    shutdown = Shutdown()
+    group = ProcessGroup(log_dir, log_level="INFO")
+    if args.connect:
+        endpoint = args.connect
+    else:
+        port = free_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+    specs = service_specs(scenario=str(scenario.path), mode=args.mode, pilot=args.pilot, seed=args.seed,
+                          total_time=args.total_time, rtf=args.rtf, router_listen=[endpoint], connect=[endpoint],
+                          ns=ns, console_port=args.console_port, max_restarts=0,
+                          sim_extra=["--exit-on-finish", *sum((["--set", s] for s in args.sim_set), [])],
+                          with_router=not args.connect)
+    by_name = {s.name: s for s in specs}
+    writer = None
+    codes: dict = {}
+    started = time.monotonic()
+    try:
+        if "router" in by_name:
+            group.start(by_name["router"])
+            if not _wait_port(int(endpoint.rsplit(":", 1)[1]), 20.0):
+                print(f"htp fly: the router did not open {endpoint}; see {group.log_path('router')}")
+                return None
+        bus = Bus.open(TransportConfig(mode="client", connect=(endpoint,), ns=ns), "fly")
+        collector = Collector(bus)
+        if args.record is not None:
+            from common.recording import SessionWriter
+            from deploy.record import Recorder
+
+            exclude = tuple(args.record_exclude if args.record_exclude is not None else ["sim/fpv", "sim/depth"])
+            writer = SessionWriter(args.record, {"ns": ns, "scenario": scenario.name, "mode": args.mode,
+                                                 "pilot": args.pilot, "seed": str(args.seed),
+                                                 "total_time_s": str(scenario.total_time_s)})
+            Recorder(bus, writer, exclude)
+        for name in ("mapper", "planner", "operator", "sim"):
+            group.start(by_name[name])
+        missing = wait_for_services(bus.session, ns, ["mapper", "planner", "operator", "sim"], 120.0, stop=shutdown)
+        if missing:
+            print(f"htp fly: {', '.join(sorted(missing))} did not come up; logs in {log_dir}/")
+            for name in sorted(missing):
+                print(f"--- {name} ---\n{group.tail(name)}")
+            return None
+        log.info("all services alive after %.1f s; flying", time.monotonic() - started)
+        deadline = time.monotonic() + timeout
+        crashed = None
+        while not collector.ended.wait(0.2):
+            if shutdown.requested or time.monotonic() > deadline:
+                break
+            for name in group.poll():
+                if name != "sim" or group.returncode("sim") != 0:
+                    crashed = name
+            if crashed:
+                print(f"htp fly: {crashed} exited (code {group.returncode(crashed)}); log {group.log_path(crashed)}")
+                print(group.tail(crashed))
+                break
+        if not collector.ended.is_set():
+            log.warning("flight did not end (%s)", "interrupted" if shutdown.requested else
+                        crashed and f"{crashed} exited" or f"wall timeout {timeout:.0f} s")
+        time.sleep(0.3)   # the last events, logs and metrics in flight
+        codes = group.stop(["operator", "planner", "mapper", "sim"])
+        time.sleep(0.3)   # final metrics published at shutdown
+        bus.close()
+        collector.finish()
+    finally:
+        if writer is not None:
+            writer.close()
+        group.stop()
+    report = build_report(collector.log, scenario=scenario.name, mode=args.mode, pilot=args.pilot, seed=args.seed,
+                          deployment="processes", total_time_s=scenario.total_time_s,
+                          mean_speed_mps=mean_speed(scenario), gates_total=len(scenario.gates),
+                          end_time_s=collector.t_last,
+                          extras={"end": collector.end_kind, "wall_time_s": time.monotonic() - started,
+                                  "rtf": args.rtf, "exit_codes": codes, "logs": str(log_dir),
+                                  "recording": None if args.record is None else str(args.record)})
+    write_report(report, args.report)
+    return report
+
+
+def print_summary(report: dict, path) -> None:
+    """The short summary: gates, collisions, latencies, report path."""
+    from deploy.report import summary_line
+
+    print(summary_line(report))
+    lat = report.get("latency_ms") or {}
+    parts = []
+    for name in ("click_to_reply", "depth_to_tile", "tile_to_planner", "replan_to_applied"):
+        s = lat.get(name) or {}
+        if s.get("p50") is not None:
+            parts.append(f"{name} p50 {s['p50']:.1f} / p95 {s['p95']:.1f} / p99 {s['p99']:.1f} ms (n={s.get('n', 0)})")
+        else:
+            parts.append(f"{name} n/a")
+    print("latency: " + "; ".join(parts))
+    print(f"report: {path}")
