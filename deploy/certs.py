@@ -10,7 +10,8 @@ DIR/
 ```
 
 Each ``DIR/<identity>/`` folder is self-contained: copy it to the host that runs that
-service and start the service with ``--config DIR/<identity>/zenoh.json5``.
+service and start the service with ``--zenoh-config DIR/<identity>/zenoh.json5``
+(services also need ``--zenoh-mode client``; see SECURITY.md).
 
 Security model (details in SECURITY.md):
 
@@ -66,6 +67,7 @@ class Grant:
     puts: tuple[str, ...] = ()
     queries: tuple[str, ...] = ()
     queryables: tuple[str, ...] = ()
+    alive: tuple[str, ...] = ()   # extra liveliness names besides the identity's own
 
 
 # The least each service needs (DESIGN.md key table).  Each service may also put its own
@@ -76,7 +78,7 @@ GRANTS: dict[str, Grant] = {
     "mapper": Grant(puts=("map/**",), queryables=("map/**",)),
     "planner": Grant(puts=("planner/**",), queries=("map/**",), queryables=("planner/**",)),
     "operator": Grant(puts=("operator/**",), queries=("planner/replan", "map/**")),
-    "recorder": Grant(queries=("map/**",)),
+    "recorder": Grant(queries=("map/**",), alive=("record",)),  # `htp record` is service "record"
 }
 
 
@@ -147,7 +149,7 @@ def access_control(ns: str) -> dict:
         own.append(f"{identity}-puts")
         rules.append({"id": f"{identity}-alive", "permission": "allow", "flows": ["ingress"],
                       "messages": ["liveliness_token"],
-                      "key_exprs": [f"{root}/alive/{identity}", f"{root}/alive/{identity}/**"]})
+                      "key_exprs": [f"{root}/alive/{name}" for name in (identity,) + grant.alive]})
         own.append(f"{identity}-alive")
         if grant.queries:
             rules.append({"id": f"{identity}-queries", "permission": "allow", "flows": ["ingress"],
@@ -436,5 +438,6 @@ def run(args: argparse.Namespace) -> int:
     print(f"CA: {out / 'ca' / 'ca.pem'}  (keep {out / 'ca' / 'ca-key.pem'} off the deployed hosts)")
     for b in bundles.values():
         print(f"{b.identity:9s} CN={b.common_name:24s} config {b.config}")
-    print(f"start the router with --config {bundles['router'].config}, each service with its own zenoh.json5")
+    print(f"start the router with --zenoh-config {bundles['router'].config}; each service with "
+          f"--zenoh-config DIR/<identity>/zenoh.json5 --zenoh-mode client")
     return 0

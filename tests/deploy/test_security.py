@@ -279,7 +279,7 @@ def test_services_join_through_common_transport_with_their_bundle(deployment):
     out, _, _ = deployment
 
     def tc(identity):
-        args = argparse.Namespace(connect=None, listen=None, ns=NS, config=out / identity / "zenoh.json5",
+        args = argparse.Namespace(connect=None, listen=None, ns=NS, zenoh_config=out / identity / "zenoh.json5",
                                   zenoh_mode="client")
         return transport_config_from_args(args)
 
@@ -309,7 +309,7 @@ def test_htp_router_command_serves_the_secured_config(tmp_path):
     bundles = certs.generate(tmp_path, ns=NS, port=port, identities=("router", "planner", "operator", "sim"))
     log_path = tmp_path / "router.log"
     with open(log_path, "wb") as log_file:
-        proc = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--config", str(bundles["router"].config),
+        proc = subprocess.Popen([sys.executable, "-m", "services.cli", "router", "--zenoh-config", str(bundles["router"].config),
                                  "--ns", NS], stdout=log_file, stderr=subprocess.STDOUT,
                                 cwd=Path(__file__).resolve().parents[2])
     sessions: list[zenoh.Session] = []
