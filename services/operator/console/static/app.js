@@ -40,6 +40,10 @@
     framesShown: 0,
     shownSeq: null, // seq of the frame on screen: what a click refers to
     shownTimes: [],
+    frameAges: [], // ms from publish to screen, newest last
+    lastAgeMs: null,
+    hudAt: 0,
+    fps: 0,
     status: null,
     overlay: null,
     map: null,
@@ -345,15 +349,21 @@
         state.shownTimes.push(now);
         $("hud-seq").textContent = `frame ${state.shownSeq}`;
         $("fpv-banner").hidden = true;
-        const ageMs = Date.now() - state.frameMeta.stamp_ns / 1e6;
-        $("ft-latency").textContent = `video age ${ageMs >= 0 && ageMs < 1e5 ? ageMs.toFixed(0) : "–"} ms`;
+        // publish-to-screen age; meaningful when server and browser clocks agree (same host)
+        state.lastAgeMs = Date.now() - state.frameMeta.stamp_ns / 1e6;
+        state.frameAges.push(state.lastAgeMs);
+        if (state.frameAges.length > 1000) state.frameAges.shift();
       }
     }
-    // frames per second over the last two seconds
-    while (state.shownTimes.length && now - state.shownTimes[0] > 2000) state.shownTimes.shift();
-    const n = state.shownTimes.length;
-    state.fps = n > 1 ? ((n - 1) * 1000) / (state.shownTimes[n - 1] - state.shownTimes[0]) : 0;
-    $("hud-fps").textContent = `${state.fps.toFixed(1)} fps`;
+    if (now - state.hudAt > 500) { // text updates cost layout; twice a second is plenty
+      state.hudAt = now;
+      while (state.shownTimes.length && now - state.shownTimes[0] > 2000) state.shownTimes.shift();
+      const n = state.shownTimes.length;
+      state.fps = n > 1 ? ((n - 1) * 1000) / (state.shownTimes[n - 1] - state.shownTimes[0]) : 0;
+      $("hud-fps").textContent = `${state.fps.toFixed(1)} fps`;
+      const age = state.lastAgeMs;
+      $("ft-latency").textContent = `video age ${isNum(age) && age >= 0 && age < 1e5 ? age.toFixed(0) : "–"} ms`;
+    }
     requestAnimationFrame(render);
   }
 
