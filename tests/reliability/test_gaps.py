@@ -1,0 +1,74 @@
+"""deploy/gaps.py: the sequence audit finds exactly the messages a recording lacks."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common import messages as m
+from deploy import gaps
+
+
+def _payload(seq: int) -> bytes:
+    return m.encode_map({"t": 0.0, "seq": seq, "stamp_ns": 1})
+
+
+def _samples(suffix, seqs):
+    return [(suffix, _payload(s)) for s in seqs]
+
+
+def test_complete_stream_has_no_gaps():
+    g = gaps.audit(_samples("sim/state", range(500)))["sim/state"]
+    assert (g.received, g.missing, g.duplicates, g.reordered, g.restarts) == (500, 0, 0, 0, 0)
+    assert g.lossless
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_randomly_dropped_messages_are_counted_exactly(seed):
+    rng = np.random.default_rng(seed)
+    n = 1000
+    kept = np.sort(rng.choice(n, size=int(rng.integers(500, 999)), replace=False))
+    kept = np.concatenate([[0], kept[kept > 0]])  # the first one is recorded
+    g = gaps.audit(_samples("sim/depth", kept.tolist()))["sim/depth"]
+    assert g.missing == int(kept[-1]) + 1 - len(kept)
+    assert g.received == len(kept)
+    # the listed ranges are exactly the holes (when they fit in the list)
+    holes = sorted(set(range(int(kept[-1]) + 1)) - set(kept.tolist()))
+    listed = [s for a, b in g.missing_ranges for s in range(a, b + 1)]
+    assert listed == holes[: len(listed)]
+
+
+def test_late_start_is_not_a_loss_but_a_restart_gap_is():
+    # recorder started at seq 40; the publisher restarted and its 0..2 were lost
+    seqs = list(range(40, 200)) + list(range(3, 50))
+    g = gaps.audit(_samples("planner/trajectory", seqs))["planner/trajectory"]
+    assert g.restarts == 1
+    assert g.missing == 3 and g.missing_ranges == ((0, 2),)
+
+
+def test_duplicates_and_reordering_are_not_losses():
+    seqs = [0, 1, 3, 2, 4, 4, 5]
+    g = gaps.audit(_samples("operator/click", seqs))["operator/click"]
+    assert (g.missing, g.duplicates, g.reordered) == (0, 1, 1)
+
+
+def test_tiles_are_one_stream_and_unsequenced_payloads_are_skipped():
+    samples = [(f"map/edf/{i % 3}/0/0", _payload(i)) for i in range(30) if i != 17]
+    samples += [("planner/replan", b"\xc1"), ("sim/event", m.encode_map({"t": 1.0}))]
+    result = gaps.audit(samples)
+    assert set(result) == {"map/edf"}
+    assert result["map/edf"].missing == 1 and result["map/edf"].missing_ranges == ((17, 17),)
+
+
+def test_audit_of_a_recorded_session_file(tmp_path):
+    from common.recording import SessionWriter
+
+    path = tmp_path / "s.mcap"
+    with SessionWriter(path, {"ns": "g0"}) as w:
+        for i in range(100):
+            if i not in (10, 11, 50):
+                w.write("htp/g0/sim/state", _payload(i), log_time_ns=1_000 + i)
+            w.write("htp/g0/sim/event", _payload(i), log_time_ns=1_000 + i)
+    result = gaps.audit_session(path)
+    assert result["sim/state"].missing == 3 and result["sim/event"].missing == 0
+    assert gaps.main([str(path)]) == 1
+    assert "total missing: 3" in gaps.table(result)
