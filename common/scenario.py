@@ -241,7 +241,11 @@ def _parse(raw: dict, path: Path) -> Scenario:
         ))
 
     obstacles = []
-    for i, o in enumerate(raw.get("obstacles", [])):
+    raw_obstacles = raw.get("obstacles", [])
+    if not isinstance(raw_obstacles, list):
+        raise ScenarioError(f"{path}: obstacles: must be an array of [[obstacles]] tables, "
+                            f"got {type(raw_obstacles).__name__}")
+    for i, o in enumerate(raw_obstacles):
         f = _Fields(o, path, f"obstacles[{i}]")
         kind = f.string("kind", choices=("box", "cylinder"))
         center = f.vector("center", 3)

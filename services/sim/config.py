@@ -1,0 +1,65 @@
+"""Simulator configuration: rates, camera models, noise, clock, referee limits."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+__all__ = ["SimConfig"]
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Everything about the simulator that is not the scenario or the vehicle."""
+
+    physics_hz: float = 200.0          # Hz, vehicle + controller + referee step rate (>= 200)
+    state_hz: float = 100.0            # Hz, state publication rate (node)
+    depth_hz: float = 20.0             # Hz
+    depth_width: int = 320             # px
+    depth_height: int = 240            # px
+    depth_hfov_deg: float = 90.0       # deg, horizontal field of view
+    depth_range: float = 2.5           # m, sensing distance: returns beyond are cut
+    depth_noise_std: float = 0.0       # m, Gaussian noise on each return's range (0 = ideal)
+    fpv_hz: float = 15.0               # Hz
+    fpv_width: int = 640               # px
+    fpv_height: int = 480              # px
+    fpv_hfov_deg: float = 90.0         # deg
+    fpv_range: float = 100.0           # m, FPV draw distance (>= 60 so gates show from afar)
+    fpv_format: str = "jpeg"           # "jpeg" or "png", encoding of published frames
+    fpv_jpeg_quality: int = 85         # 1..95
+    camera_offset: tuple = (0.0, 0.0, 0.0)   # m, both cameras' mount in the body frame (FLU)
+    rtf: float = 1.0                   # real-time factor of the node's clock (sim s per wall s)
+    timeout_s: float | None = None     # s of sim time; None = 2 x mission total time + 10 s
+    gate_miss_radius: float = 4.0      # m, a plane crossing this far outside the opening is no attempt
+    bounds_margin: float = 0.5         # m, the vehicle may leave the world box by this much
+    nthreads: int = 1                  # open3d ray-casting threads (1 = the one-core budget; 0 = all)
+
+    def __post_init__(self):
+        for name in ("physics_hz", "state_hz", "depth_hz", "fpv_hz", "depth_hfov_deg", "fpv_hfov_deg",
+                     "depth_range", "fpv_range", "rtf", "gate_miss_radius"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise ValueError(f"SimConfig.{name} must be a positive finite number, got {value!r}")
+        if self.physics_hz < 200:
+            raise ValueError(f"SimConfig.physics_hz must be >= 200 Hz, got {self.physics_hz}")
+        for name in ("depth_width", "depth_height", "fpv_width", "fpv_height"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise ValueError(f"SimConfig.{name} must be a positive integer, got {value!r}")
+        if not (0 < self.depth_hfov_deg < 180 and 0 < self.fpv_hfov_deg < 180):
+            raise ValueError("SimConfig: fields of view must lie in (0, 180) degrees")
+        if not (isinstance(self.depth_noise_std, (int, float)) and 0 <= self.depth_noise_std < math.inf):
+            raise ValueError(f"SimConfig.depth_noise_std must be >= 0, got {self.depth_noise_std!r}")
+        if self.fpv_format not in ("jpeg", "png"):
+            raise ValueError(f"SimConfig.fpv_format must be 'jpeg' or 'png', got {self.fpv_format!r}")
+        if not (isinstance(self.fpv_jpeg_quality, int) and 1 <= self.fpv_jpeg_quality <= 95):
+            raise ValueError(f"SimConfig.fpv_jpeg_quality must be an integer in 1..95, got {self.fpv_jpeg_quality!r}")
+        if len(self.camera_offset) != 3 or not all(math.isfinite(float(x)) for x in self.camera_offset):
+            raise ValueError(f"SimConfig.camera_offset must be 3 finite numbers, got {self.camera_offset!r}")
+        if self.timeout_s is not None and not (math.isfinite(self.timeout_s) and self.timeout_s > 0):
+            raise ValueError(f"SimConfig.timeout_s must be a positive number or None, got {self.timeout_s!r}")
+        if self.bounds_margin < 0 or not isinstance(self.nthreads, int) or self.nthreads < 0:
+            raise ValueError("SimConfig: bounds_margin must be >= 0 and nthreads a non-negative integer")
+
+    @classmethod
+    def field_names(cls) -> list[str]:
+        return [f.name for f in fields(cls)]

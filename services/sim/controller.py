@@ -1,0 +1,218 @@
+"""Cascaded PID tracking controller for the quadrotor.
+
+Outer loop (position / velocity PID with acceleration feed-forward from the trajectory)
+-> desired thrust vector -> desired attitude (thrust direction + yaw) -> inner attitude
+P loop -> body-rate command, plus jerk feed-forward on the body rates.  The vehicle's
+onboard rate loop (services/sim/vehicle.py) turns body rates into torques.
+
+Yaw faces the direction of flight (the reference's horizontal velocity once it exceeds
+``yaw_speed_min``), so the FPV camera, which looks along body +x, sees ahead.
+
+Safe fallback: when no trajectory covers the current time (none yet, ended, or stale) the
+controller brakes along a constant-deceleration profile and then holds the point where it
+stopped.
+
+Any object with ``t0``, ``t_end`` and ``__call__(t, nu) -> (3,)`` (nu = 0..3) is a
+trajectory here; the project's is common.bspline.UniformBSpline.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from common.bspline import UniformBSpline, basis_matrix
+from common.geometry import quat_to_yaw
+from services.sim.vehicle import GRAVITY, VehicleCommand, VehicleParams, VehicleState, cross3, rot_single
+
+__all__ = ["ControllerGains", "ControlMode", "TrackingController", "Reference"]
+
+_EZ = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class ControllerGains:
+    """Gains of the cascade (per world axis x, y, z where a triple)."""
+
+    kp: tuple = (7.0, 7.0, 9.0)          # 1/s^2, position error -> acceleration
+    kv: tuple = (5.0, 5.0, 6.0)          # 1/s, velocity error -> acceleration
+    ki: tuple = (0.3, 0.3, 0.6)          # 1/s^3, integrated position error -> acceleration
+    integral_limit: float = 2.0          # m/s^2, anti-windup bound of the integral term
+    integral_zone: float = 0.2           # m, position errors beyond this are not integrated
+    k_att: tuple = (14.0, 14.0, 5.0)     # 1/s, attitude error -> body rate (roll, pitch, yaw)
+    max_tilt: float = math.radians(60)   # rad, tilt limit of the commanded thrust
+    brake_fraction: float = 0.6          # fallback braking deceleration, fraction of max_accel
+    yaw_speed_min: float = 1.0           # m/s, below this horizontal speed the yaw is held
+
+
+class ControlMode(Enum):
+    TRACKING = "tracking"   # following a trajectory that covers the current time
+    HOLDING = "holding"     # braking / holding position: the safe fallback
+
+
+@dataclass(frozen=True)
+class Reference:
+    """Reference at one instant: position m, velocity m/s, acceleration m/s^2, jerk m/s^3
+    (world frame, (3,) each)."""
+
+    p: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    j: np.ndarray
+
+
+class _Sampler:
+    """Position, velocity, acceleration and jerk (4, 3) of a trajectory at one time.
+
+    For a UniformBSpline the current segment's power-basis coefficients (M @ Q_i, eq. 2)
+    are cached, so a sample is one small product instead of four general spline calls
+    (the controller samples at every physics step); other trajectory objects are called."""
+
+    N_DERIV = 4
+
+    def __init__(self, trajectory):
+        self.trajectory = trajectory
+        self.fast = isinstance(trajectory, UniformBSpline)
+        if self.fast:
+            k = trajectory.degree
+            self._M = basis_matrix(k)
+            p = np.arange(k + 1)
+            self._coef = np.array([[math.perm(int(q), nu) / trajectory.dt ** nu if q >= nu else 0.0 for q in p]
+                                   for nu in range(self.N_DERIV)])
+            self._expo = np.maximum(p[None, :] - np.arange(self.N_DERIV)[:, None], 0)
+            self._seg = -1
+            self._C = None
+
+    def __call__(self, t: float) -> np.ndarray:
+        tr = self.trajectory
+        if not self.fast:
+            return np.stack([np.asarray(tr(t, nu), dtype=float).reshape(3) for nu in range(self.N_DERIV)])
+        x = (t - tr.t0) / tr.dt
+        seg = min(max(int(math.floor(x)), 0), tr.n_segments - 1)
+        if seg != self._seg:
+            self._C = self._M @ tr.ctrl[seg:seg + tr.degree + 1]
+            self._seg = seg
+        u = x - seg
+        return (self._coef * u ** self._expo) @ self._C
+
+
+class TrackingController:
+    """Tracks the latest trajectory; ``update(state)`` returns the next VehicleCommand."""
+
+    def __init__(self, params: VehicleParams, gains: ControllerGains = ControllerGains(), yaw0: float = 0.0):
+        self.params, self.gains = params, gains
+        self._kp, self._kv, self._ki = (np.asarray(g, dtype=float) for g in (gains.kp, gains.kv, gains.ki))
+        self._k_att = np.asarray(gains.k_att, dtype=float)
+        self.trajectory = None
+        self._sampler = None
+        self.mode = ControlMode.HOLDING
+        self._hold = None            # (t_entry, p_entry, v_entry, brake decel vector, brake time)
+        self._integral = np.zeros(3)
+        self._yaw_ref = float(yaw0)
+        self._last_t = None
+        self.last_reference: Reference | None = None
+
+    def set_trajectory(self, trajectory) -> None:
+        """Track ``trajectory`` from now on (None: brake and hold)."""
+        if trajectory is not None and not all(hasattr(trajectory, a) for a in ("t0", "t_end", "__call__")):
+            raise ValueError("a trajectory needs t0, t_end and __call__(t, nu)")
+        self.trajectory = trajectory
+        self._sampler = _Sampler(trajectory) if trajectory is not None else None
+
+    def covers(self, t: float) -> bool:
+        tr = self.trajectory
+        return tr is not None and tr.t0 <= t <= tr.t_end
+
+    # -- references ---------------------------------------------------------------------
+    def _trajectory_reference(self, t: float) -> Reference:
+        pvaj = self._sampler(t)
+        return Reference(pvaj[0], pvaj[1], pvaj[2], pvaj[3])
+
+    def _hold_reference(self, t: float, state: VehicleState) -> Reference:
+        """Constant-deceleration stop from the state at entry, then hold."""
+        if self._hold is None:
+            v0 = state.v.copy()
+            speed = math.sqrt(float(v0 @ v0))
+            decel = self.gains.brake_fraction * self.params.max_accel
+            t_brake = speed / decel if speed > 1e-6 else 0.0
+            a_vec = -v0 / speed * decel if speed > 1e-6 else np.zeros(3)
+            self._hold = (t, state.p.copy(), v0, a_vec, t_brake)
+        t_e, p0, v0, a_vec, t_brake = self._hold
+        tau = min(max(t - t_e, 0.0), t_brake)
+        zero = np.zeros(3)
+        if t - t_e < t_brake:
+            return Reference(p0 + v0 * tau + 0.5 * a_vec * tau * tau, v0 + a_vec * tau, a_vec, zero)
+        return Reference(p0 + v0 * tau + 0.5 * a_vec * tau * tau, zero, zero, zero)
+
+    # -- the cascade --------------------------------------------------------------------
+    def update(self, state: VehicleState) -> VehicleCommand:
+        t = state.t
+        h = 0.0 if self._last_t is None else max(t - self._last_t, 0.0)
+        self._last_t = t
+        if self.covers(t):
+            if self.mode is not ControlMode.TRACKING:
+                self.mode = ControlMode.TRACKING
+            self._hold = None
+            ref = self._trajectory_reference(t)
+        else:
+            if self.mode is not ControlMode.HOLDING:
+                self.mode = ControlMode.HOLDING
+                self._hold = None
+            ref = self._hold_reference(t, state)
+        self.last_reference = ref
+        prm, g = self.params, self.gains
+
+        e_p = ref.p - state.p
+        e_v = ref.v - state.v
+        # conditional integration: only small errors feed the integral, so a large step
+        # or a braking manoeuvre cannot wind it up (overshoot)
+        near = np.abs(e_p) < g.integral_zone
+        self._integral = np.clip(self._integral + near * self._ki * e_p * h, -g.integral_limit, g.integral_limit)
+        acc = ref.a + self._kp * e_p + self._kv * e_v + self._integral
+
+        # desired thrust vector (N, world), drag compensated, tilt and thrust limited
+        f = prm.mass * (acc + GRAVITY * _EZ) + prm.drag * state.v
+        f[2] = max(f[2], prm.min_thrust)
+        horiz = math.hypot(f[0], f[1])
+        horiz_max = f[2] * math.tan(g.max_tilt)
+        if f[2] > prm.max_thrust:
+            f[2] = prm.max_thrust
+        horiz_max = min(horiz_max, math.sqrt(max(prm.max_thrust ** 2 - f[2] ** 2, 0.0)))
+        if horiz > horiz_max:
+            f[:2] *= horiz_max / horiz
+        f_norm = math.sqrt(float(f @ f))
+        z_d = f / f_norm
+
+        # yaw: face the reference's horizontal direction of flight
+        speed_h = math.hypot(ref.v[0], ref.v[1])
+        yaw_rate_ff = 0.0
+        if speed_h > g.yaw_speed_min:
+            self._yaw_ref = math.atan2(ref.v[1], ref.v[0])
+            yaw_rate_ff = (ref.v[0] * ref.a[1] - ref.v[1] * ref.a[0]) / (speed_h * speed_h)
+        x_c = np.array([math.cos(self._yaw_ref), math.sin(self._yaw_ref), 0.0])
+        y_d = cross3(z_d, x_c)
+        y_d /= math.sqrt(float(y_d @ y_d))
+        x_d = cross3(y_d, z_d)
+        R_d = np.column_stack([x_d, y_d, z_d])
+
+        R = rot_single(state.q)
+        E = R_d.T @ R - R.T @ R_d
+        e_R = 0.5 * np.array([E[2, 1], E[0, 2], E[1, 0]])
+
+        # body-rate feed-forward from the reference jerk (differential flatness)
+        h_w = prm.mass / f_norm * (ref.j - (z_d @ ref.j) * z_d)
+        w_ff_des = np.array([-(h_w @ y_d), h_w @ x_d, yaw_rate_ff * z_d[2]])
+        w_cmd = -self._k_att * e_R + R.T @ (R_d @ w_ff_des)
+
+        return VehicleCommand(thrust=float(f @ R[:, 2]), body_rates=w_cmd)
+
+    @property
+    def yaw_reference(self) -> float:
+        return self._yaw_ref
+
+
+def heading_of(state: VehicleState) -> float:
+    """Yaw (rad) of the vehicle's body x axis."""
+    return float(quat_to_yaw(state.q))

@@ -1,0 +1,243 @@
+"""The scenario's world as triangle meshes, and exact distance / ray queries on them.
+
+Object ids (docs/ARCHITECTURE.md): 0 = sky / nothing, 1 = floor, 100 + i = gate i,
+200 + j = obstacle j (i, j zero-based indices into the scenario's gates and obstacles).
+World frame x east, y north, z up, metres.
+
+The solids are built as plain numpy vertex / triangle arrays (a box is 8 vertices and 12
+triangles; a gate frame is four boxes) and handed to open3d's tensor TriangleMesh, so
+every object is one mesh with one id.  Queries go through
+``open3d.t.geometry.RaycastingScene`` (Embree BVH): exact unsigned distance and ray casts.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+import open3d as o3d
+
+from common.scenario import Gate, Obstacle, Scenario
+
+__all__ = ["ObjectKind", "WorldObject", "World", "build_world_meshes", "SKY_ID", "FLOOR_ID",
+           "GATE_ID0", "OBSTACLE_ID0", "gate_id", "obstacle_id"]
+
+SKY_ID = 0
+FLOOR_ID = 1
+GATE_ID0 = 100
+OBSTACLE_ID0 = 200
+FLOOR_MARGIN = 150.0      # m the floor extends beyond the world box, so the FPV sees a horizon
+CYLINDER_SEGMENTS = 32    # facets around a cylinder: < 0.5 % radius error
+
+
+def gate_id(i: int) -> int:
+    return GATE_ID0 + int(i)
+
+
+def obstacle_id(j: int) -> int:
+    return OBSTACLE_ID0 + int(j)
+
+
+class ObjectKind(Enum):
+    FLOOR = "floor"
+    GATE = "gate"
+    OBSTACLE = "obstacle"
+
+
+@dataclass(frozen=True)
+class WorldObject:
+    """One solid of the world: ``mesh`` is an open3d.t TriangleMesh in world coordinates."""
+
+    name: str
+    object_id: int
+    kind: ObjectKind
+    mesh: o3d.t.geometry.TriangleMesh
+
+
+# -- mesh primitives (numpy) ------------------------------------------------------------
+_BOX_CORNERS = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
+# 12 outward-facing triangles (counter-clockwise seen from outside) over the corners above
+_BOX_TRIANGLES = np.array([
+    [0, 1, 3], [0, 3, 2],   # x = -0.5
+    [4, 6, 7], [4, 7, 5],   # x = +0.5
+    [0, 4, 5], [0, 5, 1],   # y = -0.5
+    [2, 3, 7], [2, 7, 6],   # y = +0.5
+    [0, 2, 6], [0, 6, 4],   # z = -0.5
+    [1, 5, 7], [1, 7, 3],   # z = +0.5
+])
+
+
+def _rot_z(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def box_arrays(center, size, yaw: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """A box of extent ``size`` (3,) m, rotated by ``yaw`` rad about z, centred at
+    ``center`` (3,) m: vertices (8, 3) and triangles (12, 3)."""
+    v = (_BOX_CORNERS * np.asarray(size, float)) @ _rot_z(yaw).T + np.asarray(center, float)
+    return v, _BOX_TRIANGLES.copy()
+
+
+def cylinder_arrays(center, radius: float, height: float, segments: int = CYLINDER_SEGMENTS):
+    """A closed vertical cylinder (axis along z through ``center``): vertices, triangles."""
+    a = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
+    ring = np.stack([radius * np.cos(a), radius * np.sin(a)], -1)
+    c = np.asarray(center, float)
+    bottom = np.column_stack([ring, np.full(segments, -height / 2)])
+    top = np.column_stack([ring, np.full(segments, height / 2)])
+    v = np.vstack([bottom, top, [[0, 0, -height / 2], [0, 0, height / 2]]]) + c
+    i = np.arange(segments)
+    j = (i + 1) % segments
+    nb, nt = 2 * segments, 2 * segments + 1
+    tris = np.vstack([
+        np.stack([i, j, segments + j], -1), np.stack([i, segments + j, segments + i], -1),   # side
+        np.stack([np.full(segments, nb), j, i], -1),                                         # bottom
+        np.stack([np.full(segments, nt), segments + i, segments + j], -1),                   # top
+    ])
+    return v, tris
+
+
+def gate_arrays(gate: Gate) -> tuple[np.ndarray, np.ndarray]:
+    """The four bars of a gate frame around its opening: vertices, triangles."""
+    w, h = gate.inner
+    f = gate.frame
+    lat, up = gate.lateral, np.array([0.0, 0.0, 1.0])
+    bars = [  # (offset from the opening centre, size in gate axes (normal, lateral, up))
+        (lat * (w / 2 + f / 2), (f, f, h + 2 * f)),
+        (-lat * (w / 2 + f / 2), (f, f, h + 2 * f)),
+        (up * (h / 2 + f / 2), (f, w, f)),
+        (-up * (h / 2 + f / 2), (f, w, f)),
+    ]
+    return _merge([box_arrays(gate.center + off, size, gate.yaw) for off, size in bars])
+
+
+def obstacle_arrays(ob: Obstacle) -> tuple[np.ndarray, np.ndarray]:
+    if ob.kind == "box":
+        return box_arrays(ob.center, ob.size, ob.yaw)
+    if ob.kind == "cylinder":
+        return cylinder_arrays(ob.center, ob.radius, ob.height)
+    raise ValueError(f"unknown obstacle kind {ob.kind!r} (known: box, cylinder)")
+
+
+def floor_arrays(world_size, margin: float = FLOOR_MARGIN) -> tuple[np.ndarray, np.ndarray]:
+    """The ground plane z = 0 as one quad (two upward-facing triangles), grown by ``margin``."""
+    x0, y0 = -margin, -margin
+    x1, y1 = world_size[0] + margin, world_size[1] + margin
+    v = np.array([[x0, y0, 0.0], [x1, y0, 0.0], [x1, y1, 0.0], [x0, y1, 0.0]])
+    return v, np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def _merge(parts):
+    verts, tris, n = [], [], 0
+    for v, t in parts:
+        verts.append(v)
+        tris.append(t + n)
+        n += len(v)
+    return np.vstack(verts), np.vstack(tris)
+
+
+def _to_mesh(vertices: np.ndarray, triangles: np.ndarray) -> o3d.t.geometry.TriangleMesh:
+    mesh = o3d.t.geometry.TriangleMesh()
+    mesh.vertex.positions = o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32))
+    mesh.triangle.indices = o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.int32))
+    return mesh
+
+
+def build_world_meshes(scenario: Scenario) -> list[WorldObject]:
+    """The floor, every gate frame and every obstacle of ``scenario`` as meshes, in id order."""
+    objects = [WorldObject("floor", FLOOR_ID, ObjectKind.FLOOR, _to_mesh(*floor_arrays(scenario.world_size)))]
+    for i, g in enumerate(scenario.gates):
+        objects.append(WorldObject(g.name, gate_id(i), ObjectKind.GATE, _to_mesh(*gate_arrays(g))))
+    for j, ob in enumerate(scenario.obstacles):
+        objects.append(WorldObject(f"obstacle{j}:{ob.kind}", obstacle_id(j), ObjectKind.OBSTACLE,
+                                   _to_mesh(*obstacle_arrays(ob))))
+    return objects
+
+
+@dataclass(frozen=True)
+class RayHits:
+    """Result of a ray cast over rays of shape (...): ``t_hit`` (...) float32 in units of
+    the ray direction's length (inf where nothing is hit), ``object_ids`` (...) int32,
+    ``normals`` (...,3) float32 unit world-frame face normals (zero where nothing is hit)."""
+
+    t_hit: np.ndarray
+    object_ids: np.ndarray
+    normals: np.ndarray
+
+
+class World:
+    """The scenario's solids in RaycastingScenes: exact distances and ray casts.
+
+    ``scene`` holds every object including the floor (distance queries, generic casts);
+    ``object_scene`` holds everything but the floor, for the cameras, which intersect the
+    floor plane z = 0 analytically and cast only the rays that can meet an object (see
+    services/sim/sensors.py).  ``nthreads`` (0 = all cores) is passed to open3d."""
+
+    def __init__(self, scenario: Scenario, nthreads: int = 0):
+        self.scenario = scenario
+        self.nthreads = int(nthreads)
+        self.objects = build_world_meshes(scenario)
+        self.scene = o3d.t.geometry.RaycastingScene(nthreads=self.nthreads)
+        self.object_scene = o3d.t.geometry.RaycastingScene(nthreads=self.nthreads)
+        self._id_lut = self._fill(self.scene, self.objects)
+        self.solids = [o for o in self.objects if o.kind is not ObjectKind.FLOOR]
+        self._solid_lut = self._fill(self.object_scene, self.solids)
+        # corners (K, 8, 3) of each solid's world-aligned bounding box, for view culling
+        self.solid_boxes = np.array([_aabb_corners(o.mesh.vertex.positions.numpy()) for o in self.solids]
+                                    ).reshape(-1, 8, 3)
+        self._by_id = {obj.object_id: obj for obj in self.objects}
+
+    @staticmethod
+    def _fill(scene, objects) -> np.ndarray:
+        """Add meshes to a scene; returns the geometry id -> object id lookup, whose extra
+        last slot is where open3d's INVALID_ID (no hit) is clipped to (-> sky)."""
+        ids = [scene.add_triangles(obj.mesh) for obj in objects]
+        lut = np.full(max(ids, default=-1) + 2, SKY_ID, dtype=np.int32)
+        for gid, obj in zip(ids, objects):
+            lut[gid] = obj.object_id
+        return lut
+
+    def object(self, object_id: int) -> WorldObject:
+        return self._by_id[object_id]
+
+    def name_of(self, object_id: int) -> str:
+        return "sky" if object_id == SKY_ID else self._by_id[object_id].name
+
+    def distance(self, points) -> np.ndarray:
+        """Exact unsigned distance (N,) m from world points (N, 3) to the nearest surface."""
+        p = np.ascontiguousarray(np.asarray(points, dtype=np.float32).reshape(-1, 3))
+        return self.scene.compute_distance(o3d.core.Tensor(p), nthreads=self.nthreads).numpy()
+
+    def closest(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For world points (N, 3): distance (N,) m, closest surface points (N, 3), and the
+        object ids (N,) int32 of the surfaces they lie on."""
+        p = np.ascontiguousarray(np.asarray(points, dtype=np.float32).reshape(-1, 3))
+        ans = self.scene.compute_closest_points(o3d.core.Tensor(p), nthreads=self.nthreads)
+        cp = ans["points"].numpy()
+        gid = np.minimum(ans["geometry_ids"].numpy().astype(np.int64), len(self._id_lut) - 1)
+        return np.linalg.norm(cp - p, axis=-1), cp, self._id_lut[gid]
+
+    def cast(self, rays, *, include_floor: bool = True) -> RayHits:
+        """Cast rays (..., 6) = (origin xyz, direction xyz), world frame.  Directions need
+        not be unit; ``t_hit`` is in multiples of each direction's length.  With
+        ``include_floor=False`` the floor is invisible (the cameras add it analytically)."""
+        r = np.asarray(rays, dtype=np.float32)
+        if r.shape[-1] != 6:
+            raise ValueError(f"rays must have shape (..., 6) = origin + direction, got {r.shape}")
+        shape = r.shape[:-1]
+        scene, lut = (self.scene, self._id_lut) if include_floor else (self.object_scene, self._solid_lut)
+        if r.size == 0 or (not include_floor and not self.solids):
+            return RayHits(np.full(shape, np.inf, np.float32), np.zeros(shape, np.int32),
+                           np.zeros(shape + (3,), np.float32))
+        ans = scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(r.reshape(-1, 6))), nthreads=self.nthreads)
+        t_hit = ans["t_hit"].numpy()
+        gid = np.where(np.isfinite(t_hit), np.minimum(ans["geometry_ids"].numpy().astype(np.int64), len(lut) - 1),
+                       len(lut) - 1)
+        return RayHits(t_hit.reshape(shape), lut[gid].reshape(shape),
+                       ans["primitive_normals"].numpy().reshape(shape + (3,)))
+
+
+def _aabb_corners(vertices: np.ndarray) -> np.ndarray:
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])], float)
