@@ -42,6 +42,8 @@ STREAM_TARGETS: tuple[tuple[str, type[m.Message]], ...] = (
     ("operator/click", m.Click),
     ("operator/guidance", m.Guidance),
     ("planner/trajectory", m.TrajectoryMsg),
+    ("planner/log", m.PlannerLog),
+    ("metrics/sim", m.Metrics),
 )
 QUERY_TARGETS: tuple[tuple[str, type[m.Message]], ...] = (("planner/replan", m.ReplanRequest),)
 
@@ -65,6 +67,10 @@ def examples(seed: int = 0) -> dict[type[m.Message], m.Message]:
         m.Guidance: m.Guidance(t=1.0, seq=1, p=np.array([2.0, 2.0, 1.5]), click_seq=1),
         m.TrajectoryMsg: m.TrajectoryMsg(t=1.0, seq=1, trajectory=spline),
         m.ReplanRequest: m.ReplanRequest(seq=1, mode=m.ReplanMode.HTP, guidance=np.array([2.0, 2.0, 1.5])),
+        m.PlannerLog: m.PlannerLog(t=1.0, seq=1, reason="guidance", status="ok", request_seq=1, opt_ms=2.0,
+                                   guidance=np.array([2.0, 2.0, 1.5])),
+        m.Metrics: m.Metrics(t=1.0, seq=1, service="sim", latency_ms={"replan_to_applied": [1.0, 2.0]},
+                             counters={"trajectories_applied": 1}),
     }
 
 
@@ -176,16 +182,16 @@ class PayloadFactory:
                 arr["shape"] = self._pick([[10**9, 3], [2**31, 2**31, 2**31], [-1, 3], [3], []])
                 self._set(wire, path, arr)
                 return f"{kind}:{'.'.join(map(str, path))}", pack(wire)
-            vectors = [p for p, v in paths if isinstance(v, list) and len(v) in (3, 4)]
+            vectors = [p for p, v in paths if isinstance(v, list) and v]
             if vectors:
                 path = vectors[int(rng.integers(len(vectors)))]
                 self._set(wire, path, [0.0] * int(rng.integers(5, 50_000)))
                 return f"{kind}:{'.'.join(map(str, path))}", pack(wire)
-            return self._mutate(cls, "oversize")
+            return self._mutate(cls, "wrong_type")
         if kind == "oversize":
             # Only where the limit is small: megabytes of padding would test the network, not the receiver.
             if cls.MAX_BYTES > 64 * 1024:
-                return self._mutate(cls, "huge_array")
+                return self._mutate(cls, "huge_array")  # never comes back here: it ends in wrong_type
             wire["padding"] = bytes(int(cls.MAX_BYTES) + 1)
             return kind, pack(wire)
         if kind == "far_point":
