@@ -383,7 +383,9 @@ class State(Message):
 @dataclass(frozen=True, eq=False)
 class DepthCloud(Message):
     """One depth frame as a point cloud: ``points`` (N, 3) float32, world frame, m; the
-    camera ``pose`` it was taken from; ``range_max`` m (returns beyond it are dropped)."""
+    camera ``pose`` it was taken from; ``range_max`` m (returns beyond it are dropped).
+    ``camera`` (optional extension): the depth camera's (width, height, fx, fy, cx, cy)
+    (px), so the mapper can clear free space by projection instead of angular binning."""
 
     KEY: ClassVar[str] = "sim/depth"
     MAX_BYTES: ClassVar[int] = 64 * 1024 * 1024
@@ -392,12 +394,25 @@ class DepthCloud(Message):
     pose: PoseMsg
     points: np.ndarray
     range_max: float
+    camera: tuple | None = None
     stamp_ns: int = 0
 
     def to_wire(self) -> dict:
-        return {"t": float(self.t), "stamp_ns": int(self.stamp_ns), "seq": int(self.seq),
-                "pose": self.pose.to_wire(), "points": array_to_wire(np.asarray(self.points, dtype="<f4")),
-                "range_max": float(self.range_max)}
+        d = {"t": float(self.t), "stamp_ns": int(self.stamp_ns), "seq": int(self.seq),
+             "pose": self.pose.to_wire(), "points": array_to_wire(np.asarray(self.points, dtype="<f4")),
+             "range_max": float(self.range_max)}
+        if self.camera is not None:
+            w, h, fx, fy, cx, cy = self.camera
+            d["camera"] = {"width": int(w), "height": int(h), "K": [float(fx), float(fy), float(cx), float(cy)]}
+        return d
+
+    def pinhole(self):
+        """The camera as ``common.camera.PinholeCamera`` (None when not sent)."""
+        if self.camera is None:
+            return None
+        from common.camera import PinholeCamera
+
+        return PinholeCamera(*self.camera)
 
     @classmethod
     def from_wire(cls, d: dict, limits: Limits) -> "DepthCloud":
@@ -405,10 +420,19 @@ class DepthCloud(Message):
         pts = array_from_wire(_get(d, "points", w), f"{w}.points", dtypes={"<f4"}, ndim=2, trailing=(3,),
                               max_elems=3 * limits.max_points)
         _in_world(pts, f"{w}.points", limits)
+        cam = None
+        if d.get("camera") is not None:
+            c = _as_map(d["camera"], f"{w}.camera")
+            cw = _as_int(_get(c, "width", f"{w}.camera"), f"{w}.camera.width", lo=1, hi=limits.max_image_side)
+            ch = _as_int(_get(c, "height", f"{w}.camera"), f"{w}.camera.height", lo=1, hi=limits.max_image_side)
+            k = _vec(_get(c, "K", f"{w}.camera"), f"{w}.camera.K", 4)
+            if k[0] <= 0 or k[1] <= 0:
+                raise _err(ErrorCode.OUT_OF_RANGE, f"{w}.camera.K", f"focal lengths must be positive, got {k[:2].tolist()}")
+            cam = (cw, ch, *k.tolist())
         return cls(t=_time(d, w, limits), seq=_seq(d, w), pose=PoseMsg.from_wire(_get(d, "pose", w), f"{w}.pose",
                    replace(limits, world_margin=max(limits.world_margin, 50.0))), points=pts,
                    range_max=_as_float(_get(d, "range_max", w), f"{w}.range_max", lo=0.0, hi=1e4, lo_open=True),
-                   stamp_ns=_stamp(d, w))
+                   camera=cam, stamp_ns=_stamp(d, w))
 
 
 FPV_FORMATS = ("jpeg", "png", "rgb8")

@@ -26,7 +26,8 @@ log = logging.getLogger("htp.mapper")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default=None,
                         help="scenario TOML: bounds plausibility checks on incoming clouds (optional)")
-    parser.add_argument("--queue", type=int, default=4, help="depth clouds waiting at most (oldest dropped)")
+    parser.add_argument("--queue", type=int, default=2,
+                        help="depth clouds waiting at most; the oldest is dropped (default 2: latency over coverage)")
     from services.mapper.config import add_config_arguments
 
     add_config_arguments(parser)
@@ -63,7 +64,7 @@ class _CloudFrame:
     def __init__(self, msg: msgs.DepthCloud):
         self.t, self.seq, self.points, self.range_max = msg.t, msg.seq, msg.points, msg.range_max
         self.pose = msg.pose.to_geometry()
-        self.camera = None
+        self.camera = msg.pinhole()
 
 
 def run(args) -> int:

@@ -87,8 +87,10 @@ class _Inbox:
 
 
 def to_depth_msg(frame) -> msgs.DepthCloud:
+    cam = frame.camera
     return msgs.DepthCloud(t=float(frame.t), seq=int(frame.seq), pose=msgs.PoseMsg.of(frame.pose),
-                           points=frame.points, range_max=float(frame.range_max))
+                           points=frame.points, range_max=float(frame.range_max),
+                           camera=None if cam is None else (int(cam.width), int(cam.height), *map(float, cam.K)))
 
 
 def to_fpv_msg(frame, fmt: str = "jpeg", quality: int = 85) -> msgs.FpvFrame:

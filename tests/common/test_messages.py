@@ -32,7 +32,7 @@ def examples(seed=0) -> list[m.Message]:
         m.State(t=1.25, p=rng.uniform(0, 5, 3), v=rng.normal(size=3), a=rng.normal(size=3), q=np.array(_quat(rng)),
                 w=rng.normal(size=3), seq=7, stamp_ns=123),
         m.DepthCloud(t=2.0, seq=3, pose=pose, points=rng.uniform(0, 5, (50, 3)).astype(np.float32), range_max=2.5,
-                     stamp_ns=5),
+                     camera=(320, 240, 160.0, 160.0, 160.0, 120.0), stamp_ns=5),
         m.FpvFrame(t=2.0, seq=4, width=8, height=6, K=(10.0, 10.0, 4.0, 3.0), pose=pose, format="rgb8",
                    image=rng.integers(0, 255, 8 * 6 * 3).astype(np.uint8).tobytes(), object_ids=ids, stamp_ns=9),
         m.Event(t=3.0, kind=m.EventKind.GATE_PASSED, gate=2, detail="through the middle", seq=1, stamp_ns=11),
