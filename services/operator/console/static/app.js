@@ -234,6 +234,7 @@
     planner.textContent = typeof s.planner_status === "string" ? s.planner_status : "–";
     planner.className = s.planner_status === "ok" ? "good" : s.planner_status ? "warn" : "";
     $("st-replan").textContent = isNum(s.last_replan_ms) ? `${fmt(s.last_replan_ms, 1)} ms` : "–";
+    $("st-latency").textContent = isNum(s.click_to_reply_ms) ? `${fmt(s.click_to_reply_ms, 1)} ms` : "–";
     $("st-mode").textContent = typeof s.mode === "string" ? s.mode : "–";
     $("st-t").textContent = isNum(s.t) ? `${fmt(s.t, 2)} s` : "–";
     $("hud-t").textContent = isNum(s.t) ? `t = ${fmt(s.t, 1)} s` : "t = –";
