@@ -639,6 +639,13 @@ class MetricsReporter:
             counters = dict(self.counters)
             seq = self._seq
             self._seq += 1
+        # What the bus rejected, per stream label, so that status and reports show it too
+        # ("rejected/<label>": bad payloads dropped or answered with reply_err).
+        bus_stats = self.bus.stats.snapshot()
+        for label, n in bus_stats["decode_errors"].items():
+            counters[f"rejected/{label}"] = n
+        for label, n in bus_stats["handler_errors"].items():
+            counters[f"handler_errors/{label}"] = n
         msg = msgs.Metrics(t=max(0.0, float(self.t)), seq=seq, service=self.bus.service, latency_ms=lat,
                            counters=counters, applied=tuple(applied))
         try:

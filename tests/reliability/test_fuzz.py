@@ -86,3 +86,35 @@ def test_fuzzing_the_bus_counts_every_rejection_and_answers_every_bad_query():
         attacker.close()
         victim.close()
         router.close()
+
+
+def test_rejections_are_reported_in_the_metrics_status():
+    ns = "fz1"
+    ep = tr.loopback_endpoint()
+    router = tr.open_session(tr.TransportConfig(mode="router", listen=(ep,), ns=ns))
+    victim = tr.Bus.open(tr.TransportConfig(mode="client", connect=(ep,), ns=ns), "victim")
+    watcher = tr.Bus.open(tr.TransportConfig(mode="client", connect=(ep,), ns=ns), "watcher")
+    attacker = tr.open_session(tr.TransportConfig(mode="client", connect=(ep,), ns=ns))
+    reports: list[m.Metrics] = []
+    try:
+        victim.subscribe(m.Click, lambda msg, key, recv_ns: None)
+        metrics = tr.MetricsReporter(victim)
+        watcher.subscribe(m.Metrics, lambda msg, key, recv_ns: reports.append(msg))
+        time.sleep(0.3)
+        factory = fuzz.PayloadFactory(seed=5)
+        for _ in range(50):
+            attacker.put(victim.keys.click, factory.draw(m.Click).data)
+        deadline = time.monotonic() + 5.0
+        while victim.stats.snapshot()["decode_errors"].get("Click", 0) < 50 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        metrics.flush()
+        deadline = time.monotonic() + 5.0
+        while not reports and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert reports and reports[-1].service == "victim"
+        assert reports[-1].counters.get("rejected/Click") == 50
+    finally:
+        attacker.close()
+        watcher.close()
+        victim.close()
+        router.close()
