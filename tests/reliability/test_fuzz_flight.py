@@ -51,7 +51,11 @@ def test_flight_survives_ten_thousand_malformed_messages(live_system):
     kinds = system.observed.kinds()
     assert "collision" not in kinds and "finished" in kinds, kinds
     assert kinds.count("gate_passed") == len(scenario.gates), kinds
-    # each service counted what it rejected, and says so
+    # each service counted what it rejected, and says so: in its status (metrics) ...
+    for name in SERVICES:
+        rejected = {k: v for k, v in system.observed.counters(name).items() if k.startswith("rejected/")}
+        assert sum(rejected.values()) > 0, f"{name} reports no rejections in its metrics"
+    # ... and in its log
     system.group.stop(["operator", "planner", "mapper", "sim"])
     for name in SERVICES:
         text = system.group.log_path(name).read_text(errors="replace")
