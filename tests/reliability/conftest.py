@@ -54,17 +54,28 @@ class LiveSystem:
 
     def __init__(self, tmp_path: Path, scenario: str = "short_course.toml", *, pilot: str = "synthetic",
                  mode: str = "htp", rtf: float = 1.0, total_time: float | None = None, max_restarts: int = 0,
-                 seed: int = 0, sim_extra: list[str] = (), planner_extra: list[str] = ()):
+                 seed: int = 0, sim_extra: list[str] = (), planner_extra: list[str] = (), secure: bool = False):
         from deploy.up import ProcessGroup, service_specs
 
         self.tmp_path = Path(tmp_path)
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.ns = f"rel{os.getpid() % 1000}x{free_port() % 1000}"
+        port = free_port()
+        self.certs_dir: Path | None = None
+        if secure:
+            # mutual TLS + access control: every process uses its own bundle from `htp certs`
+            from deploy import certs
+
+            self.certs_dir = self.tmp_path / "certs"
+            certs.generate(self.certs_dir, ns=self.ns, port=port)
+            self.endpoint = f"tls/127.0.0.1:{port}"
+        else:
+            self.endpoint = f"tcp/127.0.0.1:{port}"
         self.group = ProcessGroup(self.tmp_path / "logs", log_level="INFO")
         specs = service_specs(scenario=str(SCENARIOS / scenario), mode=mode, pilot=pilot, seed=seed,
                               total_time=total_time, rtf=rtf, router_listen=[self.endpoint],
                               connect=[self.endpoint], ns=self.ns, console_port=0, max_restarts=max_restarts,
-                              sim_extra=list(sim_extra), planner_extra=list(planner_extra))
+                              sim_extra=list(sim_extra), planner_extra=list(planner_extra),
+                              zenoh_config_dir=self.certs_dir)
         self.specs = {s.name: s for s in specs}
         self.observed = Observed()
         self.bus: Bus | None = None
@@ -73,7 +84,7 @@ class LiveSystem:
     def start(self, timeout: float = 120.0) -> None:
         self.group.start(self.specs["router"])
         time.sleep(0.5)
-        self.bus = Bus.open(TransportConfig(mode="client", connect=(self.endpoint,), ns=self.ns), "observer")
+        self.bus = Bus.open(self.client_config("recorder"), "observer")
         o = self.observed
 
         def keep(target):
@@ -94,6 +105,11 @@ class LiveSystem:
         missing = wait_for_services(self.bus.session, self.ns, ["mapper", "planner", "operator", "sim"], timeout)
         assert not missing, f"{missing} did not come up:\n" + "\n".join(
             f"--- {n} ---\n{self.group.tail(n, 40)}" for n in missing)
+
+    def client_config(self, identity: str) -> TransportConfig:
+        """How a test process joins this system (with ``identity``'s bundle when secured)."""
+        cfg = None if self.certs_dir is None else self.certs_dir / identity / "zenoh.json5"
+        return TransportConfig(mode="client", connect=(self.endpoint,), ns=self.ns, config_file=cfg)
 
     def close(self) -> None:
         try:
