@@ -1,0 +1,205 @@
+"""Planner node on a real loopback bus with a scripted core: validation replies, busy when
+the bounded queue is full, optimization on the worker thread only, published trajectories
+and logs, own obstacle replans, and a planner that keeps serving after garbage."""
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+from types import SimpleNamespace
+
+import msgpack
+import numpy as np
+import pytest
+
+from common import messages as m
+from common import transport as tr
+from common.bspline import UniformBSpline
+from services.planner import node as planner_node
+
+pytestmark = pytest.mark.timeout(60)
+SCENARIO = "services/sim/scenarios/short_course_changed.toml"
+
+
+class ScriptedCore:
+    """Stands in for PlannerCore: records the threads it runs on, sleeps ``delay`` s per replan."""
+
+    def __init__(self, delay=0.0):
+        self.delay = delay
+        self.trajectory = UniformBSpline(0.0, 0.5, np.column_stack([np.linspace(3, 30, 26), np.full(26, 3.0),
+                                                                    np.full(26, 1.5)]))
+        self.threads = set()
+        self.states = 0
+        self.tiles = 0
+        self.obstacle = False
+        self.replans = []
+
+    def on_state(self, state):
+        self.states += 1
+
+    def on_tile(self, tile):
+        self.tiles += 1
+
+    def needs_replan(self):
+        hit, self.obstacle = self.obstacle, False
+        return hit
+
+    def replan(self, mode, guidance, t):
+        self.threads.add(threading.current_thread().name)
+        time.sleep(self.delay)
+        self.replans.append((mode, None if guidance is None else np.asarray(guidance).tolist(), t))
+        self.trajectory = UniformBSpline(self.trajectory.t0, self.trajectory.dt, self.trajectory.ctrl + 0.01)
+        return SimpleNamespace(status="ok", trajectory=self.trajectory, segment=(3, 8), iterations=5, evaluations=9,
+                               opt_ms=1.5, costs={"total": 1.0, "hg": float("nan")})
+
+
+def _args(ep, ns, queue=2):
+    p = argparse.ArgumentParser()
+    planner_node.add_arguments(p)
+    return p.parse_args(["--scenario", SCENARIO, "--listen", ep, "--ns", ns, "--queue", str(queue),
+                         "--check-period", "0.02"])
+
+
+@pytest.fixture
+def planner():
+    """A planner node (scripted core) in a thread, and a client bus connected to it."""
+    made = []
+
+    def start(delay=0.0, queue=2):
+        ep, ns = tr.loopback_endpoint(), "tp"
+        core = ScriptedCore(delay)
+        shutdown = tr.Shutdown(install=False)
+        th = threading.Thread(target=planner_node.run, args=(_args(ep, ns, queue),),
+                              kwargs={"core_factory": lambda sc, a: core, "shutdown": shutdown},
+                              name="planner-main", daemon=True)
+        th.start()
+        client = tr.Bus.open(tr.TransportConfig(mode="peer", connect=(ep,), ns=ns), "client")
+        assert not tr.wait_for_services(client.session, ns, {"planner"}, timeout=10.0)
+        made.append((shutdown, th, client))
+        return core, client
+
+    yield start
+    for shutdown, th, client in made:
+        client.close()
+        shutdown.request("test over")
+        th.join(10.0)
+        assert not th.is_alive()
+
+
+def _state(t=1.0):
+    return m.State(t=t, p=np.array([5.0, 3.0, 1.5]), v=np.array([4.0, 0, 0]), a=np.zeros(3),
+                   q=np.array([1.0, 0, 0, 0]), w=np.zeros(3))
+
+
+def _tile():
+    return m.EdfTile(t=1.0, index=(0, 0, 0), version=1, resolution=0.05, tile_size=4, origin=(0.0, 0.0, 0.0),
+                     d_max=1.0, codes=np.full((4, 4, 4), 65535, np.uint16))
+
+
+def _ask(client, payload, timeout=10.0):
+    replies = client.get(client.keys.replan, payload, timeout=timeout)
+    assert len(replies) == 1
+    r = replies[0]
+    if r.ok is not None:
+        return "ok", m.decode(m.ReplanReply, r.ok.payload.to_bytes())
+    return "err", msgpack.unpackb(r.err.payload.to_bytes())
+
+
+def _feed(client, core):
+    pub_s = client.publisher(m.State, reliable_block=True)
+    pub_s.wait_for_subscribers()
+    pub_s.send(_state())
+    client.put(client.keys.edf_tile(0, 0, 0), _tile())
+    deadline = time.monotonic() + 5
+    while (core.states == 0 or core.tiles == 0) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert core.states and core.tiles
+
+
+def _req(seq, guidance=(10.0, 3.0, 1.5), mode="htp"):
+    return m.encode(m.ReplanRequest(seq=seq, mode=mode, guidance=None if guidance is None else np.array(guidance)))
+
+
+MALFORMED = [
+    (b"", "malformed"),
+    (b"\xc1\xc1", "malformed"),
+    (msgpack.packb([1, 2]), "malformed"),
+    (msgpack.packb({"seq": 1, "mode": "htp"}), "missing_key"),
+    (msgpack.packb({"seq": "1", "stamp_ns": 1, "mode": "htp"}), "wrong_type"),
+    (msgpack.packb({"seq": 1, "stamp_ns": 1, "mode": "warp"}), "out_of_range"),
+    (msgpack.packb({"seq": 1, "stamp_ns": 1, "mode": "htp", "guidance": [float("nan"), 1.0, 1.0]}), "not_finite"),
+    (msgpack.packb({"seq": 1, "stamp_ns": 1, "mode": "htp", "guidance": [500.0, 1.0, 1.0]}), "out_of_range"),
+    (msgpack.packb({"seq": 1, "stamp_ns": 1, "mode": "htp", "guidance": [1.0, 1.0]}), "wrong_type"),
+]
+
+
+def test_malformed_requests_get_error_replies_and_the_planner_keeps_serving(planner):
+    core, client = planner()
+    _feed(client, core)
+    for payload, code in MALFORMED:
+        kind, body = _ask(client, payload)
+        assert kind == "err" and body["error"] == code, (payload, body)
+        assert body["message"]
+    kind, reply = _ask(client, _req(7))
+    assert kind == "ok" and reply.seq == 7 and reply.status is m.ReplanStatus.OK
+    assert reply.trajectory is not None and reply.segment == (3, 8) and "hg" not in reply.costs
+    assert len(core.replans) == 1
+
+
+def test_no_state_then_no_map_then_ok(planner):
+    core, client = planner()
+    kind, reply = _ask(client, _req(1))
+    assert kind == "ok" and reply.status is m.ReplanStatus.NO_STATE
+    pub_s = client.publisher(m.State, reliable_block=True)
+    pub_s.wait_for_subscribers()
+    pub_s.send(_state())
+    time.sleep(0.3)
+    kind, reply = _ask(client, _req(2))
+    assert reply.status is m.ReplanStatus.NO_MAP
+    client.put(client.keys.edf_tile(0, 0, 0), _tile())
+    time.sleep(0.3)
+    kind, reply = _ask(client, _req(3))
+    assert reply.status is m.ReplanStatus.OK
+    assert core.replans == [("htp", [10.0, 3.0, 1.5], None)]
+
+
+def test_busy_when_the_queue_is_full_and_optimization_never_on_a_zenoh_thread(planner):
+    core, client = planner(delay=0.6, queue=1)
+    _feed(client, core)
+    results = {}
+
+    def ask(seq):
+        results[seq] = _ask(client, _req(seq))
+
+    threads = [threading.Thread(target=ask, args=(i,)) for i in range(4)]
+    for i, th in enumerate(threads):
+        th.start()
+        time.sleep(0.1)
+    for th in threads:
+        th.join(20)
+    statuses = sorted(r.status.value for kind, r in results.values())
+    # one running, one waiting in the queue of 1, the rest turned away at once
+    assert statuses.count("ok") == 2 and statuses.count("busy") == 2, statuses
+    assert core.threads == {"planner-main"}
+
+
+def test_publishes_initial_trajectory_then_replans_and_logs(planner):
+    core, client = planner()
+    trajs, logs = [], []
+    client.subscribe(m.TrajectoryMsg, lambda msg, k, ns: trajs.append(msg))
+    client.subscribe(m.PlannerLog, lambda msg, k, ns: logs.append(msg))
+    deadline = time.monotonic() + 5
+    while not trajs and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert trajs and trajs[0].reason is m.TrajectoryReason.INITIAL
+    _feed(client, core)
+    _ask(client, _req(4))
+    core.obstacle = True
+    deadline = time.monotonic() + 5
+    while len(logs) < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert [(lg.reason, lg.status, lg.request_seq) for lg in logs] == [("guidance", "ok", 4), ("obstacle", "ok", None)]
+    guided = [t for t in trajs if t.reason is m.TrajectoryReason.GUIDANCE]
+    assert len(guided) == 1 and guided[0].replan_seq == 4 and guided[0].trigger_stamp_ns > 0
+    assert logs[0].trajectory_seq == guided[0].seq
+    assert any(t.reason is m.TrajectoryReason.OBSTACLE for t in trajs)
