@@ -67,7 +67,7 @@ class _CloudFrame:
         self.camera = msg.pinhole()
 
 
-def run(args) -> int:
+def run(args, shutdown: Shutdown | None = None) -> int:
     from dataclasses import replace
 
     from services.mapper.config import MapperConfig, config_from_args
@@ -83,7 +83,7 @@ def run(args) -> int:
         base = replace(base, world_min=(0.0, 0.0, 0.0), world_max=tuple(float(x) for x in size))
     core = MapperCore(config_from_args(args, base))
     tc = transport_config_from_args(args)
-    shutdown = Shutdown()
+    shutdown = shutdown or Shutdown()
     with Bus.open(tc, "mapper", limits=limits) as bus:
         metrics = MetricsReporter(bus)
         tiles_lock = threading.Lock()

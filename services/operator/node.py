@@ -84,7 +84,7 @@ class _ConsoleClick:
         self.source = "console"
 
 
-def run(args) -> int:
+def run(args, shutdown: Shutdown | None = None) -> int:
     from services.operator.config import OperatorConfig
     from services.operator.core import ClickStatus, OperatorCore
 
@@ -99,7 +99,7 @@ def run(args) -> int:
     core = OperatorCore(OperatorConfig(mode=args.mode))
     core_lock = threading.Lock()
     tc = transport_config_from_args(args)
-    shutdown = Shutdown()
+    shutdown = shutdown or Shutdown()
     with Bus.open(tc, "operator", limits=limits) as bus:
         metrics = MetricsReporter(bus)
         pub_click = bus.publisher(msgs.Click, reliable_block=True)

@@ -107,7 +107,7 @@ def to_event_msg(ev, seq: int) -> msgs.Event:
                       detail=str(ev.detail or ""), seq=seq)
 
 
-def run(args) -> int:
+def run(args, shutdown: Shutdown | None = None) -> int:
     from services.sim.core import SimCore
 
     scenario = load_scenario(args.scenario)
@@ -116,11 +116,11 @@ def run(args) -> int:
     config = _sim_config(args.set)
     core = SimCore(scenario, config, seed=args.seed)
     tc = transport_config_from_args(args)
-    shutdown = Shutdown()
+    shutdown = shutdown or Shutdown()
     limits = msgs.Limits.for_world(scenario.world_size, margin=10.0)
     with Bus.open(tc, "sim", limits=limits) as bus:
         metrics = MetricsReporter(bus)
-        pub_state = bus.publisher(msgs.State, express=True)
+        pub_state = bus.publisher(msgs.State, reliable_block=True, express=True)
         pub_depth = bus.publisher(msgs.DepthCloud, reliable_block=True)
         pub_fpv = bus.publisher(msgs.FpvFrame)
         pub_event = bus.publisher(msgs.Event, reliable_block=True)
