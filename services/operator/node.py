@@ -137,6 +137,9 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                                     on_command=lambda name: log.info("console command: %s", name),
                                     token=args.console_token).start()
             print(f"htp operator console: {console.url}", flush=True)
+            views = _ConsoleViews(scenario)
+            bus.subscribe(msgs.TrajectoryMsg, views.on_trajectory)
+            bus.subscribe(msgs.EdfTile, views.on_tile)
 
         def on_reply(reply, recv_ns):
             if reply.ok is None:
@@ -217,6 +220,10 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                 if console is not None and time.monotonic() >= next_status:
                     next_status = time.monotonic() + 0.2
                     _publish_status(console, core, latest_state, scenario, gates_passed, collisions[0], args.mode)
+                    with core_lock:
+                        last_guidance = core.guidance[-1].p if core.guidance else None
+                        meta = core.frame(None)
+                    views.publish(console, meta, latest_state, last_guidance)
         finally:
             metrics.flush()
             if console is not None:
@@ -229,6 +236,52 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                 log.info("session log written to %s", args.session_out)
             log.info("operator stopping (%s); %s", shutdown.reason or "done", bus.stats.summary())
     return 0
+
+
+class _ConsoleViews:
+    """What the console draws beyond the frame: the trajectory over the FPV image and the
+    mini-map (gates, observed obstacles, reference, trajectory, vehicle)."""
+
+    def __init__(self, scenario):
+        from services.operator.console.views import ObservedObstacles
+
+        self.scenario = scenario
+        self.trajectory = None
+        self.reference = None
+        self.obstacles = ObservedObstacles()
+        self.lock = threading.Lock()
+        if scenario is not None:
+            try:
+                from common.reference import build_reference
+
+                self.reference = build_reference(scenario)
+            except Exception as exc:  # the map just lacks the reference line
+                log.warning("no reference for the console map: %s", exc)
+
+    def on_trajectory(self, msg, key, recv_ns):
+        with self.lock:
+            self.trajectory = msg.trajectory
+
+    def on_tile(self, tile, key, recv_ns):
+        with self.lock:
+            self.obstacles.update(tile.index, tile.distances(), tile.origin, tile.resolution, tile.tile_size)
+
+    def publish(self, console, frame_meta, state, guidance) -> None:
+        from services.operator.console.views import map_payload, overlay_payload, sample_xyz
+
+        with self.lock:
+            traj, obstacles = self.trajectory, self.obstacles.points()
+        t_now = None if state is None else state.t
+        path = None if traj is None or t_now is None else sample_xyz(traj, t_now, t_now + 3.0)
+        if frame_meta is not None:
+            console.publish_overlay(overlay_payload(frame_meta.camera, frame_meta.p, frame_meta.q, frame_meta.seq,
+                                                    guidance=guidance, path=path))
+        if self.scenario is not None:
+            ref = None if self.reference is None else sample_xyz(self.reference, step_s=0.25)
+            cur = None if traj is None or t_now is None else sample_xyz(traj, t_now, t_now + 5.0)
+            console.publish_map(map_payload(self.scenario, None if state is None else state.p,
+                                            None if state is None else state.q, reference=ref, trajectory=cur,
+                                            obstacles=obstacles, guidance=guidance))
 
 
 def _err_text(payload: bytes) -> str:

@@ -1,0 +1,138 @@
+"""Operator node on a loopback bus with a scripted planner: pilot clicks become click +
+guidance messages and replan queries; replies are recorded (and republished) with the
+click -> reply latency; replayed clicks are re-issued at their sim times; garbage is dropped."""
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from common import messages as m
+from common import transport as tr
+from common.reference import build_reference
+from common.scenario import load_scenario
+from services.operator import node as operator_node
+from services.sim.config import SimConfig
+from services.sim.core import SimCore
+from services.sim.node import to_fpv_msg
+
+pytestmark = pytest.mark.timeout(120)
+SCENARIO = "services/sim/scenarios/short_course_changed.toml"
+
+
+@pytest.fixture
+def operator(tmp_path):
+    made = []
+
+    def start(pilot):
+        ep, ns = tr.loopback_endpoint(), "to"
+        p = argparse.ArgumentParser()
+        operator_node.add_arguments(p)
+        args = p.parse_args(["--scenario", SCENARIO, "--pilot", pilot, "--listen", ep, "--ns", ns,
+                             "--session-out", str(tmp_path / "session.json")])
+        shutdown = tr.Shutdown(install=False)
+        th = threading.Thread(target=operator_node.run, args=(args,), kwargs={"shutdown": shutdown}, daemon=True)
+        th.start()
+        client = tr.Bus.open(tr.TransportConfig(mode="peer", connect=(ep,), ns=ns), "client")
+        assert not tr.wait_for_services(client.session, ns, {"operator"}, timeout=20.0)
+        made.append((shutdown, th, client))
+        return client
+
+    yield start
+    for shutdown, th, client in made:
+        client.close()
+        shutdown.request("test over")
+        th.join(20)
+        assert not th.is_alive()
+
+
+class Recorder:
+    def __init__(self, client):
+        self.lock = threading.Lock()
+        self.got = {"click": [], "guidance": [], "request": [], "reply": [], "metrics": []}
+        client.subscribe(m.Click, self._keep("click"))
+        client.subscribe(m.Guidance, self._keep("guidance"))
+        client.subscribe(m.ReplanRequest, self._keep("request"), key=client.keys.operator_request)
+        client.subscribe(m.ReplanReply, self._keep("reply"), key=client.keys.operator_reply)
+        client.subscribe(m.Metrics, self._keep("metrics"))
+        self.queries = []
+
+        def serve(query):
+            req = m.decode(m.ReplanRequest, query.payload.to_bytes())
+            with self.lock:
+                self.queries.append(req)
+            query.reply(client.keys.replan, m.encode(m.ReplanReply(seq=req.seq, status=m.ReplanStatus.OK,
+                                                                   iterations=3, opt_ms=2.0)))
+
+        client.queryable(client.keys.replan, serve)
+
+    def _keep(self, name):
+        def cb(msg, key, ns):
+            with self.lock:
+                self.got[name].append(msg)
+        return cb
+
+
+def _fly(client, seconds, garbage=False):
+    """Publish FPV frames and states of a sim flying the reference for ``seconds`` sim s."""
+    scenario = load_scenario(SCENARIO)
+    core = SimCore(scenario, SimConfig(fpv_width=320, fpv_height=240))
+    core.set_trajectory(build_reference(scenario))
+    pub_f = client.publisher(m.FpvFrame, reliable_block=True)
+    pub_s = client.publisher(m.State, reliable_block=True)
+    assert pub_f.wait_for_subscribers(5)
+    if garbage:
+        client.session.put(client.keys.fpv, b"\x00\x01")
+        client.session.put(client.keys.state, m.encode_map({"t": "x"}))
+    seq = 0
+    while core.t < seconds:
+        core.step(0.02)
+        pub_s.send(m.State.of(core.state(), seq))
+        seq += 1
+        if core.fpv_due():
+            pub_f.send(to_fpv_msg(core.fpv_frame()))
+        time.sleep(0.004)
+
+
+def _wait(pred, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not pred():
+        time.sleep(0.05)
+    return pred()
+
+
+def test_synthetic_clicks_become_guidance_queries_and_recorded_replies(operator, tmp_path):
+    client = operator("synthetic")
+    rec = Recorder(client)
+    _fly(client, 4.0, garbage=True)
+    assert _wait(lambda: len(rec.got["reply"]) >= 3 and len(rec.got["reply"]) == len(rec.got["request"]))
+    time.sleep(1.2)  # one metrics period
+    g = rec.got
+    assert len(g["click"]) >= 3 and all(c.source is m.ClickSource.SYNTHETIC for c in g["click"])
+    # Every click that made guidance was asked of the planner, with the same seq chain.
+    assert [q.click_seq for q in rec.queries] == [x.click_seq for x in g["guidance"]]
+    assert [q.seq for q in rec.queries] == [r.seq for r in g["request"]] == sorted(r.seq for r in g["reply"])
+    assert all(q.guidance is not None and np.all(np.isfinite(q.guidance)) for q in rec.queries)
+    lat = [x for mm in g["metrics"] for x in mm.latency_ms.get("click_to_reply", [])]
+    assert len(lat) == len(g["reply"]) and all(x > 0 for x in lat)
+
+
+def test_replayed_clicks_are_reissued_at_their_sim_times(operator, tmp_path):
+    clicks = [{"t": 0.5, "u": 0.5, "v": 0.5, "seq": 0}, {"t": 1.5, "u": 0.6, "v": 0.4, "seq": 1},
+              {"t": 9.0, "u": 0.5, "v": 0.5, "seq": 2}]
+    path = tmp_path / "clicks.json"
+    path.write_text(json.dumps({"clicks": clicks}))
+    client = operator(f"replay:{path}")
+    rec = Recorder(client)
+    _fly(client, 2.5)
+    assert _wait(lambda: len(rec.got["reply"]) == 2)
+    time.sleep(0.3)
+    got = rec.got["click"]
+    assert [c.seq for c in got] == [0, 1]          # the third one is due later than the flight
+    assert all(c.source is m.ClickSource.REPLAY for c in got)
+    assert [c.u for c in got] == [0.5, 0.6]
+    assert all(c.t >= want["t"] for c, want in zip(got, clicks))
