@@ -120,7 +120,11 @@ def transport_config_from_args(args: argparse.Namespace, *, router: bool = False
     else:
         mode = getattr(args, "zenoh_mode", "auto") or "auto"
         if mode == "auto":
-            mode = "client" if connect and not listen else "peer"
+            file_mode = _file_data(args.zenoh_config).get("mode") if args.zenoh_config else None
+            if file_mode in ("peer", "client") and not connect and not listen:
+                mode = file_mode
+            else:
+                mode = "client" if connect and not listen else "peer"
     return TransportConfig(mode=mode, connect=connect, listen=listen, ns=args.ns, config_file=args.zenoh_config)
 
 
@@ -144,7 +148,7 @@ def zenoh_config(tc: TransportConfig):
 
     conf = zenoh.Config.from_file(str(tc.config_file)) if tc.config_file else zenoh.Config()
     from_file = _file_keys(tc.config_file)
-    conf.insert_json5("mode", json.dumps(tc.mode))
+    conf.insert_json5("mode", json.dumps(tc.mode))   # the file's mode when the flags left it on auto
     if "scouting.multicast.enabled" not in from_file:
         conf.insert_json5("scouting/multicast/enabled", "false")
     if tc.connect or "connect.endpoints" not in from_file:
@@ -163,21 +167,28 @@ def zenoh_config(tc: TransportConfig):
     return conf
 
 
-def _file_keys(path: Path | None) -> set[str]:
-    """Dotted keys present in a JSON5 config file (best effort: our configs are plain JSON
-    with comments), so that flags only override what the file did not set."""
+def _file_data(path: Path | None) -> dict:
+    """A JSON5 config file as a dict, best effort (comment lines, unquoted keys, trailing
+    commas: what our configs use); {} when it cannot be parsed here (zenoh still parses it)."""
     if path is None:
-        return set()
+        return {}
+    import re
+
     text = Path(path).read_text(encoding="utf-8")
     try:
-        import re
-
         stripped = re.sub(r"(?m)^\s*//.*$", "", text)
         stripped = re.sub(r",(\s*[}\]])", r"\1", stripped)
         stripped = re.sub(r"(?m)([{,]\s*)([A-Za-z_][A-Za-z0-9_]*)\s*:", r'\1"\2":', stripped)
         data = json.loads(stripped)
-    except Exception:  # an exotic JSON5 file: let zenoh parse it and treat every key as unset
-        return set()
+    except Exception:
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def _file_keys(path: Path | None) -> set[str]:
+    """Dotted keys present in a JSON5 config file, so that flags only override what the
+    file did not set."""
+    data = _file_data(path)
     keys: set[str] = set()
 
     def walk(d, prefix):
