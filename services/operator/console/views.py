@@ -132,7 +132,7 @@ class ObservedObstacles:
         self.cell = float(cell)  # m, map grid cell
         self.z_range = (float(z_range[0]), float(z_range[1]))  # m, heights that count (the floor does not)
         self.max_points = int(max_points)
-        self._tiles: dict[tuple[int, int, int], np.ndarray] = {}
+        self._tiles: dict[tuple, np.ndarray] = {}  # tile index (or ('points',)) -> (K, 2) cell centres
 
     def update(self, index: Sequence[int], distances: np.ndarray, origin, resolution: float, tile_size: int) -> None:
         """One tile: ``index`` (ix, iy, iz), ``distances`` (T, T, T) m indexed [x, y, z],
@@ -151,6 +151,18 @@ class ObservedObstacles:
             self._tiles.pop(key, None)
         else:
             self._tiles[key] = (cells + 0.5) * self.cell
+
+    def add_points(self, points) -> None:
+        """Occupied world points (N, 3) m seen directly (a depth cloud, say): their cells
+        are added for good (no tile will clear them)."""
+        pts = np.asarray(points, dtype=float).reshape(-1, 3)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        pts = pts[(pts[:, 2] >= self.z_range[0]) & (pts[:, 2] <= self.z_range[1])]
+        if len(pts) == 0:
+            return
+        cells = (np.floor(pts[:, :2] / self.cell) + 0.5) * self.cell
+        old = self._tiles.get(("points",))
+        self._tiles[("points",)] = np.unique(cells if old is None else np.concatenate([old, cells]), axis=0)
 
     def points(self) -> np.ndarray:
         """(K, 2) m, at most ``max_points`` (evenly thinned when there are more)."""

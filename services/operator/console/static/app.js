@@ -507,7 +507,9 @@
       const half = (isNum(g[3]) ? g[3] : 2.0) / 2;
       const dx = -Math.sin(yaw) * half;
       const dy = Math.cos(yaw) * half;
-      const color = i === next ? COLORS.gateNext : i < passed && next !== null ? COLORS.gatePassed : COLORS.gate;
+      const total = isNum(st.gates_total) ? st.gates_total : -1;
+      const done = next !== null ? i < next : passed >= 0 && passed >= total && total > 0;
+      const color = i === next ? COLORS.gateNext : done ? COLORS.gatePassed : COLORS.gate;
       c.beginPath();
       c.moveTo(X(g[0] - dx), Y(g[1] - dy));
       c.lineTo(X(g[0] + dx), Y(g[1] + dy));
