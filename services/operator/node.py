@@ -32,6 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", choices=("htp", "non_hg"), default="htp", help="replan mode asked of the planner")
     parser.add_argument("--pilot", default="synthetic", help="synthetic | replay:PATH | console | none")
     parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic pilot")
+    parser.add_argument("--console", action="store_true",
+                        help="serve the browser console with any pilot (always on with --pilot console)")
     parser.add_argument("--console-bind", default="127.0.0.1", help="console HTTP bind address")
     parser.add_argument("--console-port", type=int, default=8080, help="console HTTP port (0 = any free)")
     parser.add_argument("--console-token", default=None, help="console access token (required off loopback)")
@@ -109,25 +111,30 @@ def run(args, shutdown: Shutdown | None = None) -> int:
         fpv, state = _Latest(), _Latest()
         events: queue.Queue = queue.Queue()
         console_clicks: queue.Queue = queue.Queue()
-        gates_passed: set[int] = set()
-        collisions = [0]
         console = None
+
+        feed = None
 
         def on_fpv(msg: msgs.FpvFrame, key, recv_ns):
             fpv.put(msg)
-            if console is not None:
-                console.publish_frame(msg.image, {"seq": msg.seq, "t": msg.t, "width": msg.width,
-                                                  "height": msg.height, "format": msg.format,
-                                                  "stamp_ns": msg.stamp_ns})
+            if feed is not None:
+                feed.on_fpv(msg)
+
+        def on_state(msg: msgs.State, key, recv_ns):
+            state.put(msg)
+            if feed is not None:
+                feed.on_state(msg)
 
         def on_event(msg: msgs.Event, key, recv_ns):
             events.put(msg)
+            if feed is not None:
+                feed.on_event(msg)
 
         bus.subscribe(msgs.FpvFrame, on_fpv)
-        bus.subscribe(msgs.State, state.put)
+        bus.subscribe(msgs.State, on_state)
         bus.subscribe(msgs.Event, on_event)
 
-        if args.pilot == "console":
+        if args.pilot == "console" or args.console:
             from services.operator.console.server import ConsoleServer
 
             def on_console_click(u, v, frame_seq):
@@ -137,9 +144,11 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                                     on_command=lambda name: log.info("console command: %s", name),
                                     token=args.console_token).start()
             print(f"htp operator console: {console.url}", flush=True)
-            views = _ConsoleViews(scenario)
-            bus.subscribe(msgs.TrajectoryMsg, views.on_trajectory)
-            bus.subscribe(msgs.EdfTile, views.on_tile)
+            from services.operator.console.feed import ConsoleFeed
+
+            feed = ConsoleFeed(console, scenario, mode=args.mode)
+            bus.subscribe(msgs.TrajectoryMsg, lambda msg, key, ns: feed.on_trajectory(msg))
+            bus.subscribe(msgs.EdfTile, lambda msg, key, ns: feed.on_edf_tile(msg))
 
         def on_reply(reply, recv_ns):
             if reply.ok is None:
@@ -159,6 +168,8 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                 record = core.on_reply(rep, received_ns=recv_ns, t=None if latest_state is None else latest_state.t)
             if record.latency_ms is not None:
                 metrics.latency("click_to_reply", record.latency_ms)
+            if feed is not None:
+                feed.on_reply(record)
             metrics.count(f"replies_{record.status}")
             bus.session.put(bus.keys.operator_reply, payload)
             bus.stats.add("published", "operator/reply")
@@ -174,6 +185,8 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                 log.info("click not used: %s", outcome.message)
                 return
             pub_guid.send(outcome.guidance, stamp_ns=outcome.guidance.stamp_ns)
+            if feed is not None:
+                feed.on_guidance(outcome.guidance)
             payload = msgs.encode(outcome.request)
             pub_req.send(outcome.request, stamp_ns=outcome.request.stamp_ns)
             bus.get_async(bus.keys.replan, on_reply, payload=payload, timeout=args.replan_timeout, label="replan")
@@ -184,7 +197,6 @@ def run(args, shutdown: Shutdown | None = None) -> int:
         log.info("operator up: pilot %s, mode %s", args.pilot, args.mode)
         seen_fpv = 0
         console_seq = 0
-        next_status = 0.0
         try:
             while not shutdown.wait(0.005):
                 latest_state, _ = state.get()
@@ -197,10 +209,6 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                     ev = events.get_nowait()
                     if pilot is not None:
                         pilot.on_event(ev)
-                    if ev.kind is msgs.EventKind.GATE_PASSED and ev.gate is not None:
-                        gates_passed.add(ev.gate)
-                    if ev.kind is msgs.EventKind.COLLISION:
-                        collisions[0] += 1
                 frame, version = fpv.get()
                 clicks = []
                 if frame is not None and version != seen_fpv:
@@ -217,13 +225,8 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                     console_seq += 1
                 for click in clicks:
                     send_click(click)
-                if console is not None and time.monotonic() >= next_status:
-                    next_status = time.monotonic() + 0.2
-                    _publish_status(console, core, latest_state, scenario, gates_passed, collisions[0], args.mode)
-                    with core_lock:
-                        last_guidance = core.guidance[-1].p if core.guidance else None
-                        meta = core.frame(None)
-                    views.publish(console, meta, latest_state, last_guidance)
+                if feed is not None:
+                    feed.tick()
         finally:
             metrics.flush()
             if console is not None:
@@ -238,70 +241,9 @@ def run(args, shutdown: Shutdown | None = None) -> int:
     return 0
 
 
-class _ConsoleViews:
-    """What the console draws beyond the frame: the trajectory over the FPV image and the
-    mini-map (gates, observed obstacles, reference, trajectory, vehicle)."""
-
-    def __init__(self, scenario):
-        from services.operator.console.views import ObservedObstacles
-
-        self.scenario = scenario
-        self.trajectory = None
-        self.reference = None
-        self.obstacles = ObservedObstacles()
-        self.lock = threading.Lock()
-        if scenario is not None:
-            try:
-                from common.reference import build_reference
-
-                self.reference = build_reference(scenario)
-            except Exception as exc:  # the map just lacks the reference line
-                log.warning("no reference for the console map: %s", exc)
-
-    def on_trajectory(self, msg, key, recv_ns):
-        with self.lock:
-            self.trajectory = msg.trajectory
-
-    def on_tile(self, tile, key, recv_ns):
-        with self.lock:
-            self.obstacles.update(tile.index, tile.distances(), tile.origin, tile.resolution, tile.tile_size)
-
-    def publish(self, console, frame_meta, state, guidance) -> None:
-        from services.operator.console.views import map_payload, overlay_payload, sample_xyz
-
-        with self.lock:
-            traj, obstacles = self.trajectory, self.obstacles.points()
-        t_now = None if state is None else state.t
-        path = None if traj is None or t_now is None else sample_xyz(traj, t_now, t_now + 3.0)
-        if frame_meta is not None:
-            console.publish_overlay(overlay_payload(frame_meta.camera, frame_meta.p, frame_meta.q, frame_meta.seq,
-                                                    guidance=guidance, path=path))
-        if self.scenario is not None:
-            ref = None if self.reference is None else sample_xyz(self.reference, step_s=0.25)
-            cur = None if traj is None or t_now is None else sample_xyz(traj, t_now, t_now + 5.0)
-            console.publish_map(map_payload(self.scenario, None if state is None else state.p,
-                                            None if state is None else state.q, reference=ref, trajectory=cur,
-                                            obstacles=obstacles, guidance=guidance))
-
-
 def _err_text(payload: bytes) -> str:
     try:
         d = msgs.unpack(payload)
         return f"{d.get('error')}: {d.get('message')}"
     except msgs.DecodeError:
         return repr(payload[:80])
-
-
-def _publish_status(console, core, state, scenario, gates_passed, collisions, mode) -> None:
-    import numpy as np
-
-    last = core.replies[-1] if core.replies else None
-    n_gates = None if scenario is None else len(scenario.gates)
-    next_gate = next((i for i in range(n_gates or 0) if i not in gates_passed), None)
-    console.publish_status({
-        "speed": None if state is None else float(np.linalg.norm(state.v)),
-        "next_gate": next_gate, "gates_passed": len(gates_passed), "gates_total": n_gates,
-        "collisions": collisions, "planner_status": None if last is None else last.status,
-        "last_replan_ms": None if last is None else last.opt_ms, "mode": mode,
-        "t": None if state is None else float(state.t), "replans": len(core.replies),
-    })

@@ -28,12 +28,12 @@ SCENARIO = "services/sim/scenarios/short_course_changed.toml"
 def operator(tmp_path):
     made = []
 
-    def start(pilot):
+    def start(pilot, *extra):
         ep, ns = tr.loopback_endpoint(), "to"
         p = argparse.ArgumentParser()
         operator_node.add_arguments(p)
         args = p.parse_args(["--scenario", SCENARIO, "--pilot", pilot, "--listen", ep, "--ns", ns,
-                             "--session-out", str(tmp_path / "session.json")])
+                             "--session-out", str(tmp_path / "session.json"), *extra])
         shutdown = tr.Shutdown(install=False)
         th = threading.Thread(target=operator_node.run, args=(args,), kwargs={"shutdown": shutdown}, daemon=True)
         th.start()
@@ -136,3 +136,35 @@ def test_replayed_clicks_are_reissued_at_their_sim_times(operator, tmp_path):
     assert all(c.source is m.ClickSource.REPLAY for c in got)
     assert [c.u for c in got] == [0.5, 0.6]
     assert all(c.t >= want["t"] for c, want in zip(got, clicks))
+
+
+def test_console_pilot_serves_the_page_and_turns_browser_clicks_into_queries(operator):
+    import asyncio
+
+    import aiohttp
+
+    port = tr.free_port()
+    client = operator("console", "--console-port", str(port))
+    rec = Recorder(client)
+    _fly(client, 0.5)
+
+    async def browse():
+        async with aiohttp.ClientSession() as http:
+            async with http.get(f"http://127.0.0.1:{port}/") as resp:
+                assert resp.status == 200
+            async with http.ws_connect(f"http://127.0.0.1:{port}/ws") as ws:
+                frame_seq = None
+                for _ in range(50):
+                    msg = await asyncio.wait_for(ws.receive(), 5)
+                    if msg.type == aiohttp.WSMsgType.BINARY:
+                        from services.operator.console.protocol import decode_frame
+
+                        frame_seq = decode_frame(msg.data)[0]["seq"]
+                        break
+                assert frame_seq is not None
+                await ws.send_str(json.dumps({"type": "click", "u": 0.5, "v": 0.5, "frame_seq": frame_seq}))
+                await asyncio.sleep(1.0)
+
+    asyncio.run(browse())
+    assert _wait(lambda: len(rec.got["reply"]) == 1)
+    assert rec.got["click"][0].source is m.ClickSource.CONSOLE
