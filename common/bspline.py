@@ -61,18 +61,37 @@ def _check_degree(degree: int) -> None:
 def power_rows(u: np.ndarray, degree: int, nu: int = 0) -> np.ndarray:
     """The nu-th u-derivative of the power row ``[1, u, ..., u^k]``, shape u.shape + (k+1,)."""
     u = np.asarray(u, dtype=float)
-    k = degree
-    powers = np.arange(k + 1)
-    # d^nu/du^nu u^p = p!/(p-nu)! u^(p-nu) for p >= nu, else 0
-    coef = np.array([math.perm(p, nu) if p >= nu else 0 for p in powers], dtype=float)
-    expo = np.maximum(powers - nu, 0)
-    return coef * u[..., None] ** expo
+    return (u[..., None] ** np.arange(degree + 1)) @ _derivative_shift(degree, nu)
+
+
+@lru_cache(maxsize=None)
+def _derivative_shift(degree: int, nu: int) -> np.ndarray:
+    """D (k+1, k+1) with ``[1, u, ..., u^k] @ D`` = the nu-th u-derivative of that row."""
+    d = np.zeros((degree + 1, degree + 1))
+    for p in range(nu, degree + 1):
+        d[p - nu, p] = math.perm(p, nu)
+    d.setflags(write=False)
+    return d
+
+
+@lru_cache(maxsize=None)
+def _weight_matrix(degree: int, nu: int) -> np.ndarray:
+    """``D_nu @ M``: maps the plain power row [1, u, ..., u^k] to the segment's control
+    point weights of the nu-th u-derivative (cached; evaluation is one small product)."""
+    w = _derivative_shift(degree, nu) @ basis_matrix(degree)
+    w.setflags(write=False)
+    return w
 
 
 def segment_weights(u: np.ndarray, degree: int, dt: float, nu: int = 0) -> np.ndarray:
     """Weights of a segment's k+1 control points for the nu-th *time* derivative at
     normalised times ``u`` (...,) in [0, 1]; shape u.shape + (k+1,), units 1/s^nu."""
-    return power_rows(u, degree, nu) @ basis_matrix(degree) / dt ** nu
+    u = np.asarray(u, dtype=float)
+    return (u[..., None] ** _POWERS[degree] if degree < len(_POWERS) else u[..., None] ** np.arange(degree + 1)) \
+        @ _weight_matrix(degree, nu) * (1.0 / dt ** nu)
+
+
+_POWERS = tuple(np.arange(k + 1) for k in range(12))
 
 
 def power_hessian(r: int, degree: int, dt: float) -> np.ndarray:
@@ -180,26 +199,28 @@ class UniformBSpline:
     def segment_of(self, t):
         """Segment index (int array like t) of times t; the end time belongs to the last
         segment.  Raises ValueError for t outside [t0, t_end]."""
-        t = self._check_times(t)
-        s = np.floor((t - self.t0) / self.dt).astype(int)
-        s = np.clip(s, 0, self.n_segments - 1)
-        return s if s.ndim else int(s)
+        s, _ = self.locate(t)
+        return s if np.ndim(s) else int(s)
 
     def _check_times(self, t) -> np.ndarray:
         t = np.asarray(t, dtype=float)
-        if not np.all(np.isfinite(t)):
-            raise ValueError("times must be finite")
-        if not np.all(self.contains(t)):
-            bad = t[~self.contains(t)] if t.ndim else t
-            raise ValueError(f"time {float(np.ravel(bad)[0]):.6g} s outside the trajectory's "
-                             f"domain [{self.t0:.6g}, {self.t_end:.6g}] s")
+        if t.size:
+            lo, hi = float(t.min()), float(t.max())
+            # NaN fails both comparisons; one min/max pass checks finiteness and domain
+            if not (lo >= self.t0 - 1e-9 and hi <= self.t_end + 1e-9):
+                if not np.all(np.isfinite(t)):
+                    raise ValueError("times must be finite")
+                bad = lo if lo < self.t0 - 1e-9 else hi
+                raise ValueError(f"time {bad:.6g} s outside the trajectory's domain "
+                                 f"[{self.t0:.6g}, {self.t_end:.6g}] s")
         return t
 
     def locate(self, t):
         """(segment index (...,) int, normalised time u (...,) in [0, 1]) for times t."""
         t = self._check_times(t)
-        x = (t - self.t0) / self.dt
-        s = np.clip(np.floor(x).astype(int), 0, self.n_segments - 1)
+        x = (t - self.t0) * (1.0 / self.dt)
+        # (np.clip is ~10x slower than two ufuncs on small arrays)
+        s = np.minimum(np.maximum(np.floor(x), 0.0), float(self.ctrl.shape[0] - self.degree - 1)).astype(np.intp)
         return s, x - s
 
     # -- evaluation ---------------------------------------------------------------------
@@ -283,7 +304,7 @@ def collocation_matrix(times: np.ndarray, t0: float, dt: float, n_ctrl: int, deg
     if not np.all(np.isfinite(times)) or np.any(times < t0 - 1e-9) or np.any(times > t_end + 1e-9):
         raise ValueError(f"times must lie in the domain [{t0:.6g}, {t_end:.6g}] s")
     x = (times - t0) / dt
-    s = np.clip(np.floor(x).astype(int), 0, n_seg - 1)
+    s = np.minimum(np.maximum(np.floor(x), 0.0), float(n_seg - 1)).astype(np.intp)
     w = segment_weights(x - s, degree, dt, nu)
     b = np.zeros((times.size, n_ctrl))
     rows = np.repeat(np.arange(times.size), degree + 1)
