@@ -74,117 +74,207 @@ class Palette:
 
 @dataclass(frozen=True)
 class ViewHits:
-    """Per-pixel result of a view over the N = H * W pixels (row-major):
-    ``dirs`` (3, N) float32 world-frame unit ray directions (planar, one row per axis);
-    ``dist`` (N,) float32 range along the ray in m to the first surface (inf = nothing
-    within range); ``object_ids`` (N,) int32; and, for the pixels that see a solid (gate
-    or obstacle), their flat indices ``solid_px`` (M,) and unit world normals
-    ``solid_normals`` (M, 3).  The floor's normal is +z."""
+    """Per-pixel result of a view over the N = H * W pixels (row-major).
+
+    Rays are *unnormalized*: pixel (x, y) looks along ``dirs[:, n]`` = R_cam @
+    ((x + 0.5 - cx) / fx, (y + 0.5 - cy) / fy, 1), whose camera-frame z is 1, so a hit
+    at ``o + z * dirs[:, n]`` has camera-frame depth ``z``.
+    ``dirs`` (3, N) float32 world frame; ``zdepth`` (N,) float32 camera-frame depth of the
+    first surface in m (inf = nothing within range); ``object_ids`` (N,) int32; for the
+    pixels that see a solid (gate or obstacle): flat indices ``solid_px`` (M,) and unit
+    world normals ``solid_normals`` (M, 3).  The floor's normal is +z."""
 
     dirs: np.ndarray
-    dist: np.ndarray
+    zdepth: np.ndarray
     object_ids: np.ndarray
     solid_px: np.ndarray
     solid_normals: np.ndarray
 
 
 class _RayCache:
-    """Camera-frame unit ray directions of a camera, computed once, planar (3, N)."""
+    """Per-camera constants: pixel-centre coordinates on the z = 1 plane and each pixel
+    ray's length there (rotation-invariant), so a frame needs three full-size operations
+    to get its world rays."""
 
     def __init__(self, camera: PinholeCamera):
-        rays = camera.pixel_rays().reshape(-1, 3)
         self.camera = camera
-        self.unit_t = np.ascontiguousarray((rays / np.linalg.norm(rays, axis=-1, keepdims=True)).T, dtype=np.float32)
-        self._tmp = np.empty(self.unit_t.shape[1], dtype=np.float32)
+        self.xs = ((np.arange(camera.width) + 0.5 - camera.cx) / camera.fx).astype(np.float32)    # (W,)
+        self.ys = ((np.arange(camera.height) + 0.5 - camera.cy) / camera.fy).astype(np.float32)   # (H,)
+        # centres of 2 x 2 pixel blocks (coarse casting of near, large objects)
+        self.xs_block = ((np.arange(camera.width // 2) * 2 + 1.0 - camera.cx) / camera.fx).astype(np.float32)
+        self.ys_block = ((np.arange(camera.height // 2) * 2 + 1.0 - camera.cy) / camera.fy).astype(np.float32)
+        norm = np.sqrt(self.xs[None, :] ** 2 + self.ys[:, None] ** 2 + 1.0).astype(np.float32)
+        self.norm = norm.ravel()                 # (N,) range per unit of z-depth
+        self.inv_norm = (1.0 / norm).ravel()     # (N,) camera-frame z of each unit ray
 
     def world_dirs(self, R: np.ndarray) -> np.ndarray:
-        """World-frame unit directions (3, N) float32 for camera rotation R (3, 3).
+        """World-frame rays (3, N) float32 with camera-frame z = 1, for camera rotation R.
 
-        Written as nine scaled adds rather than ``R @ unit_t``: a (3,3) x (3,N) product
-        goes to multi-threaded OpenBLAS, which is slower than this on a loaded machine."""
-        out = np.empty_like(self.unit_t)
+        Each component is affine in the pixel coordinates: an outer sum of a column
+        and a row term (one full-size add), instead of a (3, 3) x (3, N) product."""
         R = np.asarray(R, dtype=np.float32)
+        h, w = self.ys.size, self.xs.size
+        out = np.empty((3, h, w), dtype=np.float32)
         for i in range(3):
-            np.multiply(self.unit_t[0], R[i, 0], out=out[i])
-            for j in (1, 2):
-                np.multiply(self.unit_t[j], R[i, j], out=self._tmp)
-                out[i] += self._tmp
-        return out
+            np.add((R[i, 0] * self.xs)[None, :], (R[i, 1] * self.ys + R[i, 2])[:, None], out=out[i])
+        return out.reshape(3, h * w)
 
 
 def _screen_rects(world: World, camera: PinholeCamera, pose: Pose, max_range: float) -> list[tuple[int, int, int, int]]:
-    """Pixel rectangles (x0, x1, y0, y1), end-exclusive, bounding each solid that lies in
-    front of the camera within ``max_range`` m: exact bounds of its bounding box clipped
-    at the near plane, grown by one pixel."""
-    boxes = world.solid_boxes                                    # (K, 8, 3)
+    """Pixel rectangles (x0, x1, y0, y1), end-exclusive, bounding each solid part (gate
+    bar, obstacle) that lies in front of the camera within ``max_range`` m: exact bounds
+    of its box clipped at the near plane, grown by one pixel."""
+    boxes = world.part_boxes                                     # (K, 8, 3)
     if len(boxes) == 0:
         return []
-    lo, hi = boxes[:, 0, :], boxes[:, 7, :]
-    gap = np.maximum(np.maximum(lo - pose.p, pose.p - hi), 0.0)
-    near_enough = np.linalg.norm(gap, axis=-1) <= max_range
+    gap = np.maximum(np.maximum(world.part_lo - pose.p, pose.p - world.part_hi), 0.0)
+    near_enough = np.einsum("ij,ij->i", gap, gap) <= max_range * max_range
+    cam_pts = pose.inverse_transform(boxes[near_enough])        # (K', 8, 3) camera frame
+    z = cam_pts[..., 2]
+    in_front = np.all(z >= NEAR, axis=1)
     rects = []
-    for pts in pose.inverse_transform(boxes[near_enough]):      # (8, 3) camera frame each
-        z = pts[:, 2]
-        if np.all(z < NEAR):
-            continue
-        keep = [pts[z >= NEAR]]
-        if np.any(z < NEAR):
-            a, b = pts[_EDGES[:, 0]], pts[_EDGES[:, 1]]
-            za, zb = a[:, 2], b[:, 2]
-            cut = (za < NEAR) != (zb < NEAR)
-            s = (NEAR - za[cut]) / (zb[cut] - za[cut])
-            keep.append(a[cut] + (b[cut] - a[cut]) * s[:, None])
-        px, _ = camera.project(np.vstack(keep))
-        x0, y0 = np.floor(px.min(axis=0)).astype(int) - 1
-        x1, y1 = np.ceil(px.max(axis=0)).astype(int) + 1
-        x0, y0 = max(x0, 0), max(y0, 0)
-        x1, y1 = min(x1, camera.width), min(y1, camera.height)
+    # boxes wholly in front: project all corners at once
+    if in_front.any():
+        pts = cam_pts[in_front]
+        zz = pts[..., 2]
+        x = camera.fx * pts[..., 0] / zz + camera.cx
+        y = camera.fy * pts[..., 1] / zz + camera.cy
+        rects += zip(x.min(1), x.max(1), y.min(1), y.max(1))
+    # boxes straddling the near plane: clip their edges first
+    for pts in cam_pts[~in_front & np.any(z >= NEAR, axis=1)]:
+        zp = pts[:, 2]
+        a, b = pts[_EDGES[:, 0]], pts[_EDGES[:, 1]]
+        za, zb = a[:, 2], b[:, 2]
+        cut = (za < NEAR) != (zb < NEAR)
+        s_ = (NEAR - za[cut]) / (zb[cut] - za[cut])
+        clipped = np.vstack([pts[zp >= NEAR], a[cut] + (b[cut] - a[cut]) * s_[:, None]])
+        px, _ = camera.project(clipped)
+        rects.append((px[:, 0].min(), px[:, 0].max(), px[:, 1].min(), px[:, 1].max()))
+    out = []
+    for x0, x1, y0, y1 in rects:
+        x0, y0 = max(int(np.floor(x0)) - 1, 0), max(int(np.floor(y0)) - 1, 0)
+        x1, y1 = min(int(np.ceil(x1)) + 1, camera.width), min(int(np.ceil(y1)) + 1, camera.height)
         if x0 < x1 and y0 < y1:
-            rects.append((x0, x1, y0, y1))
-    return rects
+            out.append((x0, x1, y0, y1))
+    return out
 
 
-# the 12 edges of a box over corners indexed (x, y, z) bits as in world._aabb_corners
+# the 12 edges of a box over corners indexed by (x, y, z) bits as in world.box_arrays
 _EDGES = np.array([[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [5, 7], [0, 4], [1, 5], [2, 6], [3, 7]])
 
 
-def cast_view(world: World, rays: _RayCache, pose: Pose, max_range: float, cull: bool = True) -> ViewHits:
-    """Range and object id of every pixel seen from camera ``pose``: the floor
-    analytically, the solids by ray casting (only inside their screen bounds, unless
-    ``cull=False``)."""
+LOD_AREA = 12000   # px: a part whose screen bounds exceed this is cast in 2 x 2 pixel blocks
+
+
+@dataclass(frozen=True)
+class SolidHits:
+    """Pixels (flat indices ``px`` (M,)) where a gate or obstacle is the nearest surface
+    within range, with camera-frame depth ``zdepth`` (M,) m, ``object_ids`` (M,) int32
+    and unit world normals ``normals`` (M, 3)."""
+
+    px: np.ndarray
+    zdepth: np.ndarray
+    object_ids: np.ndarray
+    normals: np.ndarray
+
+
+def _floor_depth(rays: _RayCache, R: np.ndarray, z0: float, px: np.ndarray) -> np.ndarray:
+    """Camera-frame depth (same shape as px) at which pixels px (flat indices) see the
+    floor z = 0 from height z0 (inf where they look up)."""
+    yy, xx = np.divmod(px, rays.camera.width)
+    dz = R[2, 0] * rays.xs[xx] + R[2, 1] * rays.ys[yy] + R[2, 2]
+    out = np.full(px.shape, np.inf, dtype=np.float32)
+    if z0 > 0:
+        np.divide(-np.float32(z0), dz, out=out, where=dz < -1e-6)
+    return out
+
+
+def solid_hits(world: World, rays: _RayCache, pose: Pose, max_range: float, cull: bool = True,
+               lod: bool = True) -> SolidHits:
+    """Ray-cast the solids (floor excluded) for the pixels inside their parts' screen
+    bounds (every pixel unless ``cull``), keeping hits nearer than the floor and within
+    ``max_range`` m.
+
+    With ``lod``, parts whose screen bounds exceed ``LOD_AREA`` pixels (near ones) are
+    cast once per 2 x 2 pixel block: a part that large is at most a few tens of metres
+    away, where even a 0.2 m gate bar is several pixels wide, so nothing disappears and
+    the ray count of a close pass through a gate drops fourfold.  Far, small parts are
+    always cast per pixel."""
+    cam = rays.camera
+    w, h = cam.width, cam.height
+    empty = SolidHits(np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros(0, np.int32),
+                      np.zeros((0, 3), np.float32))
+    if not world.solids:
+        return empty
+    rects = _screen_rects(world, cam, pose, max_range) if cull else [(0, w, 0, h)]
+    if not rects:
+        return empty
+    use_lod = lod and w % 2 == 0 and h % 2 == 0
+    fine = np.zeros((h, w), dtype=bool)
+    coarse = np.zeros((h // 2, w // 2), dtype=bool)
+    for x0, x1, y0, y1 in rects:
+        if use_lod and (x1 - x0) * (y1 - y0) > LOD_AREA:
+            coarse[y0 // 2:(y1 + 1) // 2, x0 // 2:(x1 + 1) // 2] = True
+        else:
+            fine[y0:y1, x0:x1] = True
+    R = pose.rotation.astype(np.float32)
+    o = pose.p.astype(np.float32)
+    n = w * h
+    zbuf = np.full(n, np.inf, dtype=np.float32)
+    idbuf = np.zeros(n, dtype=np.int32)
+    nbuf = np.empty((n, 3), dtype=np.float32)          # valid where zbuf is finite
+
+    def cast_into(cam_dirs: np.ndarray, targets: np.ndarray) -> None:
+        # rays (M, 3) camera frame (z = 1) -> world; write hits nearer than what the M x B
+        # target pixels hold, than the floor and than the range sphere (a z-buffer)
+        r = np.empty((len(cam_dirs), 6), dtype=np.float32)
+        r[:, :3] = o
+        r[:, 3:] = cam_dirs @ R.T
+        hits = world.cast(r, include_floor=False)
+        t = np.repeat(hits.t_hit[:, None], targets.shape[1], axis=1)
+        limit = np.minimum(np.minimum(zbuf[targets], _floor_depth(rays, R, o[2], targets)),
+                           np.float32(max_range) * rays.inv_norm[targets])
+        closer = t < limit
+        px = targets[closer]
+        row = np.nonzero(closer)[0]
+        zbuf[px] = t[closer]
+        idbuf[px] = hits.object_ids[row]
+        nbuf[px] = hits.normals[row]
+
+    if coarse.any():
+        by, bx = np.nonzero(coarse)
+        cam_dirs = np.stack([rays.xs_block[bx], rays.ys_block[by], np.ones(len(bx), np.float32)], axis=1)
+        first = (2 * by) * w + 2 * bx
+        cast_into(cam_dirs, first[:, None] + np.array([0, 1, w, w + 1]))
+    cand = np.flatnonzero(fine)
+    if cand.size:
+        yy, xx = np.divmod(cand, w)
+        cast_into(np.stack([rays.xs[xx], rays.ys[yy], np.ones(len(cand), np.float32)], axis=1), cand[:, None])
+    px = np.flatnonzero(np.isfinite(zbuf))
+    return SolidHits(px, zbuf[px], idbuf[px], nbuf[px])
+
+
+def cast_view(world: World, rays: _RayCache, pose: Pose, max_range: float, cull: bool = True,
+              lod: bool = False) -> ViewHits:
+    """Depth and object id of every pixel seen from camera ``pose``: the floor
+    analytically, the solids by ray casting (``solid_hits``).  Surfaces farther than
+    ``max_range`` m are not seen."""
     cam = rays.camera
     n = cam.width * cam.height
-    dirs = rays.world_dirs(pose.rotation)                               # (3, N) world, unit
+    dirs = rays.world_dirs(pose.rotation)
     o = pose.p.astype(np.float32)
+    zmax = np.float32(max_range) * rays.inv_norm                        # (N,) depth of the range sphere
 
-    # the floor plane z = 0, seen from above: range = -z0 / dz for rays going down
-    dist = np.full(n, np.inf, dtype=np.float32)
+    # the floor plane z = 0, seen from above: depth = -z0 / dz for rays going down
+    zdepth = np.full(n, np.inf, dtype=np.float32)
     if o[2] > 0:
-        np.divide(-o[2], dirs[2], out=dist, where=dirs[2] < -1e-6)
-        dist[dist > max_range] = np.inf
-    ids = np.isfinite(dist).astype(np.int32)                            # FLOOR_ID = 1, SKY_ID = 0
-
-    solid_px = np.zeros(0, dtype=np.int64)
-    solid_normals = np.zeros((0, 3), dtype=np.float32)
-    if world.solids:
-        if cull:
-            mask = np.zeros((cam.height, cam.width), dtype=bool)
-            for x0, x1, y0, y1 in _screen_rects(world, cam, pose, max_range):
-                mask[y0:y1, x0:x1] = True
-            cand = np.flatnonzero(mask)
-        else:
-            cand = np.arange(n)
-        if cand.size:
-            r = np.empty((cand.size, 6), dtype=np.float32)
-            r[:, :3] = o
-            r[:, 3:] = dirs[:, cand].T
-            hits = world.cast(r, include_floor=False)
-            closer = hits.t_hit < np.minimum(dist[cand], max_range)
-            solid_px = cand[closer]
-            dist[solid_px] = hits.t_hit[closer]
-            ids[solid_px] = hits.object_ids[closer]
-            solid_normals = hits.normals[closer]
-    return ViewHits(dirs, dist, ids, solid_px, solid_normals)
+        np.divide(-o[2], dirs[2], out=zdepth, where=dirs[2] < -1e-6)
+        zdepth[zdepth > zmax] = np.inf
+    ids = np.isfinite(zdepth).astype(np.int32)                          # FLOOR_ID = 1, SKY_ID = 0
+    solids = solid_hits(world, rays, pose, max_range, cull=cull, lod=lod)
+    zdepth[solids.px] = solids.zdepth
+    ids[solids.px] = solids.object_ids
+    return ViewHits(dirs, zdepth, ids, solids.px, solids.normals)
 
 
 class DepthCamera:
@@ -197,22 +287,23 @@ class DepthCamera:
             raise ValueError(f"depth noise std must be >= 0 m, got {noise_std!r}")
         self.camera, self.range_max, self.noise_std = camera, float(range_max), float(noise_std)
         self._rays = _RayCache(camera)
-        self._z_of_unit = self._rays.unit_t[2]       # camera-frame z of each unit ray: depth = range * z
 
     def render(self, world: World, pose: Pose, t: float = 0.0, seq: int = 0,
-               rng: np.random.Generator | None = None, cull: bool = True) -> DepthFrame:
-        view = cast_view(world, self._rays, pose, self.range_max, cull=cull)
-        valid = np.flatnonzero(np.isfinite(view.dist))
-        rng_ = view.dist[valid]
+               rng: np.random.Generator | None = None, cull: bool = True, lod: bool = False) -> DepthFrame:
+        view = cast_view(world, self._rays, pose, self.range_max, cull=cull, lod=lod)
+        valid = np.flatnonzero(np.isfinite(view.zdepth))
+        z = view.zdepth[valid]
         if self.noise_std > 0:
             if rng is None:
                 raise ValueError("depth noise needs a random generator (rng)")
-            rng_ = np.maximum(rng_ + rng.normal(0.0, self.noise_std, size=rng_.shape).astype(np.float32), 0.0)
-            keep = rng_ <= self.range_max
-            valid, rng_ = valid[keep], rng_[keep]
-        points = (pose.p.astype(np.float32) + view.dirs[:, valid].T * rng_[:, None]).astype(np.float32)
-        depth = np.full(view.dist.shape, np.inf, dtype=np.float32)
-        depth[valid] = rng_ * self._z_of_unit[valid]
+            # Gaussian noise on the range along the ray = on z scaled by z / range
+            noise = rng.normal(0.0, self.noise_std, size=z.shape).astype(np.float32)
+            z = np.maximum(z + noise * self._rays.inv_norm[valid], 0.0)
+            keep = z * self._rays.norm[valid] <= self.range_max
+            valid, z = valid[keep], z[keep]
+        points = (pose.p.astype(np.float32) + view.dirs[:, valid].T * z[:, None]).astype(np.float32)
+        depth = np.full(view.zdepth.shape, np.inf, dtype=np.float32)
+        depth[valid] = z
         shape = (self.camera.height, self.camera.width)
         return DepthFrame(float(t), int(seq), pose, points, self.range_max, self.camera, depth.reshape(shape))
 
@@ -222,17 +313,22 @@ class FpvCamera:
     purple, checkered floor fading into the horizon, sky gradient.
 
     Sky and floor pixels are coloured through a lookup table indexed by quantized
-    elevation / (checker parity, distance) — one gather instead of a dozen full-frame
-    float operations; only the (few) solid pixels are shaded in floating point."""
+    elevation / (checker parity, distance) -- one gather instead of a dozen full-frame
+    float operations; only the solid pixels are shaded in floating point."""
 
     SKY_LEVELS = 128
     FADE_LEVELS = 64
+    SHADE_LEVELS = 32
+    FOG_LEVELS = 16
+    AMBIENT = 0.30
 
     def __init__(self, camera: PinholeCamera, range_max: float = 100.0, palette: Palette = Palette()):
         if not range_max > 0:
             raise ValueError(f"FPV range must be > 0 m, got {range_max!r}")
         self.camera, self.range_max, self.palette = camera, float(range_max), palette
         self._rays = _RayCache(camera)
+        even = camera.width % 2 == 0 and camera.height % 2 == 0
+        self._half = _RayCache(camera.scaled(camera.width // 2, camera.height // 2)) if even else None
         pal = palette
         light = np.asarray(pal.light, dtype=np.float32)
         self._light = light / np.linalg.norm(light)
@@ -240,10 +336,15 @@ class FpvCamera:
         self._base = {GATE_ID0: np.asarray(pal.gate, np.float32) / 255,
                       OBSTACLE_ID0: np.asarray(pal.obstacle, np.float32) / 255}
         self._lut = self._build_lut()
+        # per-pixel constants folding the quantization scales into the ray lengths
+        # shade = AMBIENT + 0.45 |n.sun| + 0.35 |n.camera axis| in [AMBIENT, 1.1]; level 0 = ambient
+        self._shade_scale = (self.SHADE_LEVELS - 1) / (1.1 - self.AMBIENT)
+        self._fog_scale = self._rays.norm * np.float32((self.FOG_LEVELS - 1) / self.range_max)
 
     def _build_lut(self) -> np.ndarray:
-        """(SKY_LEVELS + 2 * FADE_LEVELS, 3) uint8: sky by elevation level, then floor
-        colours for parity 0 and 1 by distance level (checker contrast and fog fade)."""
+        """Colour lookup table (K, 3) uint8: sky by elevation level (SKY_LEVELS), floor
+        by checker parity and distance level (2 x FADE_LEVELS: contrast and fog fade),
+        then solids by class (gate, obstacle) x shade level x fog level."""
         pal = self.palette
         zen = np.asarray(pal.sky_zenith, np.float32) / 255
         elev = (np.arange(self.SKY_LEVELS) / (self.SKY_LEVELS - 1))[:, None] ** 0.6
@@ -255,44 +356,72 @@ class FpvCamera:
         for c in (b, a):
             col = mid + (c - mid) * (1 - fade) ** 2
             floors.append(col + (self._hor - col) * fade ** 1.5)
-        return (np.vstack([sky] + floors) * 255 + 0.5).astype(np.uint8)
+        self._solid_base = self.SKY_LEVELS + 2 * self.FADE_LEVELS
+        shade = self.AMBIENT + (1.1 - self.AMBIENT) * np.arange(self.SHADE_LEVELS) / (self.SHADE_LEVELS - 1)
+        fog = (np.arange(self.FOG_LEVELS) / (self.FOG_LEVELS - 1)) ** 2
+        solids = []
+        for base in (self._base[GATE_ID0], self._base[OBSTACLE_ID0]):
+            col = np.minimum(base[None, :] * shade[:, None], 1.0)                  # (S, 3)
+            solids.append((col[:, None, :] + (self._hor - col[:, None, :]) * fog[None, :, None]).reshape(-1, 3))
+        return (np.vstack([sky] + floors + solids) * 255 + 0.5).astype(np.uint8)
 
-    def render(self, world: World, pose: Pose, t: float = 0.0, seq: int = 0, cull: bool = True) -> FpvFrame:
-        t_sim, pal = t, self.palette
-        view = cast_view(world, self._rays, pose, self.range_max, cull=cull)
-        dirs, dist = view.dirs, view.dist
-        is_floor = (view.object_ids == FLOOR_ID)
-
-        # lookup index: sky by elevation; floor by checker parity and distance (float32
-        # scalars throughout, so numpy does not upcast whole frames to float64)
+    def _background(self, rays: _RayCache, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
+        """LUT indices (N,) int32 and object ids (N,) (floor or sky) of every pixel of
+        ``rays``' camera, as if there were no solids."""
         f32 = np.float32
-        sky_idx = (np.clip(dirs[2], f32(0), f32(1)) * f32(self.SKY_LEVELS - 1)).astype(np.int32)
-        t = np.minimum(dist, f32(self.range_max))
+        pal = self.palette
+        dirs = rays.world_dirs(pose.rotation)
+        z = np.full(dirs.shape[1], np.inf, dtype=np.float32)
+        zcap = f32(self.range_max) * rays.inv_norm
+        if pose.p[2] > 0:
+            np.divide(-f32(pose.p[2]), dirs[2], out=z, where=dirs[2] < -1e-6)
+        is_floor = z <= zcap
+        # float32 scalars throughout, so numpy does not upcast whole frames to float64
+        sky_idx = np.clip(dirs[2] * (rays.inv_norm * f32(self.SKY_LEVELS - 1)), f32(0),
+                          f32(self.SKY_LEVELS - 1)).astype(np.int32)
+        z = np.minimum(z, zcap)                                             # finite everywhere
         inv_cell = f32(1.0 / pal.floor_cell)
-        fx = np.floor((f32(pose.p[0]) + dirs[0] * t) * inv_cell)
-        fy = np.floor((f32(pose.p[1]) + dirs[1] * t) * inv_cell)
+        zc = z * inv_cell
+        fx = np.floor(f32(pose.p[0] * inv_cell) + dirs[0] * zc)
+        fy = np.floor(f32(pose.p[1] * inv_cell) + dirs[1] * zc)
         parity = (fx + fy).astype(np.int32) & 1
-        fade = (t * f32((self.FADE_LEVELS - 1) / self.range_max)).astype(np.int32)
-        floor_idx = self.SKY_LEVELS + parity * self.FADE_LEVELS + fade
-        idx = np.where(is_floor, floor_idx, sky_idx)
-        rgb = np.take(self._lut, idx, axis=0)                               # (N, 3) uint8
+        fade = np.minimum(z * (rays.norm * f32((self.FADE_LEVELS - 1) / self.range_max)),
+                          f32(self.FADE_LEVELS - 1)).astype(np.int32)
+        floor_idx = (self.SKY_LEVELS + parity * self.FADE_LEVELS) + fade
+        return np.where(is_floor, floor_idx, sky_idx), is_floor.astype(np.int32)
 
-        # solids: base colour by class, Lambert (sun, two-sided) + head-light by normal
-        px = view.solid_px
-        if px.size:
-            oid = view.object_ids[px]
-            base = np.where((oid >= OBSTACLE_ID0)[:, None], self._base[OBSTACLE_ID0], self._base[GATE_ID0])
-            nrm = view.solid_normals
-            lam = np.abs(nrm @ self._light)
-            head = np.abs(np.einsum("ij,ji->i", nrm, dirs[:, px]))
-            shade = (0.30 + 0.45 * lam + 0.35 * head)[:, None]
-            fog = (np.minimum(dist[px] / self.range_max, 1.0) ** 2)[:, None]
-            col = np.minimum(base * shade, 1.0)
-            rgb[px] = ((col + (self._hor - col) * fog) * 255 + 0.5).astype(np.uint8)
-
+    def render(self, world: World, pose: Pose, t: float = 0.0, seq: int = 0, cull: bool = True,
+               lod: bool = True) -> FpvFrame:
+        """Render a frame.  With ``lod`` (default) the floor and sky are computed in
+        2 x 2 pixel blocks (they are smooth: a checker and a gradient) and near, large
+        solids are cast per block (see ``solid_hits``); far solids are always exact."""
+        f32 = np.float32
         h, w = self.camera.height, self.camera.width
-        return FpvFrame(float(t_sim), int(seq), self.camera, pose, rgb.reshape(h, w, 3),
-                        view.object_ids.reshape(h, w))
+        if lod and self._half is not None:
+            idx_h, ids_h = self._background(self._half, pose)
+            hh, wh = h // 2, w // 2
+            rgb_h = np.take(self._lut, idx_h, axis=0).reshape(hh, wh, 3)
+            rgb = np.repeat(np.repeat(rgb_h, 2, axis=0), 2, axis=1).reshape(-1, 3)
+            ids = np.repeat(np.repeat(ids_h.reshape(hh, wh), 2, axis=0), 2, axis=1).reshape(-1)
+        else:
+            idx, ids = self._background(self._rays, pose)
+            rgb = np.take(self._lut, idx, axis=0)                           # (N, 3) uint8
+
+        # solids: shade level from the normal (two-sided Lambert under the sun plus a
+        # head-light along the camera axis), fog level from the distance, both into the LUT
+        solids = solid_hits(world, self._rays, pose, self.range_max, cull=cull, lod=lod)
+        px = solids.px
+        if px.size:
+            lights = np.stack([self._light, pose.rotation[:, 2].astype(np.float32)], axis=1)     # (3, 2)
+            ll = np.abs(solids.normals @ lights)
+            shade = ll[:, 0] * f32(0.45 * self._shade_scale) + ll[:, 1] * f32(0.35 * self._shade_scale)
+            shade_lvl = np.minimum(shade, f32(self.SHADE_LEVELS - 1)).astype(np.int32)
+            fog_lvl = np.minimum(solids.zdepth * self._fog_scale[px], f32(self.FOG_LEVELS - 1)).astype(np.int32)
+            cls = (solids.object_ids >= OBSTACLE_ID0).astype(np.int32)
+            sidx = self._solid_base + (cls * self.SHADE_LEVELS + shade_lvl) * self.FOG_LEVELS + fog_lvl
+            rgb[px] = np.take(self._lut, sidx, axis=0)
+            ids[px] = solids.object_ids
+        return FpvFrame(float(t), int(seq), self.camera, pose, rgb.reshape(h, w, 3), ids.reshape(h, w))
 
 
 def encode_image(rgb: np.ndarray, fmt: str = "jpeg", quality: int = 85) -> bytes:

@@ -183,10 +183,18 @@ class World:
         self._id_lut = self._fill(self.scene, self.objects)
         self.solids = [o for o in self.objects if o.kind is not ObjectKind.FLOOR]
         self._solid_lut = self._fill(self.object_scene, self.solids)
-        # corners (K, 8, 3) of each solid's world-aligned bounding box, for view culling
-        self.solid_boxes = np.array([_aabb_corners(o.mesh.vertex.positions.numpy()) for o in self.solids]
-                                    ).reshape(-1, 8, 3)
+        # corners (K, 8, 3) of the boxes bounding each solid part (gate bar, box, cylinder),
+        # their world-aligned bounds (K, 3) and owning object ids (K,): for view culling
+        parts = [(obj.object_id, corners) for obj, part in zip(self.solids, self._solid_sources())
+                 for corners in part_boxes(part)]
+        self.part_ids = np.array([pid for pid, _ in parts], dtype=np.int32)
+        self.part_boxes = np.array([c for _, c in parts], dtype=float).reshape(-1, 8, 3)
+        self.part_lo = self.part_boxes.min(axis=1)
+        self.part_hi = self.part_boxes.max(axis=1)
         self._by_id = {obj.object_id: obj for obj in self.objects}
+
+    def _solid_sources(self):
+        return list(self.scenario.gates) + list(self.scenario.obstacles)
 
     @staticmethod
     def _fill(scene, objects) -> np.ndarray:
@@ -238,6 +246,13 @@ class World:
                        ans["primitive_normals"].numpy().reshape(shape + (3,)))
 
 
-def _aabb_corners(vertices: np.ndarray) -> np.ndarray:
-    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
-    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])], float)
+def part_boxes(source) -> list[np.ndarray]:
+    """Corner arrays (8, 3) of boxes that together bound a gate (its four bars) or an
+    obstacle (its box; a cylinder's bounding box), corners ordered by (x, y, z) bits."""
+    if isinstance(source, Gate):
+        verts, _ = gate_arrays(source)
+        return [verts[8 * k:8 * (k + 1)] for k in range(4)]
+    if source.kind == "box":
+        return [box_arrays(source.center, source.size, source.yaw)[0]]
+    d = 2 * source.radius
+    return [box_arrays(source.center, (d, d, source.height))[0]]
