@@ -335,7 +335,7 @@ class ConsoleServer:
         app.router.add_get("/ws", self._websocket)
         app.router.add_get("/stats", self._stats_handler)
         app.router.add_static("/static/", STATIC_DIR, append_version=False)
-        runner = web.AppRunner(app, access_log=None, handle_signals=False)
+        runner = web.AppRunner(app, access_log=None, handle_signals=False, shutdown_timeout=3.0)
         await runner.setup()
         try:
             site = web.TCPSite(runner, self.bind, self.port, ssl_context=self.ssl_context)
@@ -408,7 +408,8 @@ class ConsoleServer:
             return web.Response(status=503, text="too many console connections\n")
         # aiohttp's own limit is a backstop (it closes the connection with 1009); messages
         # above our limit but below it are rejected one by one, keeping the connection.
-        ws = web.WebSocketResponse(heartbeat=self.config.heartbeat_s,
+        # compress=False: JPEG / PNG do not deflate; compressing them only costs CPU.
+        ws = web.WebSocketResponse(heartbeat=self.config.heartbeat_s, timeout=2.0, compress=False,
                                    max_msg_size=self.config.max_message_bytes * 16)
         await ws.prepare(request)
         client = _Client(self._next_client_id, ws, str(request.remote))
@@ -548,3 +549,6 @@ class ConsoleServer:
                 await ws.send_bytes(packet)
         except (ConnectionError, RuntimeError) as exc:  # peer went away mid-send
             log.debug("console: browser %d send stopped: %r", client.id, exc)
+        except Exception:  # a sender that dies silently would leave a live but frozen page
+            log.exception("console: sending to browser %d failed; closing its connection", client.id)
+            await ws.close(code=WSCloseCode.INTERNAL_ERROR, message=b"server error")

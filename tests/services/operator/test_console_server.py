@@ -328,3 +328,15 @@ def test_publishing_from_many_threads_while_browsers_come_and_go(server):
             t.join()
     stats = server.stats()
     assert stats["connections"] == 5 and stats["rejected_total"] == 0
+
+
+def test_plain_http_to_the_websocket_path_is_a_client_error(server):
+    async def probe():
+        async with aiohttp.ClientSession() as http:
+            async with http.get(ws_url(server).replace("ws://", "http://")) as resp:
+                status = resp.status
+            async with http.ws_connect(ws_url(server)) as ws:  # still serving
+                await receive_until(ws, is_json("hello"))
+            return status
+
+    assert 400 <= run(probe()) < 500

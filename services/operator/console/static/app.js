@@ -315,6 +315,7 @@
     const click = state.lastClick;
     const clickFading = click && now - click.at < 1500;
     if (state.dirty || clickFading) {
+      const t0 = performance.now();
       state.dirty = false;
       const bmp = state.bitmap;
       if (bmp && (fpv.width !== bmp.width || fpv.height !== bmp.height)) {
@@ -355,6 +356,8 @@
         state.frameAges.push(state.lastAgeMs);
         if (state.frameAges.length > 1000) state.frameAges.shift();
       }
+      const dt = performance.now() - t0;
+      state.drawMs = state.drawMs === undefined ? dt : 0.9 * state.drawMs + 0.1 * dt; // smoothed cost of one draw
     }
     if (now - state.hudAt > 500) { // text updates cost layout; twice a second is plenty
       state.hudAt = now;
