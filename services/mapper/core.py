@@ -47,6 +47,7 @@ from common.geometry import Pose
 from services.mapper.config import MapperConfig
 from services.mapper.occupancy import OccupancyGrid, RangeImage, pack_keys, unique_voxels
 
+BRUTE_FORCE_MAX_VOXELS = 32  # added voxels per cluster up to which direct distances beat an EDT
 CLUSTER_BLOCK = 8  # voxels; changed voxels are grouped on blocks this big (0.4 m) into EDT boxes
 
 try:  # the faster EDT (measured in `htp bench mapper`); scipy is the fallback
@@ -149,6 +150,7 @@ class MapperCore:
         self.last_timing_ms: dict[str, float] = {}
         self.last_dirty_tiles = 0
         self.last_edt_boxes = 0
+        self.last_changed = (0, 0)  # voxels that became occupied, free in the last frame
 
     # ------------------------------------------------------------------ validation
     def _validate(self, frame: Any) -> _Frame:
@@ -231,8 +233,8 @@ class MapperCore:
         lo = self.layout.voxel_index(f.pose.p - reach)
         hi = self.layout.voxel_index(f.pose.p + reach) + 1
         cand = self.grid.occupied_in_box(lo, hi)
-        if len(cand) == 0 or len(f.points) == 0:
-            return np.zeros((0, 3), dtype=np.int64)
+        if len(cand) == 0 or (len(f.points) == 0 and (f.camera is None or not c.clear_no_return)):
+            return np.zeros((0, 3), dtype=np.int64)  # nothing to clear, or no evidence
         rot = f.pose.rotation
         cand_cam = (self.layout.voxel_center(cand) - f.pose.p) @ rot
         points_cam = (f.points - f.pose.p) @ rot
@@ -287,12 +289,16 @@ class MapperCore:
                 out_lo, out_hi = self._clip_to_tiles(lo - h, hi + h)
                 if np.any(out_hi <= out_lo):
                     continue
-                occ = np.zeros(tuple(out_hi - out_lo), dtype=bool)
                 inside = added[np.all((added >= out_lo) & (added < out_hi), axis=1)]
-                occ[tuple((inside - out_lo).T)] = True
-                dist = truncated_edt(occ, self.config.resolution, self.d_max, self.config.edt_method)
+                if len(inside) <= BRUTE_FORCE_MAX_VOXELS:
+                    dist = self._distance_to_voxels(out_lo, out_hi, inside)
+                else:
+                    occ = np.zeros(tuple(out_hi - out_lo), dtype=bool)
+                    occ[tuple((inside - out_lo).T)] = True
+                    dist = truncated_edt(occ, self.config.resolution, self.d_max, self.config.edt_method)
                 self._write_box(work, out_lo, dist, merge_min=True)
                 n_boxes += 1
+        self.last_changed = (len(added), len(removed))
         self.last_dirty_tiles = len(work)
         self.last_edt_boxes = n_boxes
         version = self.version_base + self._frames
@@ -302,6 +308,23 @@ class MapperCore:
             if update is not None:
                 updates.append(update)
         return updates
+
+    def _distance_to_voxels(self, lo: np.ndarray, hi: np.ndarray, voxels: np.ndarray) -> np.ndarray:
+        """Exact truncated distance (float32, m) over the voxel box [lo, hi) to a few voxels
+        (M, 3): each voxel lowers the squared distance inside its own d_max cube, a
+        separable sum of three 1-D squares.  Cheaper than an EDT of the whole box for a
+        handful of voxels (the common case: a surface growing by a few voxels a frame)."""
+        h = self._halo
+        cap = (h + 1) ** 2
+        d2 = np.full(tuple(hi - lo), cap, dtype=np.int32)
+        for v in voxels:
+            a = np.maximum(v - h, lo)
+            b = np.minimum(v + h + 1, hi)
+            sq = [(np.arange(a[i], b[i]) - v[i]) ** 2 for i in range(3)]
+            cube = sq[0][:, None, None] + sq[1][None, :, None] + sq[2][None, None, :]
+            view = d2[a[0] - lo[0] : b[0] - lo[0], a[1] - lo[1] : b[1] - lo[1], a[2] - lo[2] : b[2] - lo[2]]
+            np.minimum(view, cube, out=view)
+        return np.minimum(np.sqrt(d2, dtype=np.float32) * np.float32(self.config.resolution), np.float32(self.d_max))
 
     def _clip_to_tiles(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A voxel box clipped to the tiles that overlap the mapped box."""

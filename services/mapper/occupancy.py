@@ -46,7 +46,7 @@ from common.edf import TileLayout, TileSlotMap
 
 LOGODDS_STEP = 0.05  # log-odds per int8 unit
 # Min-filter half-widths (in range-image blocks) of the footprint levels.
-_FOOTPRINT_LEVELS = (0, 1, 2, 4, 8)
+_FOOTPRINT_LEVELS = (0, 1, 2, 3, 4, 6, 8)
 _NO_BLOCK = 0  # slot of "no block yet" (pool slot 0 is never written)
 
 
