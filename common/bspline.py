@@ -280,6 +280,22 @@ class UniformBSpline:
         ctrl[i_first:i_first + new_ctrl.shape[0]] = new_ctrl
         return UniformBSpline(self.t0, self.dt, ctrl, self.degree)
 
+    def refine(self, factor: int) -> "UniformBSpline":
+        """The same curve on a knot grid ``factor`` times finer (dt / factor, same domain).
+
+        Exact: a uniform B-spline on grid dt is also one on any grid dt / m, so the least
+        squares fit of the refined control points to samples of this curve reproduces it
+        (to rounding).  The planner replans on a refined grid because the onset of a
+        change after the fixed start state is about 2-3 knot spacings."""
+        if isinstance(factor, bool) or not isinstance(factor, (int, np.integer)) or factor < 1:
+            raise ValueError(f"refinement factor must be an integer >= 1, got {factor!r}")
+        if factor == 1:
+            return self
+        n_seg = self.n_segments * int(factor)
+        dt = self.dt / factor
+        times = np.linspace(self.t0, self.t_end, n_seg * (self.degree + 1) + 1)
+        return fit_uniform(times, self(times), self.t0, dt, n_seg + self.degree, self.degree)
+
     def sample(self, n: int, nu: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """``n`` evenly spaced times over the domain and the nu-th derivative there."""
         t = np.linspace(self.t0, self.t_end, int(n))

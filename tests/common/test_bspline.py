@@ -175,3 +175,16 @@ def test_ctrl_is_read_only_copy():
     assert np.all(sp.ctrl == 0)
     with pytest.raises(ValueError):
         sp.ctrl[0, 0] = 1.0
+
+
+@pytest.mark.parametrize("factor", [1, 2, 3])
+def test_refine_is_exact(factor):
+    sp = random_spline(n_ctrl=14)
+    fine = sp.refine(factor)
+    assert fine.dt == pytest.approx(sp.dt / factor)
+    assert fine.t0 == sp.t0 and fine.t_end == pytest.approx(sp.t_end)
+    t = np.linspace(sp.t0, sp.t_end, 999)
+    for nu in range(4):
+        np.testing.assert_allclose(fine(t, nu), sp(t, nu), atol=1e-7 * (1 + np.abs(sp(t, nu)).max()))
+    with pytest.raises(ValueError, match="factor"):
+        sp.refine(0)

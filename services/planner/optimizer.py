@@ -1,0 +1,843 @@
+"""Local replanning of a quintic uniform B-spline trajectory (paper, section V).
+
+Problem
+-------
+The trajectory and the reference share one knot grid (``t0 + i * dt``).  A replan that
+may take effect from time ``t_now`` (the caller adds the expected optimization latency):
+
+* starts at the first knot ``t_s >= t_now`` (knot index ``s``).  The vehicle's state
+  (position ... snap) at a knot depends on the 5 control points ``s .. s+4``; those and
+  every earlier one are **fixed**, so the new trajectory equals the old one on
+  ``[t0, t_s]`` and is C4 there -- the vehicle's state stays continuous whenever the new
+  trajectory arrives before ``t_s``;
+* frees control points ``a = s+5 .. b``.  ``b`` is chosen so the horizon covers the
+  target time: the guidance point's arrival time (its distance from the vehicle at the
+  current speed; the operator sets that distance to speed x t_pred) and the end of any
+  collision of the current trajectory ahead, plus ``rejoin_spacings`` knot spacings;
+  the control points after ``b`` stay as they were (the reference, unless an earlier
+  replan changed them), which is where the new span rejoins;
+* minimises ``L_hg + L_col + L_ref + L_smooth + L_fea`` (common.costs) over the free
+  points, each bounded to a box of half-width ``box`` m around its initial value (the
+  *feasible domain* of paper VI-E);  ``L_hg`` acts at ``t_hg``, ``L_ref`` at the horizon's
+  end ``t_e`` (the Greville time of control point ``b``);
+* checks the new span against the distance field at ``check_spacing`` m; a sample
+  closer than ``epsilon`` triggers a retry (collision weight x ``retry_col_factor``, box
+  x ``retry_box_factor``), at most ``max_retries`` times; then the status is
+  ``infeasible`` and the returned trajectory is the *unchanged* input.
+
+Why guidance converges faster (paper VI-E) and how the comparison is kept honest
+--------------------------------------------------------------------------------
+``w_hg`` is an order of magnitude above ``w_ref``: with a guidance point the gradient
+is dominated by one strong, consistent pull, the free control points run along it until
+they reach the edge of the feasible box, where the bound is active and the KKT
+conditions hold at once -- the solver stops after a few long steps.  Without guidance
+the optimum lies *inside* the box, at the balance of the weaker, ill-conditioned
+reference / smoothness / collision terms, and MMA approaches it with many short
+conservative steps.  Both modes solve the identical problem except for ``L_hg``:
+same free control points and horizon (computed from the guidance point in both modes
+when one is given), same initial point (the current trajectory), same box, same
+tolerances and evaluation cap, same check and retries.
+
+``iterations`` counts accepted iterates (evaluations that improved the best objective),
+which for MMA/CCSAQ are the outer iterations; ``evaluations`` counts every
+objective+gradient evaluation.  ``opt_ms`` is the wall time of the whole call (set-up,
+solve, check and retries), ``solve_ms`` the NLopt part only.
+"""
+from __future__ import annotations
+
+import enum
+import math
+import time
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import nlopt
+import numpy as np
+
+from common.bspline import UniformBSpline, collocation_matrix, segment_weights, smoothness_matrix
+from common.costs import (CostWeights, collision_samples, feasibility_samples, split_quadratic)
+
+try:  # compiled kernels: optional, the numpy path gives the same numbers (tested)
+    import numba
+except ImportError:  # pragma: no cover - numba is a declared dependency
+    numba = None
+
+
+class Mode(str, enum.Enum):
+    """Replanning mode: ``htp`` uses the guidance term, ``non_hg`` is the same without it."""
+
+    HTP = "htp"
+    NON_HG = "non_hg"
+
+
+class Algorithm(str, enum.Enum):
+    """NLopt gradient algorithms that accept bound constraints."""
+
+    MMA = "mma"        # method of moving asymptotes (the paper's choice)
+    LBFGS = "lbfgs"
+    SLSQP = "slsqp"
+    CCSAQ = "ccsaq"
+
+    @property
+    def nlopt_id(self) -> int:
+        return {"mma": nlopt.LD_MMA, "lbfgs": nlopt.LD_LBFGS, "slsqp": nlopt.LD_SLSQP,
+                "ccsaq": nlopt.LD_CCSAQ}[self.value]
+
+
+class ReplanStatus(str, enum.Enum):
+    """Outcome of a replan; values are the wire status strings (DESIGN.md, replan reply)."""
+
+    OK = "ok"                    # new trajectory, checked collision-free
+    INFEASIBLE = "infeasible"    # no collision-free solution within the retries
+    NO_STATE = "no_state"        # (planner core) no vehicle state yet
+    NO_MAP = "no_map"            # (planner core) no distance field yet
+    BUSY = "busy"                # (planner core) a replan is already running
+
+
+@dataclass(frozen=True)
+class ReplanConfig:
+    """Parameters of the local replan.  Defaults: paper values where it gives them."""
+
+    weights: CostWeights = field(default_factory=CostWeights)
+    epsilon: float = 0.25            # m, safety threshold of the collision check (paper VI-A)
+    epsilon_margin: float = 0.10     # m added to epsilon inside the cost: the penalty's optimum
+    #                                  sits slightly inside its threshold, the check must not
+    max_speed: float = 10.0          # m/s, vehicle limit
+    max_accel: float = 10.0          # m/s^2, vehicle limit
+    feasibility_fraction: float = 0.9  # L_fea acts beyond this fraction of the limits (paper V-C-4)
+    algorithm: Algorithm = Algorithm.MMA
+    samples_per_segment: int = 10    # collision / feasibility samples per knot interval (eq. 12)
+    box: float = 1.5                 # m, half-width of the feasible domain per control point
+    min_free: int = 3                # free control points at least
+    max_free: int = 8                # and at most (bounds the problem size)
+    rejoin_spacings: float = 1.0     # knot spacings of horizon beyond the target time
+    min_guidance_lead: float = 2.0   # knot spacings: earliest guidance time after t_s
+    lookahead_s: float = 2.5         # s scanned ahead of t_s for collisions when choosing the horizon
+    ftol_rel: float = 1e-4           # NLopt relative objective tolerance
+    xtol_abs: float = 1e-3           # m, NLopt control-point step tolerance
+    maxeval: int = 400               # NLopt evaluation cap per attempt
+    max_retries: int = 3             # extra attempts after a failed collision check
+    retry_col_factor: float = 4.0    # collision weight multiplier per retry
+    retry_box_factor: float = 1.5    # box multiplier per retry
+    check_spacing: float = 0.05      # m, spacing of the post-check samples (the EDF grid)
+    use_compiled: bool = True        # numba kernels for TiledEdf fields (same numbers as numpy)
+
+    def __post_init__(self):
+        object.__setattr__(self, "algorithm", Algorithm(self.algorithm))
+        positive = ("epsilon", "max_speed", "max_accel", "feasibility_fraction", "box", "ftol_rel", "xtol_abs",
+                    "check_spacing", "retry_col_factor", "retry_box_factor", "lookahead_s")
+        for name in positive:
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"ReplanConfig.{name} must be a positive number, got {v!r}")
+        if not (0 <= self.epsilon_margin < 1.0):
+            raise ValueError(f"ReplanConfig.epsilon_margin must be in [0, 1) m, got {self.epsilon_margin!r}")
+        if not (1 <= self.min_free <= self.max_free):
+            raise ValueError(f"ReplanConfig: need 1 <= min_free <= max_free, got {self.min_free}, {self.max_free}")
+        if self.samples_per_segment < 2 or self.maxeval < 1 or self.max_retries < 0:
+            raise ValueError("ReplanConfig: samples_per_segment >= 2, maxeval >= 1, max_retries >= 0 required")
+
+
+@dataclass(frozen=True, eq=False)
+class ReplanResult:
+    """Result of :func:`replan`.  ``trajectory``: the new one (the input unchanged unless
+    ``status`` is OK); ``segment``: (first, last) free control point index; ``costs``: the
+    terms at the solution (keys hg, col, ref, smooth, fea, total) with the weights of the
+    last attempt; ``min_clearance``: smallest EDF distance on the checked span, m."""
+
+    status: ReplanStatus
+    trajectory: UniformBSpline
+    segment: tuple[int, int]
+    iterations: int
+    evaluations: int
+    opt_ms: float
+    solve_ms: float
+    costs: dict
+    attempts: int
+    min_clearance: float
+    t_start: float
+    t_guidance: float | None
+    t_end: float
+    message: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.status is ReplanStatus.OK
+
+
+# --------------------------------------------------------------------------- compiled kernels
+# Profiling (BENCHMARKS.md, "Planner") showed the objective's cost was ~70 % the EDF query:
+# TiledEdf.query is ~50 numpy operations on (N, 8, 3) arrays, dominated by per-call
+# overhead for the ~100 samples of a replan.  A compiled kernel doing the same trilinear
+# lookup on the TiledEdf's pool, plus the sample terms, is >10x faster per evaluation.
+# It reads TiledEdf's pool and slot map (see _tiled_arrays); any other distance field,
+# or a TiledEdf whose internals changed, takes the numpy path through ``edf.query``.
+
+def _tiled_arrays(edf):
+    """(pool (K,T,T,T) u16, slot map (X,Y,Z) i32, slot lo (3,) i64, default slot, origin (3,),
+    1/resolution, tile size, scale) of a TiledEdf, or None when unavailable."""
+    try:
+        slots = edf._slots
+        arrays = (np.ascontiguousarray(edf._pool), np.ascontiguousarray(slots.map, dtype=np.int32),
+                  np.asarray(slots.lo, dtype=np.int64), int(slots.default),
+                  np.asarray(edf.layout.origin_array, dtype=np.float64), 1.0 / float(edf.layout.resolution),
+                  int(edf.layout.tile_size), float(edf._scale))
+    except (AttributeError, TypeError, ValueError):
+        return None
+    if arrays[0].ndim != 4 or arrays[1].ndim != 3 or arrays[0].dtype != np.uint16:
+        return None
+    return arrays
+
+
+def _njit(fn, inline: bool = False):
+    # helpers are inlined: a call that passes arrays costs reference-count traffic per call
+    if numba is None:
+        return None
+    return numba.njit(cache=True, nogil=True, inline="always" if inline else "never")(fn)
+
+
+def _voxel_py(ix, iy, iz, pool, slot_map, slot_lo, slot_default, tile, scale):
+    """Distance sample of global voxel (ix, iy, iz) through the tile slot map."""
+    tx = ix // tile
+    ty = iy // tile
+    tz = iz // tile
+    cx = tx - slot_lo[0]
+    cy = ty - slot_lo[1]
+    cz = tz - slot_lo[2]
+    if 0 <= cx < slot_map.shape[0] and 0 <= cy < slot_map.shape[1] and 0 <= cz < slot_map.shape[2]:
+        slot = slot_map[cx, cy, cz]
+    else:
+        slot = slot_default
+    return pool[slot, ix - tx * tile, iy - ty * tile, iz - tz * tile] * scale
+
+
+_voxel = _njit(_voxel_py, inline=True)
+
+
+def _trilinear_py(p0, p1, p2, pool, slot_map, slot_lo, slot_default, origin, inv_res, tile, scale, out, k):
+    """Distance at one point, gradient into out[k, :], exactly as TiledEdf.query (voxel
+    samples at voxel centres; interpolate along z, then y, then x)."""
+    c0 = (p0 - origin[0]) * inv_res - 0.5
+    c1 = (p1 - origin[1]) * inv_res - 0.5
+    c2 = (p2 - origin[2]) * inv_res - 0.5
+    b0 = math.floor(c0)
+    b1 = math.floor(c1)
+    b2 = math.floor(c2)
+    fx = c0 - b0
+    fy = c1 - b1
+    fz = c2 - b2
+    i0 = int(b0)
+    i1 = int(b1)
+    i2 = int(b2)
+    v0 = _voxel(i0, i1, i2, pool, slot_map, slot_lo, slot_default, tile, scale)
+    v1 = _voxel(i0, i1, i2 + 1, pool, slot_map, slot_lo, slot_default, tile, scale)
+    v2 = _voxel(i0, i1 + 1, i2, pool, slot_map, slot_lo, slot_default, tile, scale)
+    v3 = _voxel(i0, i1 + 1, i2 + 1, pool, slot_map, slot_lo, slot_default, tile, scale)
+    v4 = _voxel(i0 + 1, i1, i2, pool, slot_map, slot_lo, slot_default, tile, scale)
+    v5 = _voxel(i0 + 1, i1, i2 + 1, pool, slot_map, slot_lo, slot_default, tile, scale)
+    v6 = _voxel(i0 + 1, i1 + 1, i2, pool, slot_map, slot_lo, slot_default, tile, scale)
+    v7 = _voxel(i0 + 1, i1 + 1, i2 + 1, pool, slot_map, slot_lo, slot_default, tile, scale)
+    gx = 1.0 - fx
+    gy = 1.0 - fy
+    gz = 1.0 - fz
+    v00 = v0 * gz + v1 * fz
+    v01 = v2 * gz + v3 * fz
+    v10 = v4 * gz + v5 * fz
+    v11 = v6 * gz + v7 * fz
+    w0 = v00 * gy + v01 * fy
+    w1 = v10 * gy + v11 * fy
+    out[k, 0] = (w1 - w0) * inv_res
+    out[k, 1] = ((v01 - v00) * gx + (v11 - v10) * fx) * inv_res
+    out[k, 2] = (((v1 - v0) * gy + (v3 - v2) * fy) * gx + ((v5 - v4) * gy + (v7 - v6) * fy) * fx) * inv_res
+    return w0 * gx + w1 * fx
+
+
+_trilinear = _njit(_trilinear_py, inline=True)
+
+
+def _query_py(points, pool, slot_map, slot_lo, slot_default, origin, inv_res, tile, scale):
+    n = points.shape[0]
+    d = np.empty(n)
+    g = np.empty((n, 3))
+    for k in range(n):
+        d[k] = _trilinear(points[k, 0], points[k, 1], points[k, 2], pool, slot_map, slot_lo, slot_default,
+                          origin, inv_res, tile, scale, g, k)
+    return d, g
+
+
+_query_kernel = _njit(_query_py)
+
+
+def _objective_py(x, h, b, c, basis, offset, m, pool, slot_map, slot_lo, slot_default, origin, inv_res, tile,
+                  scale, eps, w_col, v_lim2, a_lim2, w_fea, grad, parts):
+    """Whole objective at free control points x (F, 3): merged quadratic + collision and
+    feasibility over the m samples; writes the gradient (F, 3) into ``grad`` and the
+    collision and feasibility values into ``parts`` (2,)."""
+    nf = x.shape[0]
+    f = c
+    for i in range(nf):
+        for e in range(3):
+            hx = 0.0
+            for j in range(nf):
+                hx += h[i, j] * x[j, e]
+            f += x[i, e] * (hx + 2.0 * b[i, e])
+            grad[i, e] = 2.0 * (hx + b[i, e])
+    col = 0.0
+    fea = 0.0
+    gd = np.empty((1, 3))
+    pos = np.empty(3)
+    vel = np.empty(3)
+    acc = np.empty(3)
+    gp = np.empty(3)
+    gv = np.empty(3)
+    ga = np.empty(3)
+    for k in range(m):
+        for e in range(3):
+            sp = offset[k, e]
+            sv = offset[m + k, e]
+            sa = offset[2 * m + k, e]
+            for j in range(nf):
+                sp += basis[k, j] * x[j, e]
+                sv += basis[m + k, j] * x[j, e]
+                sa += basis[2 * m + k, j] * x[j, e]
+            pos[e] = sp
+            vel[e] = sv
+            acc[e] = sa
+        v2 = vel[0] * vel[0] + vel[1] * vel[1] + vel[2] * vel[2]
+        a2 = acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]
+        active = False
+        for e in range(3):
+            gp[e] = 0.0
+            gv[e] = 0.0
+            ga[e] = 0.0
+        d = _trilinear(pos[0], pos[1], pos[2], pool, slot_map, slot_lo, slot_default, origin, inv_res, tile,
+                       scale, gd, 0)
+        if d < eps:
+            active = True
+            short = d - eps
+            speed = math.sqrt(v2)
+            wg = w_col * short * short / (2.0 * eps)
+            f += wg * speed
+            col += wg * speed
+            kp = w_col * short / eps * speed
+            kv = wg / max(speed, 1e-6)
+            for e in range(3):
+                gp[e] = kp * gd[0, e]
+                gv[e] = kv * vel[e]
+        ev = v2 - v_lim2
+        if ev > 0.0:
+            active = True
+            f += w_fea * ev * ev * ev
+            fea += w_fea * ev * ev * ev
+            for e in range(3):
+                gv[e] += 6.0 * w_fea * ev * ev * vel[e]
+        ea = a2 - a_lim2
+        if ea > 0.0:
+            active = True
+            f += w_fea * ea * ea * ea
+            fea += w_fea * ea * ea * ea
+            for e in range(3):
+                ga[e] = 6.0 * w_fea * ea * ea * acc[e]
+        if active:
+            for j in range(nf):
+                bp = basis[k, j]
+                bv = basis[m + k, j]
+                ba = basis[2 * m + k, j]
+                if bp != 0.0 or bv != 0.0 or ba != 0.0:
+                    for e in range(3):
+                        grad[j, e] += bp * gp[e] + bv * gv[e] + ba * ga[e]
+    parts[0] = col
+    parts[1] = fea
+    return f
+
+
+_objective_kernel = _njit(_objective_py)
+
+
+class _FieldQuery:
+    """``query(points) -> (dist, grad)`` through the compiled kernel when the field is a
+    TiledEdf (and numba is available), else through ``edf.query``."""
+
+    def __init__(self, edf, use_kernel: bool = True):
+        self.edf = edf
+        self.arrays = _tiled_arrays(edf) if (use_kernel and numba is not None) else None
+
+    @property
+    def compiled(self) -> bool:
+        return self.arrays is not None
+
+    def __call__(self, points: np.ndarray):
+        if self.arrays is None:
+            return self.edf.query(points)
+        return _query_kernel(np.ascontiguousarray(points, dtype=np.float64), *self.arrays)
+
+
+# --------------------------------------------------------------------------- problem set-up
+@dataclass(eq=False)
+class _Problem:
+    """Everything constant during one solve: affine sample maps, quadratic smoothness form,
+    end-point rows, targets.  Shapes: F free points, M samples, window of L control points."""
+
+    x0: np.ndarray            # (F, 3) initial free control points
+    basis: np.ndarray         # (3M, F): rows of position, velocity, acceleration samples
+    offset: np.ndarray        # (3M, 3)
+    n_samples: int            # M
+    dt_sample: float          # s
+    quad_a: np.ndarray        # (F, F) smoothness, weights included
+    quad_b: np.ndarray        # (F, 3)
+    quad_c: float
+    hg_row: np.ndarray | None  # (F,) position row at t_hg
+    hg_off: np.ndarray | None  # (3,)
+    p_hg: np.ndarray | None
+    ref_rows: np.ndarray      # (2, F): position and velocity rows at t_e
+    ref_off: np.ndarray       # (2, 3)
+    ref_target: np.ndarray    # (2, 3): reference position and velocity at t_e
+
+
+def _first_knot_at_or_after(traj: UniformBSpline, t: float) -> int:
+    k = math.ceil((t - traj.t0) / traj.dt - 1e-9)
+    return max(k, 0)
+
+
+def _scan_ahead(traj: UniformBSpline, field, t_now: float, t_s: float, t_limit: float, lookahead_s: float,
+                threshold: float, guidance_distance: float | None, per_spacing: int = 16):
+    """One pass over the current trajectory from ``t_now`` to ``t_limit`` (``per_spacing``
+    samples per knot spacing): the arrival time at path length ``guidance_distance`` m
+    (None without guidance) and the last time in [t_s, t_s + lookahead_s] closer than
+    ``threshold`` m to an obstacle (None when it never is)."""
+    t_limit = min(t_limit, traj.t_end)
+    n = max(2, int(math.ceil((t_limit - t_now) / traj.dt * per_spacing)) + 1)
+    t = np.linspace(t_now, t_limit, n)
+    t_arrive = None
+    if guidance_distance is not None:
+        speed = np.sqrt(np.sum(traj(t, 1) ** 2, axis=1))
+        length = np.concatenate([[0.0], np.cumsum((speed[1:] + speed[:-1]) * (0.5 * (t[1] - t[0])))])
+        t_arrive = float(t[min(int(np.searchsorted(length, guidance_distance)), n - 1)])
+    scan = (t >= t_s) & (t <= t_s + lookahead_s)
+    t_col = None
+    if scan.any():
+        d, _ = field(traj(t[scan]))
+        hit = np.flatnonzero(d < threshold)
+        if hit.size:
+            t_col = float(t[scan][hit[-1]])
+    return t_arrive, t_col
+
+
+def _max_speed(traj: UniformBSpline, t_a: float, t_b: float) -> float:
+    t = np.linspace(t_a, t_b, 33)
+    return max(float(np.linalg.norm(traj(t, 1), axis=1).max()), 0.1)
+
+
+def _check_inputs(traj, reference, edf, t_now, mode, guidance) -> tuple[Mode, np.ndarray | None]:
+    if not isinstance(traj, UniformBSpline) or not isinstance(reference, UniformBSpline):
+        raise ValueError("replan: trajectory and reference must be UniformBSpline instances")
+    if traj.degree != reference.degree or not math.isclose(traj.dt, reference.dt, rel_tol=1e-9):
+        raise ValueError(f"replan: trajectory (degree {traj.degree}, dt {traj.dt:.6g} s) and reference "
+                         f"(degree {reference.degree}, dt {reference.dt:.6g} s) must share degree and knot spacing")
+    shift = (traj.t0 - reference.t0) / traj.dt
+    if abs(shift - round(shift)) > 1e-6:
+        raise ValueError("replan: trajectory and reference knots are not aligned")
+    if edf is None or not hasattr(edf, "query"):
+        raise ValueError("replan: no distance field (need an object with .query(points) -> (dist, grad))")
+    if not (isinstance(t_now, (int, float, np.floating)) and math.isfinite(t_now)):
+        raise ValueError(f"replan: t_now must be a finite time, got {t_now!r}")
+    if not (traj.t0 <= t_now <= traj.t_end):
+        raise ValueError(f"replan: time {t_now:.6g} s outside the trajectory's domain "
+                         f"[{traj.t0:.6g}, {traj.t_end:.6g}] s")
+    try:
+        mode = Mode(mode)
+    except ValueError:
+        raise ValueError(f"replan: mode must be 'htp' or 'non_hg', got {mode!r}") from None
+    if guidance is not None:
+        guidance = np.asarray(guidance, dtype=float)
+        if guidance.shape != (3,) or not np.all(np.isfinite(guidance)):
+            raise ValueError(f"replan: guidance must be a finite point (3,) m, got {guidance!r}")
+    return mode, guidance
+
+
+@lru_cache(maxsize=64)
+def _window_matrices(n_w: int, n_free: int, first_free: int, samples: int, degree: int, dt: float,
+                     w_acc: float, w_jerk: float):
+    """Constant matrices of a window of ``n_w`` control points (``n_w - degree`` segments)
+    whose points ``first_free .. first_free + n_free - 1`` are free.  They depend only on
+    the window's shape, so they are computed once and reused by every replan:
+    sample rows (3M, n_w) of position, velocity and acceleration at ``samples`` midpoints
+    per segment, split into free / fixed columns, and the smoothness form split likewise."""
+    n_seg = n_w - degree
+    u = (np.arange(samples) + 0.5) / samples
+    t_local = (np.arange(n_seg)[:, None] + u).ravel() * dt
+    rows = np.vstack([collocation_matrix(t_local, 0.0, dt, n_w, degree, nu) for nu in (0, 1, 2)])
+    free = np.zeros(n_w, bool)
+    free[first_free:first_free + n_free] = True
+    a_full = (w_acc * smoothness_matrix(2, n_w, degree, dt) + w_jerk * smoothness_matrix(3, n_w, degree, dt))
+    out = (np.ascontiguousarray(rows[:, free]), np.ascontiguousarray(rows[:, ~free]), free,
+           np.ascontiguousarray(a_full[np.ix_(free, free)]), a_full[np.ix_(free, ~free)],
+           a_full[np.ix_(~free, ~free)], t_local.size)
+    for arr in out:
+        if isinstance(arr, np.ndarray):
+            arr.setflags(write=False)
+    return out
+
+
+def _row_at(t_local: float, n_w: int, degree: int, dt: float, nu: int) -> np.ndarray:
+    """Collocation row (n_w,) of the nu-th derivative at window-local time t_local."""
+    n_seg = n_w - degree
+    x = t_local / dt
+    seg = min(max(int(math.floor(x)), 0), n_seg - 1)
+    row = np.zeros(n_w)
+    row[seg:seg + degree + 1] = segment_weights(np.array(x - seg), degree, dt, nu)
+    return row
+
+
+@lru_cache(maxsize=64)
+def _segment_rows(per_segment: int, degree: int, nu: int) -> np.ndarray:
+    """Weights (per_segment + 1, k+1) of one segment's control points at evenly spaced u
+    in [0, 1] (both ends), for the nu-th u-derivative (divide by dt^nu for time)."""
+    u = np.linspace(0.0, 1.0, per_segment + 1)
+    rows = segment_weights(u, degree, 1.0, nu)
+    rows.setflags(write=False)
+    return rows
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """Where and what a replan optimizes: free control points ``a .. b``, replan start
+    ``t_s`` (knot s), guidance time, horizon end ``t_e``, and the span (t_a, t_b) the free
+    points change."""
+
+    s: int
+    a: int
+    b: int
+    t_s: float
+    t_hg: float | None
+    t_e: float
+    span: tuple[float, float]
+
+
+def _plan_horizon(traj: UniformBSpline, field, t_now: float, guidance: np.ndarray | None,
+                  config: ReplanConfig) -> _Plan:
+    k = traj.degree
+    s = _first_knot_at_or_after(traj, t_now)
+    a = s + k
+    n = traj.n_ctrl
+    if a + config.min_free - 1 > n - 1:
+        raise ValueError(f"replan: time {t_now:.6g} s is too close to the trajectory's end "
+                         f"({traj.t_end:.6g} s) to free {config.min_free} control points")
+    t_s = traj.t0 + s * traj.dt
+    eps_cost = config.epsilon + config.epsilon_margin
+    targets = [t_s + config.min_guidance_lead * traj.dt]
+    distance = None if guidance is None else float(np.linalg.norm(guidance - traj(t_now)))
+    t_hg, t_col = _scan_ahead(traj, field, t_now, t_s, t_s + max(config.lookahead_s, (config.max_free + 3) * traj.dt),
+                              config.lookahead_s, eps_cost, distance)
+    if t_hg is not None:
+        t_hg = min(max(t_hg, t_s + config.min_guidance_lead * traj.dt), traj.t_end)
+        targets.append(t_hg)
+    if t_col is not None:
+        targets.append(t_col)
+    t_target = max(targets) + config.rejoin_spacings * traj.dt
+    # Greville time of control point i is t0 + (i - (k-1)/2) dt: the first one at or after t_target
+    b = int(math.ceil((t_target - traj.t0) / traj.dt + (k - 1) / 2.0 - 1e-9))
+    b = min(max(b, a + config.min_free - 1), a + config.max_free - 1, n - 1)
+    greville_b = traj.t0 + (b - (k - 1) / 2.0) * traj.dt
+    if t_hg is not None:
+        t_hg = min(t_hg, greville_b)
+    t_e = float(min(max(greville_b, t_s), traj.t_end))
+    seg_b = min(b, traj.n_segments - 1)
+    return _Plan(s, a, b, t_s, t_hg, t_e, (t_s, traj.t0 + (seg_b + 1) * traj.dt))
+
+
+def _build_problem(traj: UniformBSpline, reference: UniformBSpline, plan: _Plan, mode: Mode,
+                   guidance: np.ndarray | None, config: ReplanConfig, weights: CostWeights) -> _Problem:
+    """Precompute the constant parts of the objective for ``plan``."""
+    k = traj.degree
+    seg_b = min(plan.b, traj.n_segments - 1)
+    w0, w1 = plan.s, seg_b + k            # window: every control point shaping segments s .. seg_b
+    n_w = w1 - w0 + 1
+    n_free = plan.b - plan.a + 1
+    basis, rows_fixed, free, a_ff, a_fc, a_cc, m = _window_matrices(
+        n_w, n_free, plan.a - w0, config.samples_per_segment, k, traj.dt, weights.acc, weights.jerk)
+    ctrl_w = traj.ctrl[w0:w1 + 1]
+    c_fixed = ctrl_w[~free]
+    offset = rows_fixed @ c_fixed
+    quad_b = a_fc @ c_fixed
+    quad_c = float(np.sum(c_fixed * (a_cc @ c_fixed)))
+
+    def row(t, nu):
+        r = _row_at(t - (traj.t0 + w0 * traj.dt), n_w, k, traj.dt, nu)
+        return r[free], r[~free] @ c_fixed
+
+    if mode is Mode.HTP and guidance is not None:
+        hg_row, hg_off = row(plan.t_hg, 0)
+        p_hg = guidance
+    else:
+        hg_row = hg_off = p_hg = None
+    rp, op = row(plan.t_e, 0)
+    rv, ov = row(plan.t_e, 1)
+    ref_target = np.stack([reference(plan.t_e), reference(plan.t_e, 1)])
+    return _Problem(x0=np.array(ctrl_w[free]), basis=basis, offset=offset, n_samples=m,
+                    dt_sample=traj.dt / config.samples_per_segment, quad_a=a_ff, quad_b=quad_b, quad_c=quad_c,
+                    hg_row=hg_row, hg_off=hg_off, p_hg=p_hg, ref_rows=np.stack([rp, rv]),
+                    ref_off=np.stack([op, ov]), ref_target=ref_target)
+
+
+LIPSCHITZ = math.sqrt(3.0)  # bound on |grad| of a trilinear interpolant of a 1-Lipschitz grid
+
+
+class _Objective:
+    """Fused objective.  The guidance, reference and smoothness terms are quadratic in the
+    free control points and are merged into one quadratic form at set-up; collision and
+    feasibility act on samples (one stacked product gives positions, velocities and
+    accelerations; one transposed product maps their gradients back).
+
+    Distance queries are skipped where they provably cannot matter: the field is
+    Lipschitz (|grad d| <= sqrt(3) for the trilinear interpolant of a distance grid), so a
+    sample queried at p_q with distance d_q cannot come within eps of an obstacle while
+    sqrt(3) |p - p_q| < d_q - eps, and its collision cost and gradient are exactly zero.
+    Only samples that moved far enough, or are near an obstacle, are re-queried.
+    """
+
+    def __init__(self, problem: _Problem, field: "_FieldQuery", config: ReplanConfig, weights: CostWeights):
+        self.p = problem
+        self.field = field
+        self.edf = field.edf
+        self.w = weights
+        self.eps = config.epsilon + config.epsilon_margin
+        self.v_lim2 = (config.feasibility_fraction * config.max_speed) ** 2
+        self.a_lim2 = (config.feasibility_fraction * config.max_accel) ** 2
+        self.evaluations = 0
+        self.iterations = 0
+        self.queries = 0
+        self.best_f = math.inf
+        self.best_x = problem.x0.ravel().copy()
+        # merged quadratic: smoothness + sum_i w_i |r_i X + o_i - y_i|^2 over end-point rows
+        rows, offs, targets, wts = [problem.ref_rows[0], problem.ref_rows[1]], \
+            [problem.ref_off[0], problem.ref_off[1]], [problem.ref_target[0], problem.ref_target[1]], \
+            [weights.ref_p, weights.ref_v]
+        if problem.hg_row is not None:
+            rows.append(problem.hg_row)
+            offs.append(problem.hg_off)
+            targets.append(problem.p_hg)
+            wts.append(weights.hg)
+        r = np.array(rows)                        # (E, F)
+        e0 = np.array(offs) - np.array(targets)   # (E, 3)
+        wv = np.array(wts)[:, None]
+        self.h = problem.quad_a + r.T @ (wv * r)
+        self.b = problem.quad_b + r.T @ (wv * e0)
+        self.c = problem.quad_c + float(np.sum(wv * e0 * e0))
+        m = problem.n_samples
+        self.basis = problem.basis
+        self.basis_t = np.ascontiguousarray(problem.basis.T)
+        self.offset = problem.offset
+        self.m = m
+        self.w_col = weights.col * problem.dt_sample
+        self.w_fea = weights.fea * problem.dt_sample
+        self.g_s = np.zeros((3 * m, 3))
+        self.compiled = field.compiled
+        if self.compiled:
+            self.h = np.ascontiguousarray(self.h)
+            self.b = np.ascontiguousarray(self.b)
+            self.basis = np.ascontiguousarray(self.basis)
+            self.offset = np.ascontiguousarray(self.offset)
+            self.grad_buf = np.zeros((problem.x0.shape[0], 3))
+            self.parts = np.zeros(2)
+            self.kernel_tail = field.arrays + (self.eps, self.w_col, self.v_lim2, self.a_lim2, self.w_fea,
+                                               self.grad_buf, self.parts)
+        else:
+            pos0 = (problem.basis[:m] @ problem.x0 + problem.offset[:m])
+            d0, _ = field(pos0)
+            self.queries += 1
+            self.q_pos = pos0.copy()
+            self.q_d = np.asarray(d0, dtype=float).copy()
+
+    def __call__(self, x: np.ndarray, grad: np.ndarray) -> float:
+        if self.compiled:
+            f = _objective_kernel(x.reshape(-1, 3), self.h, self.b, self.c, self.basis, self.offset, self.m,
+                                  *self.kernel_tail)
+            self.evaluations += 1
+            if f < self.best_f:
+                self.best_f = f
+                self.best_x = x.copy()
+                self.iterations += 1
+            if grad.size:
+                grad[:] = self.grad_buf.ravel()
+            return f
+        return self.evaluate_numpy(x, grad)
+
+    def evaluate_numpy(self, x: np.ndarray, grad: np.ndarray) -> float:
+        """The same objective in numpy (fallback for fields other than TiledEdf)."""
+        xm = x.reshape(-1, 3)
+        hx = self.h @ xm
+        f = float(np.sum(xm * (hx + 2.0 * self.b))) + self.c
+        g = 2.0 * (hx + self.b)
+        s = self.basis @ xm + self.offset
+        m = self.m
+        pos, vel, acc = s[:m], s[m:2 * m], s[2 * m:]
+        g_s = None
+        # collision (eq. 12-13) on the samples that may be near an obstacle
+        delta = pos - self.q_pos
+        moved2 = np.einsum("ij,ij->i", delta, delta)
+        slack = self.q_d - self.eps
+        need = (slack <= 0.0) | (3.0 * moved2 >= slack * slack)
+        if need.any():
+            idx = np.flatnonzero(need)
+            d, gd = self.field(pos[idx])
+            self.queries += 1
+            self.q_pos[idx] = pos[idx]
+            self.q_d[idx] = d
+            near = d < self.eps
+            if near.any():
+                k = idx[near]
+                short = d[near] - self.eps
+                v = vel[k]
+                speed = np.sqrt(np.einsum("ij,ij->i", v, v))
+                wg = self.w_col * short * short / (2.0 * self.eps)
+                f += float(np.sum(wg * speed))
+                g_s = self.g_s
+                g_s.fill(0.0)
+                g_s[k] = (self.w_col * short / self.eps * speed)[:, None] * gd[near]
+                g_s[m + k] = (wg / np.maximum(speed, 1e-6))[:, None] * v
+        # feasibility (eq. 11): cubic hinge on squared speed and acceleration
+        ev = np.einsum("ij,ij->i", vel, vel) - self.v_lim2
+        ea = np.einsum("ij,ij->i", acc, acc) - self.a_lim2
+        if ev.max() > 0.0 or ea.max() > 0.0:
+            if g_s is None:
+                g_s = self.g_s
+                g_s.fill(0.0)
+            ev = np.maximum(ev, 0.0)
+            ea = np.maximum(ea, 0.0)
+            f += self.w_fea * float(np.sum(ev ** 3) + np.sum(ea ** 3))
+            g_s[m:2 * m] += (6.0 * self.w_fea * ev * ev)[:, None] * vel
+            g_s[2 * m:] += (6.0 * self.w_fea * ea * ea)[:, None] * acc
+        if g_s is not None:
+            g += self.basis_t @ g_s
+        self.evaluations += 1
+        if f < self.best_f:
+            self.best_f = f
+            self.best_x = x.copy()
+            self.iterations += 1
+        if grad.size:
+            grad[:] = g.ravel()
+        return f
+
+    def terms(self, x: np.ndarray) -> dict:
+        """Every term's value at x (keys hg, col, ref, smooth, fea, total)."""
+        p, w = self.p, self.w
+        xm = x.reshape(-1, 3)
+        if self.compiled:
+            total = self(x, np.empty(0))
+            self.evaluations -= 1   # reporting, not an optimizer evaluation
+            f_col, f_fea = float(self.parts[0]), float(self.parts[1])
+        else:
+            s = p.basis @ xm + p.offset
+            m = p.n_samples
+            pos, vel, acc = s[:m], s[m:2 * m], s[2 * m:]
+            f_col = collision_samples(pos, vel, self.edf, self.eps, w.col, p.dt_sample, query=self.field(pos))[0]
+            f_fea = feasibility_samples(vel, acc, math.sqrt(self.v_lim2), math.sqrt(self.a_lim2), w.fea,
+                                        p.dt_sample)[0]
+        f_smooth = float(np.sum(xm * (p.quad_a @ xm)) + 2.0 * np.sum(xm * p.quad_b) + p.quad_c)
+        e = p.ref_rows @ xm + p.ref_off - p.ref_target
+        f_ref = float(w.ref_p * (e[0] @ e[0]) + w.ref_v * (e[1] @ e[1]))
+        f_hg = 0.0
+        if p.hg_row is not None:
+            r = p.hg_row @ xm + p.hg_off - p.p_hg
+            f_hg = float(w.hg * (r @ r))
+        costs = {"hg": f_hg, "col": f_col, "ref": f_ref, "smooth": f_smooth, "fea": f_fea}
+        costs["total"] = f_hg + f_col + f_ref + f_smooth + f_fea
+        return costs
+
+
+def _solve(problem: _Problem, edf, config: ReplanConfig, weights: CostWeights, box: float):
+    obj = _Objective(problem, edf, config, weights)
+    x0 = problem.x0.ravel()
+    opt = nlopt.opt(config.algorithm.nlopt_id, x0.size)
+    opt.set_min_objective(obj)
+    opt.set_lower_bounds(x0 - box)
+    opt.set_upper_bounds(x0 + box)
+    opt.set_ftol_rel(config.ftol_rel)
+    opt.set_xtol_abs(config.xtol_abs)
+    opt.set_maxeval(config.maxeval)
+    try:
+        opt.optimize(x0.copy())
+    except (nlopt.RoundoffLimited, RuntimeError, ValueError):
+        pass  # the best point seen so far is used; the collision check decides
+    costs = obj.terms(obj.best_x)
+    return obj.best_x.reshape(-1, 3), costs, obj
+
+
+COARSE_CHECK = 8  # samples per segment of the first check pass
+
+
+def _min_clearance(traj: UniformBSpline, field, plan: "_Plan", spacing: float, threshold: float) -> float:
+    """Smallest sampled distance to an obstacle along the span the free control points
+    change, with samples at most ``spacing`` m apart wherever it could be below ``threshold``.
+
+    Two passes: ``COARSE_CHECK`` samples per segment everywhere; a segment whose samples
+    all exceed ``threshold + sqrt(3) h / 2`` (h: largest gap between its samples; sqrt(3)
+    bounds the gradient of the interpolated field) cannot come below ``threshold`` in
+    between and is done; the others are sampled again at ``spacing``."""
+    k = traj.degree
+    seg_b = min(plan.b, traj.n_segments - 1)
+    segs = np.arange(plan.s, seg_b + 1)
+    windows = traj.ctrl[segs[:, None] + np.arange(k + 1)]                 # (S, k+1, 3)
+    pos = np.einsum("pj,sjd->spd", _segment_rows(COARSE_CHECK, k, 0), windows)       # (S, P, 3)
+    vel = np.einsum("pj,sjd->spd", _segment_rows(COARSE_CHECK, k, 1), windows) / traj.dt
+    d, _ = field(pos.reshape(-1, 3))
+    seg_min = d.reshape(pos.shape[:2]).min(axis=1)
+    # a bound on the gap: 5 % over the largest sampled speed (the speed varies little per segment)
+    gap = 1.05 * np.sqrt(np.max(np.sum(vel * vel, axis=-1), axis=1)) * traj.dt / COARSE_CHECK
+    refine = np.flatnonzero(seg_min - math.sqrt(3.0) * gap / 2.0 < threshold)
+    if refine.size:
+        per = 1 << max(3, int(math.ceil(math.log2(max(float(gap[refine].max()) * COARSE_CHECK / spacing, 1.0)))))
+        fine = np.einsum("pj,sjd->spd", _segment_rows(per, k, 0), windows[refine])
+        d_fine, _ = field(fine.reshape(-1, 3))
+        seg_min[refine] = d_fine.reshape(refine.size, -1).min(axis=1)
+    return float(seg_min.min())
+
+
+def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, mode: str | Mode,
+           guidance: np.ndarray | None, config: ReplanConfig = ReplanConfig()) -> ReplanResult:
+    """Replan the part of ``traj`` after ``t_now`` (see the module docstring).
+
+    ``traj``: current trajectory; ``reference``: the reference (same knot grid); ``edf``:
+    distance field with ``.query(points (N,3)) -> (dist (N,) m, grad (N,3))``; ``t_now`` s:
+    earliest time the change may act; ``mode``: "htp" or "non_hg"; ``guidance``: (3,) m world
+    point or None.  Raises ValueError on bad input (NaN guidance, missing field, t outside
+    the trajectory, trajectory and reference on different knots)."""
+    t_wall = time.perf_counter()
+    mode, guidance = _check_inputs(traj, reference, edf, t_now, mode, guidance)
+    edf = _FieldQuery(edf, config.use_compiled)
+    weights = config.weights
+    box = config.box
+    iterations = evaluations = 0
+    solve_s = 0.0
+    attempts = 0
+    costs: dict = {}
+    clearance = -math.inf
+    candidate = traj
+    status = ReplanStatus.INFEASIBLE
+    plan = _plan_horizon(traj, edf, t_now, guidance, config)
+    segment = (plan.a, plan.b)
+    problem = _build_problem(traj, reference, plan, mode, guidance, config, weights)
+    for attempt in range(config.max_retries + 1):
+        attempts = attempt + 1
+        t0 = time.perf_counter()
+        x, costs, obj = _solve(problem, edf, config, weights, box)
+        solve_s += time.perf_counter() - t0
+        iterations += obj.iterations
+        evaluations += obj.evaluations
+        candidate = traj.replace_ctrl(plan.a, x)
+        clearance = _min_clearance(candidate, edf, plan, config.check_spacing, config.epsilon)
+        if clearance >= config.epsilon:
+            status = ReplanStatus.OK
+            break
+        # only the collision weight changes between attempts: the problem's matrices stay
+        weights = CostWeights(**{**weights.__dict__, "col": weights.col * config.retry_col_factor})
+        box *= config.retry_box_factor
+    t_s, t_hg, t_e = plan.t_s, plan.t_hg, plan.t_e
+    message = "" if status is ReplanStatus.OK else (
+        f"no collision-free span after {attempts} attempts (clearance {clearance:.3f} m < epsilon {config.epsilon} m)")
+    return ReplanResult(status=status, trajectory=candidate if status is ReplanStatus.OK else traj,
+                        segment=segment, iterations=iterations, evaluations=evaluations,
+                        opt_ms=(time.perf_counter() - t_wall) * 1e3, solve_ms=solve_s * 1e3, costs=costs,
+                        attempts=attempts, min_clearance=clearance, t_start=t_s, t_guidance=t_hg, t_end=t_e,
+                        message=message)

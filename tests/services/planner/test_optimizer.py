@@ -1,0 +1,231 @@
+"""Local replan: continuity, avoidance, guidance, limits, HTP vs Non-HG, bad inputs."""
+import math
+
+import numpy as np
+import pytest
+
+from common.edf import TiledEdf
+from common.reference import build_reference
+from common.scenario import load_scenario
+from services.planner.optimizer import (Algorithm, Mode, ReplanConfig, ReplanStatus, _build_problem, _FieldQuery,
+                                        _Objective, _plan_horizon, replan)
+
+EPS = 0.25
+
+
+def pole_field(center_xy, radius, lo, hi, resolution=0.05, d_max=1.0):
+    """TiledEdf of a vertical pole (solid: distance 0 inside) over the box [lo, hi]."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    shape = np.ceil((hi - lo) / resolution).astype(int)
+    axes = [lo[i] + (np.arange(shape[i]) + 0.5) * resolution for i in range(3)]
+    x, y = np.meshgrid(axes[0], axes[1], indexing="ij")
+    d2 = np.clip(np.hypot(x - center_xy[0], y - center_xy[1]) - radius, 0.0, d_max)
+    dist = np.repeat(d2[:, :, None], shape[2], axis=2)
+    return TiledEdf.from_dense(dist, origin=lo, resolution=resolution, d_max=d_max)
+
+
+@pytest.fixture(scope="module")
+def course():
+    sc = load_scenario("short_course_changed")
+    ref = build_reference(sc).refine(2)  # the planner works on the reference refined x2
+    pole = sc.obstacles[0]
+    edf = pole_field(pole.center[:2], pole.radius, pole.center - [3.0, 3.0, 2.5], pole.center + [3.0, 3.0, 1.5])
+    t = np.linspace(ref.t0, ref.t_end, 20001)
+    t_pole = float(t[np.argmin(np.linalg.norm(ref(t)[:, :2] - pole.center[:2], axis=1))])
+    return sc, ref, edf, pole, t_pole
+
+
+@pytest.fixture(scope="module")
+def empty_field():
+    return TiledEdf.from_dense(np.ones((8, 8, 8), np.float32), origin=(-100, -100, -100), d_max=1.0)
+
+
+def guidance_beside(ref, pole, t_pole, offset=1.0):
+    v = ref(t_pole, 1)
+    lateral = np.array([-v[1], v[0], 0.0]) / np.linalg.norm(v[:2])
+    return np.array([pole.center[0], pole.center[1], ref(t_pole)[2]]) + offset * lateral
+
+
+def clearance(traj, edf, t_a, t_b):
+    d, _ = edf.query(traj(np.linspace(t_a, t_b, 4000)))
+    return d.min()
+
+
+@pytest.mark.parametrize("mode", ["htp", "non_hg"])
+def test_obstacle_on_reference_is_avoided(course, mode):
+    sc, ref, edf, pole, t_pole = course
+    assert clearance(ref, edf, t_pole - 1, t_pole + 1) < EPS  # the reference does hit the pole
+    guidance = guidance_beside(ref, pole, t_pole) if mode == "htp" else None
+    res = replan(ref, ref, edf, t_pole - 2.0, mode, guidance)
+    assert res.status is ReplanStatus.OK, res.message
+    assert clearance(res.trajectory, edf, ref.t0, ref.t_end) >= EPS
+    assert res.min_clearance >= EPS
+
+
+def test_new_trajectory_is_continuous_with_the_old_at_the_start(course):
+    sc, ref, edf, pole, t_pole = course
+    t_now = t_pole - 2.0
+    res = replan(ref, ref, edf, t_now, "htp", guidance_beside(ref, pole, t_pole))
+    assert res.ok and res.t_start >= t_now
+    before = np.linspace(ref.t0, res.t_start, 200)
+    np.testing.assert_allclose(res.trajectory(before), ref(before), atol=1e-9)
+    for nu in range(5):  # C4 at the replan start: the vehicle's state does not jump
+        np.testing.assert_allclose(res.trajectory(res.t_start, nu), ref(res.t_start, nu), atol=1e-7)
+    a, b = res.segment
+    assert a == round((res.t_start - ref.t0) / ref.dt) + ref.degree
+    np.testing.assert_allclose(res.trajectory.ctrl[b + 1:], ref.ctrl[b + 1:])  # rejoins the old trajectory
+
+
+def test_guidance_pulls_the_segment_end_towards_the_guidance_point(course, empty_field):
+    sc, ref, edf, pole, t_pole = course
+    t_now = 2.0
+    p = ref(t_now + 1.2) + np.array([0.0, 0.0, 0.0])
+    v = ref(t_now + 1.2, 1)
+    guidance = p + 1.2 * np.array([-v[1], v[0], 0.0]) / np.linalg.norm(v[:2])
+    res = replan(ref, ref, empty_field, t_now, "htp", guidance)
+    assert res.ok
+    before = np.linalg.norm(ref(res.t_guidance) - guidance)
+    after = np.linalg.norm(res.trajectory(res.t_guidance) - guidance)
+    assert after < 0.6 * before
+    assert res.costs["hg"] > 0
+
+
+def test_without_guidance_or_obstacle_the_trajectory_stays_on_the_reference(course, empty_field):
+    """Only smoothness acts against the reference term (eq. 9 pins the horizon's end, eq. 10
+    smooths between): the trajectory stays within a few centimetres of the reference."""
+    sc, ref, edf, pole, t_pole = course
+    res = replan(ref, ref, empty_field, 2.0, "non_hg", None)
+    assert res.ok
+    t = np.linspace(ref.t0, ref.t_end, 3000)
+    assert np.linalg.norm(res.trajectory(t) - ref(t), axis=1).max() < 0.1
+
+
+@pytest.mark.parametrize("mode", ["htp", "non_hg"])
+def test_speed_and_acceleration_stay_within_limits(course, mode):
+    sc, ref, edf, pole, t_pole = course
+    cfg = ReplanConfig(max_speed=sc.vehicle["max_speed"], max_accel=sc.vehicle["max_accel"])
+    guidance = guidance_beside(ref, pole, t_pole) if mode == "htp" else None
+    res = replan(ref, ref, edf, t_pole - 2.0, mode, guidance, cfg)
+    assert res.ok
+    t = np.linspace(ref.t0, ref.t_end, 5000)
+    assert np.linalg.norm(res.trajectory(t, 1), axis=1).max() <= 1.1 * cfg.max_speed
+    assert np.linalg.norm(res.trajectory(t, 2), axis=1).max() <= 1.1 * cfg.max_accel
+
+
+def test_htp_needs_fewer_iterations_than_non_hg_on_a_guided_case(course):
+    """The paper's mechanism (VI-E): a strong pull to the guidance point drives the free
+    points to the edge of the feasible box, where the solver stops."""
+    sc, ref, edf, pole, t_pole = course
+    guidance = guidance_beside(ref, pole, t_pole, offset=1.5)
+    htp = replan(ref, ref, edf, t_pole - 2.0, "htp", guidance)
+    non_hg = replan(ref, ref, edf, t_pole - 2.0, "non_hg", guidance)  # same horizon, no L_hg
+    assert htp.ok and non_hg.ok
+    assert htp.segment == non_hg.segment
+    assert htp.iterations < non_hg.iterations
+    assert htp.evaluations < non_hg.evaluations
+
+
+def test_unavoidable_obstacle_is_infeasible_and_returns_the_input(course):
+    sc, ref, edf, pole, t_pole = course
+    # a solid slab across the whole corridor: every detour collides
+    lo, hi = ref(t_pole) - [4.0, 4.0, 3.0], ref(t_pole) + [4.0, 4.0, 3.0]
+    shape = np.ceil((hi - lo) / 0.05).astype(int)
+    dist = np.zeros(shape, np.float32)
+    wall = TiledEdf.from_dense(dist, origin=lo, resolution=0.05, d_max=1.0)
+    res = replan(ref, ref, wall, t_pole - 2.0, "non_hg", None, ReplanConfig(max_retries=1, maxeval=50))
+    assert res.status is ReplanStatus.INFEASIBLE
+    assert res.trajectory is ref
+    assert res.attempts == 2
+    assert "epsilon" in res.message
+
+
+@pytest.mark.parametrize("algorithm", list(Algorithm))
+def test_every_algorithm_avoids_the_pole(course, algorithm):
+    sc, ref, edf, pole, t_pole = course
+    res = replan(ref, ref, edf, t_pole - 2.0, "htp", guidance_beside(ref, pole, t_pole),
+                 ReplanConfig(algorithm=algorithm))
+    assert res.ok, (algorithm, res.message)
+    assert res.evaluations >= res.iterations >= 1
+
+
+@pytest.mark.parametrize("mode", [Mode.HTP, Mode.NON_HG])
+def test_fused_objective_gradient_matches_finite_differences(course, mode):
+    sc, ref, edf, pole, t_pole = course
+    cfg = ReplanConfig()
+    guidance = guidance_beside(ref, pole, t_pole)
+    for compiled in (True, False):
+        field = _FieldQuery(edf, compiled)
+        assert field.compiled is compiled
+        plan = _plan_horizon(ref, field, t_pole - 2.0, guidance, cfg)
+        problem = _build_problem(ref, ref, plan, mode, guidance, cfg, cfg.weights)
+        obj = _Objective(problem, field, cfg, cfg.weights)
+        rng = np.random.default_rng(1)
+        x = problem.x0.ravel() + rng.normal(scale=0.2, size=problem.x0.size)
+        g = np.zeros_like(x)
+        f0 = obj(x, g)
+        assert f0 == pytest.approx(obj.terms(x)["total"], rel=1e-9)
+        h = 1e-6
+        fd = np.array([(obj(x + h * e, np.empty(0)) - obj(x - h * e, np.empty(0))) / (2 * h) for e in np.eye(x.size)])
+        np.testing.assert_allclose(g, fd, rtol=2e-4, atol=2e-4 * max(1.0, np.abs(fd).max()))
+
+
+def test_compiled_field_query_matches_tiled_edf(course):
+    sc, ref, edf, pole, t_pole = course
+    pts = pole.center + np.random.default_rng(3).uniform(-2.5, 2.5, (500, 3))
+    d1, g1 = _FieldQuery(edf, True)(pts)
+    d2, g2 = edf.query(pts)
+    np.testing.assert_allclose(d1, d2, atol=1e-12)
+    np.testing.assert_allclose(g1, g2, atol=1e-9)
+
+
+def test_duck_typed_field_is_accepted(course):
+    sc, ref, edf, pole, t_pole = course
+
+    class Wrapped:  # not a TiledEdf: goes through .query (numpy path)
+        d_max = edf.d_max
+
+        def query(self, points):
+            return edf.query(points)
+
+    res = replan(ref, ref, Wrapped(), t_pole - 2.0, "htp", guidance_beside(ref, pole, t_pole))
+    assert res.ok and clearance(res.trajectory, edf, ref.t0, ref.t_end) >= EPS
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(guidance=np.array([np.nan, 0.0, 1.0])), "guidance"),
+    (dict(guidance=np.array([1.0, 2.0])), "guidance"),
+    (dict(t_now=-5.0), "outside"),
+    (dict(t_now=1e6), "outside"),
+    (dict(t_now=float("nan")), "finite"),
+    (dict(edf=None), "distance field"),
+    (dict(mode="fast"), "mode"),
+])
+def test_bad_inputs_raise_clear_errors(course, kwargs, match):
+    sc, ref, edf, pole, t_pole = course
+    args = dict(traj=ref, reference=ref, edf=edf, t_now=1.0, mode="htp", guidance=None)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        replan(**args)
+
+
+def test_too_close_to_the_end_is_an_error(course):
+    sc, ref, edf, pole, t_pole = course
+    with pytest.raises(ValueError, match="too close"):
+        replan(ref, ref, edf, ref.t_end - 0.5 * ref.dt, "non_hg", None)
+
+
+def test_trajectory_and_reference_on_different_knots_are_rejected(course):
+    sc, ref, edf, pole, t_pole = course
+    other = build_reference(sc, total_time_s=12.0).refine(2)
+    with pytest.raises(ValueError, match="knot"):
+        replan(ref, other, edf, 1.0, "non_hg", None)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="epsilon"):
+        ReplanConfig(epsilon=0.0)
+    with pytest.raises(ValueError, match="min_free"):
+        ReplanConfig(min_free=5, max_free=3)
+    with pytest.raises(ValueError):
+        ReplanConfig(algorithm="newton")
+    assert ReplanConfig(algorithm="lbfgs").algorithm is Algorithm.LBFGS
