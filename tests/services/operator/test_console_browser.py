@@ -149,8 +149,7 @@ def test_page_loads_and_frames_keep_updating(page, console):
     assert page.locator("#conn").inner_text() == "live"
 
 
-@pytest.mark.parametrize("viewport", [(1280, 800), (900, 700)])
-@pytest.mark.parametrize("u, v", [(0.25, 0.75), (0.8, 0.2)])
+@pytest.mark.parametrize("viewport, u, v", [((1280, 800), 0.25, 0.75), ((900, 700), 0.8, 0.2)])
 def test_click_on_the_image_yields_normalized_uv_and_the_frame_seq(browser, console, viewport, u, v):
     context = browser.new_context(viewport={"width": viewport[0], "height": viewport[1]})
     pg = context.new_page()

@@ -340,3 +340,29 @@ def test_plain_http_to_the_websocket_path_is_a_client_error(server):
             return status
 
     assert 400 <= run(probe()) < 500
+
+
+def test_a_connection_that_keeps_breaking_the_rules_is_closed_and_others_are_not():
+    srv = ConsoleServer(port=0, config=ConsoleConfig(max_rejects_per_connection=5)).start()
+    try:
+        async def session():
+            async with aiohttp.ClientSession() as http:
+                async with http.ws_connect(ws_url(srv)) as good, http.ws_connect(ws_url(srv)) as bad:
+                    for _ in range(10):
+                        if bad.closed:
+                            break
+                        await bad.send_str("{oops")
+                    msg = await bad.receive(timeout=5)
+                    while msg.type == aiohttp.WSMsgType.TEXT:
+                        msg = await bad.receive(timeout=5)
+                    assert msg.type in (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED)
+                    assert bad.close_code == 1008
+                    await good.send_str(json.dumps({"type": "command", "name": "start"}))
+                    await good.send_str("{oops")
+                    await receive_until(good, is_json("error"))
+                    assert not good.closed
+
+        run(session())
+        assert srv.stats()["rejected"]["malformed_json"] == 6
+    finally:
+        srv.stop()
