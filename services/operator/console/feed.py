@@ -43,9 +43,10 @@ class FeedConfig:
     path_step_s: float = 0.05  # s (sim) between drawn path samples
     guidance_hold_s: float = 3.0  # s (sim) a guidance point stays drawn
     jpeg_quality: int = 85  # for frames that arrive as raw rgb8
+    stall_s: float = 1.0  # s (wall) without the sim clock advancing: the mission shows "stopped"
 
     def __post_init__(self):
-        for name in ("status_period_s", "map_period_s", "lookahead_s", "path_step_s", "guidance_hold_s"):
+        for name in ("status_period_s", "map_period_s", "lookahead_s", "path_step_s", "guidance_hold_s", "stall_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"FeedConfig.{name} must be > 0, got {getattr(self, name)!r}")
 
@@ -78,7 +79,8 @@ class ConsoleFeed:
         self._gates_passed: set[int] = set()
         self._last_gate = -1  # highest gate index passed or missed
         self._collisions = 0
-        self._mission: str | None = None
+        self._mission: str | None = None  # set by set_mission or a terminal event
+        self._clock_moved_at: float | None = None  # monotonic s when the sim time last advanced
         self._reply = None  # latest reply record
         self._replans = 0
         self._next_status = 0.0
@@ -108,7 +110,11 @@ class ConsoleFeed:
 
     def on_state(self, state) -> None:
         """A vehicle ``State`` (``t``, ``p``, ``v``, ``q``)."""
+        now = time.monotonic()
         with self._lock:
+            previous = self._state
+            if previous is None or float(state.t) != float(previous.t):
+                self._clock_moved_at = now
             self._state = state
             self._map_dirty = True
 
@@ -131,7 +137,10 @@ class ConsoleFeed:
         """The planner's current trajectory (a ``UniformBSpline``, or a wire message with
         ``.trajectory``)."""
         traj = getattr(trajectory, "trajectory", trajectory)
+        reason = getattr(getattr(trajectory, "reason", None), "value", None)
         with self._lock:
+            if self.reference is None and reason == "initial":
+                self.reference = traj  # the planner starts by publishing its reference
             self._trajectory = traj
             self._map_dirty = True
 
@@ -163,7 +172,9 @@ class ConsoleFeed:
             self._next_status = 0.0
 
     def set_mission(self, mission: str | None) -> None:
-        """What the mission is doing: ``"waiting"``, ``"running"``, ``"paused"``, ..."""
+        """What the mission is doing: ``"running"``, ``"paused"``, ... (None: infer it from
+        the states: ``"waiting"`` before the first, ``"running"`` while the sim clock
+        advances, ``"stopped"`` when it has not for ``stall_s``; a terminal event wins)."""
         with self._lock:
             self._mission = mission
             self._next_status = 0.0
@@ -200,6 +211,12 @@ class ConsoleFeed:
             passed = set(self._gates_passed)
             last_gate = self._last_gate
             collisions, mission, replans = self._collisions, self._mission, self._replans
+            moved_at = self._clock_moved_at
+        if mission is None:
+            if state is None:
+                mission = "waiting"
+            else:
+                mission = "running" if time.monotonic() - moved_at < self.config.stall_s else "stopped"
         # gates are flown in order: the next one follows the last passed or missed
         next_gate = None if n_gates is None or last_gate + 1 >= n_gates else last_gate + 1
         return {

@@ -1,5 +1,6 @@
 """ConsoleFeed: the operator's inputs become the right console payloads at the right rates."""
 import io
+import time
 from pathlib import Path
 
 import numpy as np
@@ -147,3 +148,25 @@ def test_edf_tiles_become_map_obstacles(scenario):
     assert len(obstacles) == 1
     voxel_centre = np.array([10 * 8 + 2 + 0.5, 10 * 8 + 3 + 0.5]) * 0.1  # m: tile corner + voxel
     assert np.all(np.abs(np.array(obstacles[0]) - voxel_centre) <= 0.25 / 2)  # within half a map cell
+
+
+def test_mission_state_is_inferred_from_the_sim_clock_unless_set():
+    feed = ConsoleFeed(RecordingConsole(), config=FeedConfig(stall_s=0.05))
+    assert feed.status()["mission"] == "waiting"
+    feed.on_state(state(t=1.0))
+    assert feed.status()["mission"] == "running"
+    time.sleep(0.1)
+    assert feed.status()["mission"] == "stopped"
+    feed.on_state(state(t=1.1))
+    assert feed.status()["mission"] == "running"
+    feed.set_mission("paused")
+    assert feed.status()["mission"] == "paused"
+
+
+def test_the_initial_trajectory_is_the_reference_when_no_scenario_gives_one():
+    feed = ConsoleFeed(RecordingConsole())
+    spline = UniformBSpline(0.0, 0.5, np.random.default_rng(2).normal(size=(10, 3)))
+    feed.on_trajectory(msgs.TrajectoryMsg(t=0.0, seq=0, trajectory=spline, reason=msgs.TrajectoryReason.GUIDANCE))
+    assert feed.reference is None
+    feed.on_trajectory(msgs.TrajectoryMsg(t=0.0, seq=1, trajectory=spline, reason=msgs.TrajectoryReason.INITIAL))
+    assert feed.reference is spline
