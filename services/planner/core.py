@@ -1,0 +1,248 @@
+"""The planner core: reference, current trajectory, latest state and distance field, and
+the replan logic behind the ``htp/<ns>/planner/replan`` queryable.  No transport here.
+
+Life cycle: ``PlannerCore(scenario, config)`` builds the reference from the scenario's
+*prior* map (the known map before it changed) and starts with trajectory = reference.
+The node feeds it vehicle states (:meth:`set_state`) and a distance field
+(:meth:`set_edf`, any object with ``.query(points) -> (dist, grad)`` and ``.d_max``);
+a replan query calls :meth:`handle_replan`; a timer calls :meth:`auto_replan`, which
+replans when :meth:`check_obstacle` sees the upcoming path too close to an obstacle.
+
+Statuses (DESIGN.md, replan reply): ``no_state`` before the first state, ``no_map``
+without a field (or one holding no tile), ``busy`` while another replan runs (the core
+is thread-safe: one replan at a time, the others are answered at once), ``infeasible``
+when the optimizer found no collision-free span (the trajectory is then unchanged),
+``ok`` with the new trajectory.
+
+Start time: a replan asked for "now" (``t_request`` None or in the past) starts at the
+latest state's time plus the expected latency -- ``min_latency_s`` plus
+``latency_safety`` x the running mean optimization time -- so the vehicle is still on
+the unchanged part of the trajectory when the new one arrives; the optimizer then
+starts the change at the first knot after that, C4-continuous.
+"""
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.bspline import UniformBSpline
+from common.reference import build_reference
+from common.scenario import Scenario
+from services.planner.config import PlannerConfig
+from services.planner.optimizer import Mode, ReplanResult, ReplanStatus, replan
+
+EMPTY_COSTS = {"hg": 0.0, "col": 0.0, "ref": 0.0, "smooth": 0.0, "fea": 0.0, "total": 0.0}
+
+
+@dataclass(frozen=True)
+class PlannerState:
+    """The latest vehicle state the planner knows: time s, position m, velocity m/s (world)."""
+
+    t: float
+    p: np.ndarray
+    v: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class ReplanOutcome:
+    """What a replan produced, shaped like the replan reply (DESIGN.md).  ``trajectory`` is
+    the new whole trajectory when ``status`` is OK, else None; ``version`` counts accepted
+    trajectories; ``t_start`` s is when the change begins; ``message`` explains a non-ok
+    status; ``result`` is the optimizer's full result (None when it did not run)."""
+
+    status: ReplanStatus
+    trajectory: UniformBSpline | None = None
+    segment: tuple[int, int] | None = None
+    iterations: int = 0
+    evaluations: int = 0
+    opt_ms: float = 0.0
+    costs: dict = field(default_factory=lambda: dict(EMPTY_COSTS))
+    t_start: float | None = None
+    version: int = 0
+    mode: Mode | None = None
+    trigger: str = "request"
+    message: str = ""
+    result: ReplanResult | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.status is ReplanStatus.OK
+
+
+def _has_map(edf) -> bool:
+    if edf is None:
+        return False
+    n_tiles = getattr(edf, "n_tiles", None)
+    return n_tiles is None or n_tiles > 0
+
+
+class PlannerCore:
+    """See the module docstring.  ``total_time_s`` overrides the scenario's mission time."""
+
+    def __init__(self, scenario: Scenario, config: PlannerConfig = PlannerConfig(),
+                 total_time_s: float | None = None):
+        self.scenario = scenario
+        self.config = config.for_scenario(scenario)
+        coarse = build_reference(scenario, total_time_s, self.config.reference)
+        self.reference_coarse = coarse
+        self.reference = coarse.refine(self.config.knot_refinement)
+        self._trajectory = self.reference
+        self._version = 0
+        self._state: PlannerState | None = None
+        self._edf = None
+        self._lock = threading.Lock()           # one replan at a time
+        self._data_lock = threading.Lock()      # trajectory / state / field swaps
+        self._mean_opt_s = 0.0
+        self._n_opt = 0
+        self._guidance: tuple[float, np.ndarray] | None = None  # (time given, point)
+        self._last_auto_t = -math.inf
+        self.history: list[ReplanOutcome] = []
+
+    # ------------------------------------------------------------------ inputs
+    @property
+    def trajectory(self) -> UniformBSpline:
+        """The current trajectory (whole mission, same knots as ``reference``)."""
+        return self._trajectory
+
+    @property
+    def version(self) -> int:
+        """Number of accepted replans (the trajectory's version)."""
+        return self._version
+
+    @property
+    def state(self) -> PlannerState | None:
+        return self._state
+
+    @property
+    def edf(self):
+        return self._edf
+
+    def set_state(self, t: float, p, v) -> None:
+        """Latest vehicle state: time s, position (3,) m, velocity (3,) m/s."""
+        p = np.asarray(p, dtype=float)
+        v = np.asarray(v, dtype=float)
+        if not (math.isfinite(t) and p.shape == (3,) and v.shape == (3,) and np.all(np.isfinite(p))
+                and np.all(np.isfinite(v))):
+            raise ValueError(f"set_state: need finite t, p (3,), v (3,), got {t!r}, {p!r}, {v!r}")
+        with self._data_lock:
+            self._state = PlannerState(float(t), p, v)
+
+    def set_edf(self, edf) -> None:
+        """The distance field replans and obstacle checks use (any DistanceField, or None)."""
+        if edf is not None and not hasattr(edf, "query"):
+            raise ValueError("set_edf: the field needs a .query(points) -> (dist, grad) method")
+        with self._data_lock:
+            self._edf = edf
+
+    def set_trajectory(self, trajectory: UniformBSpline) -> None:
+        """Replace the current trajectory (same knot grid as the reference), e.g. a replay."""
+        if not (isinstance(trajectory, UniformBSpline) and trajectory.degree == self.reference.degree
+                and math.isclose(trajectory.dt, self.reference.dt) and trajectory.n_ctrl == self.reference.n_ctrl
+                and math.isclose(trajectory.t0, self.reference.t0)):
+            raise ValueError("set_trajectory: the trajectory must share the reference's knots and size")
+        with self._data_lock:
+            self._trajectory = trajectory
+            self._version += 1
+
+    # ------------------------------------------------------------------ timing
+    def expected_latency_s(self) -> float:
+        """How far after 'now' a replan should start: min_latency + safety x mean opt time."""
+        return self.config.min_latency_s + self.config.latency_safety * self._mean_opt_s
+
+    def start_time(self, t_request: float | None) -> float:
+        """The time a replan asked for at ``t_request`` (None = now) starts from, s."""
+        t_now = self._state.t if self._state is not None else self.reference.t0
+        earliest = t_now + self.expected_latency_s()
+        return earliest if t_request is None else max(float(t_request), earliest)
+
+    # ------------------------------------------------------------------ replanning
+    def handle_replan(self, mode: str | Mode, guidance=None, t_request: float | None = None,
+                      trigger: str = "request") -> ReplanOutcome:
+        """Replan for a request: ``mode`` "htp" | "non_hg", ``guidance`` (3,) m or None,
+        ``t_request`` s or None (as soon as possible).  Raises ValueError for a bad mode,
+        a non-finite guidance point or a time outside the trajectory; every other outcome is
+        a status (see the module docstring)."""
+        mode = Mode(mode)
+        if guidance is not None:
+            guidance = np.asarray(guidance, dtype=float)
+            if guidance.shape != (3,) or not np.all(np.isfinite(guidance)):
+                raise ValueError(f"handle_replan: guidance must be a finite point (3,) m, got {guidance!r}")
+        if t_request is not None and not (math.isfinite(t_request)
+                                          and self.reference.t0 <= t_request <= self.reference.t_end):
+            raise ValueError(f"handle_replan: time {t_request!r} s outside the trajectory's domain "
+                             f"[{self.reference.t0:.6g}, {self.reference.t_end:.6g}] s")
+        if self._state is None:
+            return ReplanOutcome(ReplanStatus.NO_STATE, mode=mode, trigger=trigger, message="no vehicle state yet")
+        if not _has_map(self._edf):
+            return ReplanOutcome(ReplanStatus.NO_MAP, mode=mode, trigger=trigger, message="no distance field yet")
+        if not self._lock.acquire(blocking=False):
+            return ReplanOutcome(ReplanStatus.BUSY, mode=mode, trigger=trigger, message="a replan is running")
+        try:
+            if guidance is not None:
+                self._guidance = (self._state.t, guidance)
+            return self._replan_locked(mode, guidance, t_request, trigger)
+        finally:
+            self._lock.release()
+
+    def _replan_locked(self, mode: Mode, guidance, t_request, trigger: str) -> ReplanOutcome:
+        with self._data_lock:
+            traj, edf = self._trajectory, self._edf
+        t_start = self.start_time(t_request)
+        last_start = traj.t_end - (self.config.replan.min_free + 1) * traj.dt
+        if t_start > last_start:
+            out = ReplanOutcome(ReplanStatus.INFEASIBLE, t_start=t_start, mode=mode, trigger=trigger,
+                                version=self._version, message="too close to the end of the trajectory to replan")
+            self.history.append(out)
+            return out
+        result = replan(traj, self.reference, edf, t_start, mode, guidance, self.config.replan)
+        self._n_opt += 1
+        # running mean of the optimization time, s (sets the start-time margin)
+        self._mean_opt_s += (result.opt_ms / 1e3 - self._mean_opt_s) / min(self._n_opt, 20)
+        if result.ok:
+            with self._data_lock:
+                self._trajectory = result.trajectory
+                self._version += 1
+        out = ReplanOutcome(result.status, result.trajectory if result.ok else None, result.segment,
+                            result.iterations, result.evaluations, result.opt_ms, dict(result.costs),
+                            result.t_start, self._version, mode, trigger, result.message, result)
+        self.history.append(out)
+        return out
+
+    def check_obstacle(self, t_now: float | None = None) -> bool:
+        """Whether the upcoming trajectory within ``sensing_range`` m of path from ``t_now``
+        (default: the latest state's time) comes closer than epsilon to an obstacle."""
+        edf = self._edf
+        if not _has_map(edf):
+            return False
+        traj = self._trajectory
+        t_now = (self._state.t if self._state is not None else traj.t0) if t_now is None else float(t_now)
+        if not (traj.t0 <= t_now < traj.t_end):
+            return False
+        # time window covering the sensing range at the slowest plausible speed, then cut by length
+        t = np.linspace(t_now, min(traj.t_end, t_now + 4.0), 161)
+        speed = np.linalg.norm(traj(t, 1), axis=1)
+        length = np.concatenate([[0.0], np.cumsum((speed[1:] + speed[:-1]) * 0.5 * np.diff(t))])
+        t_far = float(t[min(int(np.searchsorted(length, self.config.sensing_range)), t.size - 1)])
+        n = int(math.ceil(self.config.sensing_range / self.config.check_spacing)) + 1
+        d, _ = edf.query(traj(np.linspace(t_now, t_far, n)))
+        return bool(np.min(d) < self.config.replan.epsilon)
+
+    def auto_replan(self, t_now: float | None = None) -> ReplanOutcome | None:
+        """Replan if :meth:`check_obstacle` fires (at most every ``auto_replan_interval_s``).
+        In HTP mode a guidance point given within ``guidance_ttl_s`` that is still ahead of
+        the vehicle is kept.  Returns the outcome, or None when nothing was needed."""
+        t_now = (self._state.t if self._state is not None else None) if t_now is None else float(t_now)
+        if t_now is None or t_now - self._last_auto_t < self.config.auto_replan_interval_s:
+            return None
+        if not self.check_obstacle(t_now):
+            return None
+        self._last_auto_t = t_now
+        guidance = None
+        if self.config.mode is Mode.HTP and self._guidance is not None and self._state is not None:
+            t_given, point = self._guidance
+            if t_now - t_given <= self.config.guidance_ttl_s and (point - self._state.p) @ self._state.v > 0:
+                guidance = point
+        return self.handle_replan(self.config.mode, guidance, None, trigger="obstacle")

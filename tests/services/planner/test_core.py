@@ -1,0 +1,153 @@
+"""Planner core: statuses, start time, obstacle check, automatic replans."""
+import threading
+
+import numpy as np
+import pytest
+
+from common.edf import TiledEdf
+from common.reference import gate_crossings
+from common.scenario import load_scenario
+from services.planner.config import PlannerConfig
+from services.planner.core import PlannerCore
+from services.planner.optimizer import ReplanStatus
+
+
+def pole_field(center_xy, radius, lo, hi, resolution=0.05, d_max=1.0):
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    shape = np.ceil((hi - lo) / resolution).astype(int)
+    axes = [lo[i] + (np.arange(shape[i]) + 0.5) * resolution for i in range(3)]
+    x, y = np.meshgrid(axes[0], axes[1], indexing="ij")
+    d2 = np.clip(np.hypot(x - center_xy[0], y - center_xy[1]) - radius, 0.0, d_max)
+    return TiledEdf.from_dense(np.repeat(d2[:, :, None], shape[2], axis=2), origin=lo, resolution=resolution,
+                               d_max=d_max)
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return load_scenario("short_course_changed")
+
+
+@pytest.fixture(scope="module")
+def pole_edf(scenario):
+    pole = scenario.obstacles[0]
+    return pole_field(pole.center[:2], pole.radius, pole.center - [3.0, 3.0, 2.5], pole.center + [3.0, 3.0, 1.5])
+
+
+def pole_time(core, scenario):
+    t = np.linspace(core.reference.t0, core.reference.t_end, 20001)
+    return float(t[np.argmin(np.linalg.norm(core.reference(t)[:, :2] - scenario.obstacles[0].center[:2], axis=1))])
+
+
+def put_vehicle_at(core, t):
+    core.set_state(t, core.trajectory(t), core.trajectory(t, 1))
+
+
+def test_starts_on_the_reference_through_the_prior_gates(scenario):
+    core = PlannerCore(scenario)
+    assert core.trajectory is core.reference
+    assert core.reference.dt == pytest.approx(core.reference_coarse.dt / core.config.knot_refinement)
+    for gate, c in zip(scenario.prior().gates, gate_crossings(core.reference, scenario.prior().gates)):
+        assert c.passes(margin=0.5, gate=gate)
+    assert core.config.replan.max_speed == scenario.vehicle["max_speed"]
+
+
+def test_status_no_state_then_no_map(scenario, pole_edf):
+    core = PlannerCore(scenario)
+    assert core.handle_replan("htp", None).status is ReplanStatus.NO_STATE
+    put_vehicle_at(core, 1.0)
+    assert core.handle_replan("htp", None).status is ReplanStatus.NO_MAP
+    core.set_edf(TiledEdf())  # a field that holds no tile yet is no map either
+    assert core.handle_replan("htp", None).status is ReplanStatus.NO_MAP
+    core.set_edf(pole_edf)
+    assert core.handle_replan("non_hg", None).status is ReplanStatus.OK
+
+
+def test_busy_while_another_replan_runs(scenario, pole_edf):
+    core = PlannerCore(scenario)
+    put_vehicle_at(core, 1.0)
+    core.set_edf(pole_edf)
+    core._lock.acquire()
+    try:
+        out = {}
+        worker = threading.Thread(target=lambda: out.setdefault("r", core.handle_replan("htp", None)))
+        worker.start()
+        worker.join(5.0)
+        assert out["r"].status is ReplanStatus.BUSY
+    finally:
+        core._lock.release()
+
+
+def test_replan_avoids_the_pole_and_starts_after_now(scenario, pole_edf):
+    core = PlannerCore(scenario)
+    core.set_edf(pole_edf)
+    t_pole = pole_time(core, scenario)
+    t_now = t_pole - 2.0
+    put_vehicle_at(core, t_now)
+    out = core.handle_replan("non_hg", None)
+    assert out.ok and out.version == 1 and core.trajectory is out.trajectory
+    assert out.t_start >= t_now + core.config.min_latency_s
+    d, _ = pole_edf.query(core.trajectory(np.linspace(t_now, core.trajectory.t_end, 3000)))
+    assert d.min() >= core.config.replan.epsilon
+    # the vehicle's upcoming state is untouched up to the replan start
+    t = np.linspace(t_now, out.t_start, 50)
+    np.testing.assert_allclose(core.trajectory(t), core.reference(t), atol=1e-9)
+
+
+def test_check_obstacle_sees_only_the_sensing_range(scenario, pole_edf):
+    core = PlannerCore(scenario)
+    core.set_edf(pole_edf)
+    t_pole = pole_time(core, scenario)
+    speed = np.linalg.norm(core.reference(t_pole, 1))
+    assert core.check_obstacle(t_pole - 1.5 / speed)       # pole 1.5 m ahead
+    assert not core.check_obstacle(t_pole - 4.0 / speed)   # 4 m ahead: beyond 2.5 m
+    assert not core.check_obstacle(t_pole + 2.0 / speed)   # passed
+
+
+def test_auto_replan_resolves_the_obstacle(scenario, pole_edf):
+    core = PlannerCore(scenario, PlannerConfig(sensing_range=6.0))
+    core.set_edf(pole_edf)
+    t_pole = pole_time(core, scenario)
+    speed = np.linalg.norm(core.reference(t_pole, 1))
+    t_now = t_pole - 5.0 / speed  # pole 5 m ahead: inside the (widened) sensing range
+    put_vehicle_at(core, t_now)
+    out = core.auto_replan(t_now)
+    assert out is not None and out.ok and out.trigger == "obstacle"
+    assert not core.check_obstacle(t_now)
+    assert core.auto_replan(t_now + 0.5) is None  # nothing left to avoid
+
+
+def test_infeasible_keeps_the_trajectory(scenario):
+    core = PlannerCore(scenario, PlannerConfig(replan=PlannerConfig().replan.__class__(max_retries=0, maxeval=30)))
+    t_pole = pole_time(core, scenario)
+    lo, hi = core.reference(t_pole) - [4.0, 4.0, 3.0], core.reference(t_pole) + [4.0, 4.0, 3.0]
+    wall = TiledEdf.from_dense(np.zeros(np.ceil((hi - lo) / 0.05).astype(int), np.float32), origin=lo, d_max=1.0)
+    core.set_edf(wall)
+    put_vehicle_at(core, t_pole - 2.0)
+    before = core.trajectory
+    out = core.handle_replan("non_hg", None)
+    assert out.status is ReplanStatus.INFEASIBLE and out.trajectory is None
+    assert core.trajectory is before and core.version == 0
+
+
+def test_near_the_end_is_infeasible_not_an_exception(scenario, pole_edf):
+    core = PlannerCore(scenario)
+    core.set_edf(pole_edf)
+    put_vehicle_at(core, core.reference.t_end - 0.1)
+    out = core.handle_replan("htp", None)
+    assert out.status is ReplanStatus.INFEASIBLE and "end" in out.message
+
+
+def test_bad_requests_raise(scenario, pole_edf):
+    core = PlannerCore(scenario)
+    core.set_edf(pole_edf)
+    put_vehicle_at(core, 1.0)
+    with pytest.raises(ValueError, match="guidance"):
+        core.handle_replan("htp", [np.nan, 0.0, 0.0])
+    with pytest.raises(ValueError, match="outside"):
+        core.handle_replan("htp", None, t_request=core.reference.t_end + 10.0)
+    with pytest.raises(ValueError):
+        core.handle_replan("autopilot", None)
+    with pytest.raises(ValueError, match="set_state"):
+        core.set_state(float("nan"), [0, 0, 0], [0, 0, 0])
+    with pytest.raises(ValueError, match="knot_refinement"):
+        PlannerConfig(knot_refinement=0)
