@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import collections
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -178,7 +179,7 @@ class PlannerNode:
                     next_check = time.monotonic() + self.args.check_period
                     if self.core.needs_replan():
                         self._replan(msgs.ReplanMode(self.args.mode), self._fresh_guidance(), None, "obstacle",
-                                     None, self.last_tile_stamp or time.time_ns())
+                                     None, time.time_ns())
             except Exception:
                 self.metrics.count("worker_errors")
                 log.exception("planner worker step failed (the service keeps running)")
@@ -231,10 +232,108 @@ def _finite(costs) -> dict:
     return out
 
 
-def make_core(scenario, args):
-    """The planner core for a scenario (its reference built from the prior map)."""
-    from services.planner.core import PlannerCore
+class InterimPlannerCore:
+    """The planner state machine the node needs, built directly on the documented
+    ``services.planner.optimizer.replan``: used only while ``services/planner/core.py``
+    (PlannerCore) is not there.  Same interface as the node expects of PlannerCore:
+    ``trajectory``, ``reference``, ``on_state``, ``on_tile``, ``set_trajectory``,
+    ``needs_replan()``, ``replan(mode, guidance, t)``.
 
+    ``latency_s``: sim time added to the vehicle's time for the replan start (the
+    optimization and delivery take that long); ``sensing_range`` m: how far ahead along the
+    trajectory the obstacle check looks (paper: 2.5 m).
+    """
+
+    def __init__(self, scenario, latency_s: float = 0.1, sensing_range: float = 2.5):
+        from common.edf import TiledEdf
+        from common.reference import build_reference
+        from services.planner.optimizer import ReplanConfig
+
+        self.reference = build_reference(scenario, scenario.total_time_s)
+        self.trajectory = self.reference
+        v = scenario.vehicle or {}
+        self.config = ReplanConfig(max_speed=float(v.get("max_speed", 10.0)), max_accel=float(v.get("max_accel", 10.0)))
+        self.edf = TiledEdf()
+        self.state = None
+        self.latency_s = latency_s
+        self.sensing_range = sensing_range
+        self._quiet_until = -1.0      # sim s: no own replans before (after an infeasible one)
+
+    def on_state(self, state) -> None:
+        self.state = state
+
+    def on_tile(self, tile) -> None:
+        self.edf.apply(tile.to_edf_wire() if hasattr(tile, "to_edf_wire") else tile)
+
+    def set_trajectory(self, trajectory) -> None:
+        self.trajectory = trajectory
+
+    def _t_start(self, t=None) -> float:
+        t_now = (0.0 if self.state is None else float(self.state.t)) + self.latency_s
+        if t is not None:
+            t_now = max(t_now, float(t))
+        return min(max(t_now, self.trajectory.t0), self.trajectory.t_end)
+
+    def needs_replan(self) -> bool:
+        """Whether the trajectory ahead (``sensing_range`` m of path from now) comes closer
+        than epsilon to an obstacle of the current map."""
+        if self.state is None or self.edf.n_tiles == 0 or self.state.t < self._quiet_until:
+            return False
+        traj = self.trajectory
+        t_vehicle = min(max(float(self.state.t), traj.t0), traj.t_end)
+        # Only what a replan can still change: from the first knot after the replan start.
+        t_start = self._t_start()
+        t0 = min(traj.t0 + math.ceil((t_start - traj.t0) / traj.dt - 1e-9) * traj.dt, traj.t_end)
+        speed = max(float(np.linalg.norm(self.state.v)), 0.5)
+        t1 = min(traj.t_end, t_vehicle + 2.0 * self.sensing_range / speed)
+        if t1 <= t0:
+            return False
+        t = np.linspace(t_vehicle, t1, 96)
+        p = traj(t)
+        along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+        ahead = (t >= t0) & (along <= self.sensing_range)
+        if not ahead.any():
+            return False
+        d, _ = self.edf.query(p[ahead])
+        return bool(np.any(d < self.config.epsilon))
+
+    def warm_up(self) -> None:
+        """One replan on an empty map, so the first real one does not pay for compilation."""
+        from common.edf import TiledEdf
+        from services.planner.optimizer import replan
+
+        t = self.reference.t0 + 0.3 * (self.reference.t_end - self.reference.t0)
+        replan(self.reference, self.reference, TiledEdf(), t, "htp", self.reference(t + 1.0), self.config)
+
+    def replan(self, mode, guidance, t=None):
+        from types import SimpleNamespace
+
+        from services.planner.optimizer import replan
+
+        try:
+            result = replan(self.trajectory, self.reference, self.edf, self._t_start(t), mode,
+                            None if guidance is None else np.asarray(guidance, dtype=float), self.config)
+        except ValueError as exc:   # e.g. too close to the trajectory's end to free control points
+            log.info("replan not possible: %s", exc)
+            if self.state is not None:
+                self._quiet_until = float(self.state.t) + 0.2
+            return SimpleNamespace(status="infeasible", trajectory=self.trajectory, segment=None, iterations=0,
+                                   evaluations=0, opt_ms=0.0, costs={}, message=str(exc))
+        if str(getattr(result.status, "value", result.status)) == "ok":
+            self.trajectory = result.trajectory
+        elif self.state is not None:
+            self._quiet_until = float(self.state.t) + 0.2
+        return result
+
+
+def make_core(scenario, args):
+    """The planner core for a scenario (its reference built from the prior map):
+    ``services.planner.core.PlannerCore``, or the interim one while that is missing."""
+    try:
+        from services.planner.core import PlannerCore
+    except ImportError:
+        log.warning("services.planner.core is not available; using the interim planner core")
+        return InterimPlannerCore(scenario)
     return PlannerCore(scenario)
 
 
@@ -243,6 +342,10 @@ def run(args, core_factory=make_core, shutdown: Shutdown | None = None) -> int:
     if args.total_time is not None:
         scenario = scenario.with_total_time(args.total_time)
     core = core_factory(scenario, args)
+    if hasattr(core, "warm_up"):
+        t_warm = time.perf_counter()
+        core.warm_up()
+        log.info("planner warmed up in %.0f ms", (time.perf_counter() - t_warm) * 1e3)
     tc = transport_config_from_args(args)
     shutdown = shutdown or Shutdown()
     limits = msgs.Limits.for_world(scenario.world_size, margin=1.0)
