@@ -31,6 +31,7 @@ pytestmark = [
 ]
 
 NS = "console_e2e"
+SCENARIO = Path(__file__).resolve().parents[3] / "services" / "sim" / "scenarios" / "soccer_field_changed.toml"
 CAMERA = PinholeCamera.from_fov(640, 480, np.deg2rad(90.0))
 BODY = Pose(np.array([5.0, 5.0, 1.5]), yaw_to_quat(0.4))
 CAM_POSE = camera_pose_from_body(BODY)
@@ -93,7 +94,8 @@ def system():
     bus.queryable(bus.keys.replan, planner)
     node = subprocess.Popen(
         [sys.executable, "-c", "from services.cli import main; raise SystemExit(main())", "operator",
-         "--pilot", "console", "--console-port", "0", "--connect", endpoint, "--zenoh-mode", "peer", "--ns", NS],
+         "--pilot", "console", "--console-port", "0", "--scenario", str(SCENARIO),
+         "--connect", endpoint, "--zenoh-mode", "peer", "--ns", NS],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=str(Path(__file__).resolve().parents[3]))
     url, lines = None, []
     deadline = time.monotonic() + 30
@@ -109,7 +111,8 @@ def system():
         pytest.fail("the operator did not print its console URL:\n" + "".join(lines))
     threading.Thread(target=lambda: [lines.append(x) for x in node.stdout], daemon=True).start()
     sim = FakeSim(bus)
-    yield {"url": url, "sim": sim, "clicks": clicks, "guidance": guidance, "requests": requests, "log": lines}
+    yield {"url": url, "sim": sim, "clicks": clicks, "guidance": guidance, "requests": requests, "log": lines,
+           "node": node}
     sim.close()
     node.terminate()
     try:
@@ -159,3 +162,38 @@ def test_a_browser_click_becomes_click_and_guidance_on_zenoh_and_the_reply_shows
     page.wait_for_function(f"() => document.getElementById('st-replan').textContent === '{REPLY_OPT_MS} ms'",
                            timeout=10000)
     assert page.locator("#st-speed").inner_text() == "4.00 m/s"
+    assert page.locator("#st-gates").inner_text() == "0 / 10"
+
+    # the operator draws the guidance point where it was clicked (same frame, same pose) ...
+    page.wait_for_function("() => htpConsole.overlay && htpConsole.overlay.guidance", timeout=10000)
+    drawn = page.evaluate("htpConsole.overlay.guidance")
+    assert np.allclose(drawn, [click.u, click.v], atol=1e-6)
+    # ... and the mini-map shows the scenario's gates, the vehicle and the guidance point
+    page.wait_for_function("() => htpConsole.map && htpConsole.map.guidance", timeout=10000)
+    top_down = page.evaluate("htpConsole.map")
+    assert len(top_down["gates"]) == 10 and len(top_down["reference"]) > 50
+    assert np.allclose(top_down["vehicle"][:2], BODY.p[:2]) and np.allclose(top_down["guidance"], point.p[:2], atol=1e-3)
+
+
+def test_garbage_from_a_browser_does_not_hurt_the_operator_service(system, page):
+    page.wait_for_function("() => window.htpConsole && htpConsole.framesShown > 0", timeout=30000)
+    errors = page.evaluate("""async () => {
+        const ws = new WebSocket(`ws://${location.host}/ws`);
+        await new Promise((ok) => (ws.onopen = ok));
+        const errors = [];
+        ws.onmessage = (ev) => { if (typeof ev.data === 'string' && JSON.parse(ev.data).type === 'error') errors.push(JSON.parse(ev.data).reason); };
+        for (const m of ['{', '{"type": "click", "u": -1, "v": 0, "frame_seq": 0}', '{"type": "command", "name": "land"}',
+                         '{"type": "click", "u": 0.5, "v": 0.5, "frame_seq": "x"}', new Uint8Array(9000)]) ws.send(m);
+        await new Promise((ok) => setTimeout(ok, 500));
+        ws.close();
+        return errors;
+    }""")
+    assert errors == ["malformed_json", "out_of_range", "out_of_range", "wrong_type", "binary"]
+    assert system["node"].poll() is None  # still running
+    assert system["clicks"].empty()  # nothing of that reached the bus
+    last = system["sim"].pause_frames()
+    page.wait_for_function(f"() => htpConsole.shownSeq === {last}", timeout=10000)
+    box = page.locator("#fpv").bounding_box()
+    page.mouse.click(box["x"] + 0.5 * box["width"], box["y"] + 0.5 * box["height"])
+    click = system["clicks"].get(timeout=10)
+    assert click.frame_seq == last and abs(click.u - 0.5) < 0.01
