@@ -105,7 +105,10 @@ def trajectory_deviation(a, b, samples: int = 400) -> float:
 def offline_comparisons(path: Path, core_factory) -> list[Comparison]:
     """Re-run each recorded request (``operator/request``, answered on ``operator/reply``)
     against ``core_factory()`` fed with the recorded state, tiles and trajectory in effect."""
+    from common.edf import TiledEdf
+
     core = core_factory()
+    edf = TiledEdf()
     replies: dict[int, msgs.ReplanReply] = {}
     requests: list[tuple[msgs.ReplanRequest, msgs.State | None, list, object]] = []
     state, tiles, traj = None, [], None
@@ -131,7 +134,9 @@ def offline_comparisons(path: Path, core_factory) -> list[Comparison]:
         if kind == "state":
             state = msg
         elif kind == "tile":
-            core.on_tile(msg)
+            edf.apply(msg.to_edf_wire())
+            if core.edf is not edf:
+                core.set_edf(edf)
         elif kind == "trajectory":
             traj = msg.trajectory
         elif kind == "request":
@@ -139,13 +144,13 @@ def offline_comparisons(path: Path, core_factory) -> list[Comparison]:
             if recorded is None:
                 continue
             if state is not None:
-                core.on_state(state)
+                core.set_state(state.t, state.p, state.v)
             if traj is not None:
                 core.set_trajectory(traj)
-            result = core.replan(mode=msg.mode.value, guidance=msg.guidance, t=msg.t)
+            result = core.handle_replan(msg.mode.value, msg.guidance, msg.t)
             status = str(getattr(result.status, "value", result.status))
             dev = None
-            if status == "ok" and recorded.trajectory is not None:
+            if status == "ok" and recorded.trajectory is not None and result.trajectory is not None:
                 dev = trajectory_deviation(recorded.trajectory, result.trajectory)
             out.append(Comparison(msg.seq, None if state is None else state.t, recorded.status.value, status,
                                   recorded.segment, None if result.segment is None else tuple(result.segment),

@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import collections
 import logging
-import math
 import threading
 import time
 from dataclasses import dataclass
@@ -44,8 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--queue", type=int, default=2, help="replan requests waiting at most; beyond: busy")
     parser.add_argument("--check-period", type=float, default=0.05,
                         help="wall s between the planner's own obstacle checks")
-    parser.add_argument("--guidance-ttl", type=float, default=1.0,
-                        help="sim s a guidance point stays in use for the planner's own replans")
+    parser.add_argument("--no-warm-up", dest="warm_up", action="store_false",
+                        help="skip the optimizer warm-up call before going live")
     add_transport_arguments(parser)
 
 
@@ -73,6 +72,9 @@ class PlannerNode:
         self.traj_seq = 0
         self.log_seq = 0
         self.last_tile_stamp = 0
+        from common.edf import TiledEdf
+
+        self.edf = TiledEdf()          # the planner's map; follows the mapper's layout (first tile)
         self.pub_traj = bus.publisher(msgs.TrajectoryMsg, reliable_block=True)
         self.pub_log = bus.publisher(msgs.PlannerLog, reliable_block=True)
 
@@ -143,22 +145,23 @@ class PlannerNode:
             tiles, self.tiles = self.tiles, []
             state = self.state
         if state is not None:
-            self.core.on_state(state)
+            self.core.set_state(state.t, state.p, state.v)
             self.metrics.t = state.t
         for tile in tiles:
-            self.core.on_tile(tile)
+            try:
+                self.edf.apply(tile.to_edf_wire())
+            except ValueError as exc:   # a tile of another layout: dropped, counted
+                self.metrics.count("tiles_rejected")
+                log.warning("tile %s rejected: %s", tile.index, exc)
+                continue
+            if self.core.edf is not self.edf:
+                self.core.set_edf(self.edf)
             now = time.time_ns()
             self.metrics.latency("tile_to_planner", (now - tile.stamp_ns) / 1e6)
             self.last_tile_stamp = max(self.last_tile_stamp, tile.stamp_ns)
             self.have_map = True
         if tiles:
             self.metrics.count("tiles_applied", len(tiles))
-
-    def _fresh_guidance(self) -> np.ndarray | None:
-        g, s = self.guidance, self.state
-        if g is None or s is None or self.args.mode != "htp":
-            return None
-        return np.asarray(g.p) if s.t - g.t <= self.args.guidance_ttl else None
 
     def run(self, shutdown: Shutdown) -> None:
         next_check = 0.0
@@ -177,9 +180,10 @@ class PlannerNode:
                     self._serve(job)
                 elif time.monotonic() >= next_check and self.have_state.is_set() and self.have_map:
                     next_check = time.monotonic() + self.args.check_period
-                    if self.core.needs_replan():
-                        self._replan(msgs.ReplanMode(self.args.mode), self._fresh_guidance(), None, "obstacle",
-                                     None, time.time_ns())
+                    trigger_ns = time.time_ns()
+                    outcome = self.core.auto_replan()
+                    if outcome is not None:
+                        self._record(outcome, "obstacle", None, trigger_ns, None)
             except Exception:
                 self.metrics.count("worker_errors")
                 log.exception("planner worker step failed (the service keeps running)")
@@ -192,7 +196,15 @@ class PlannerNode:
 
     def _serve(self, job: _Job) -> None:
         req = job.request
-        result, traj_seq = self._replan(req.mode, req.guidance, req.t, "guidance", req.seq, req.stamp_ns)
+        try:
+            outcome = self.core.handle_replan(req.mode.value, req.guidance, req.t, trigger="request")
+        except ValueError as exc:   # a request the core refuses (time outside the trajectory, ...)
+            self.metrics.count("requests_refused")
+            job.query.reply_err(msgs.encode_map({"error": msgs.ErrorCode.OUT_OF_RANGE.value, "message": str(exc)}))
+            job.query.drop()
+            return
+        result = outcome
+        traj_seq = self._record(outcome, "guidance", req.seq, req.stamp_ns, req.guidance)
         reply = msgs.ReplanReply(seq=req.seq, status=msgs.ReplanStatus(_status(result)),
                                  trajectory=result.trajectory if _status(result) == "ok" else None,
                                  segment=tuple(int(i) for i in result.segment) if result.segment is not None else None,
@@ -202,8 +214,8 @@ class PlannerNode:
         job.query.reply(self.bus.keys.replan, msgs.encode(reply))
         job.query.drop()
 
-    def _replan(self, mode, guidance, t, reason: str, request_seq, trigger_ns):
-        result = self.core.replan(mode=getattr(mode, "value", mode), guidance=guidance, t=t)
+    def _record(self, result, reason: str, request_seq, trigger_ns, guidance) -> int | None:
+        """Publish the new trajectory (if any) and the replan's log entry."""
         status = _status(result)
         traj_seq = None
         if status == "ok":
@@ -216,7 +228,7 @@ class PlannerNode:
             segment=None if result.segment is None else tuple(int(i) for i in result.segment),
             costs=_finite(result.costs), guidance=None if guidance is None else np.asarray(guidance, dtype=float)))
         self.log_seq += 1
-        return result, traj_seq
+        return traj_seq
 
 
 def _status(result) -> str:
@@ -232,109 +244,25 @@ def _finite(costs) -> dict:
     return out
 
 
-class InterimPlannerCore:
-    """The planner state machine the node needs, built directly on the documented
-    ``services.planner.optimizer.replan``: used only while ``services/planner/core.py``
-    (PlannerCore) is not there.  Same interface as the node expects of PlannerCore:
-    ``trajectory``, ``reference``, ``on_state``, ``on_tile``, ``set_trajectory``,
-    ``needs_replan()``, ``replan(mode, guidance, t)``.
-
-    ``latency_s``: sim time added to the vehicle's time for the replan start (the
-    optimization and delivery take that long); ``sensing_range`` m: how far ahead along the
-    trajectory the obstacle check looks (paper: 2.5 m).
-    """
-
-    def __init__(self, scenario, latency_s: float = 0.1, sensing_range: float = 2.5):
-        from common.edf import TiledEdf
-        from common.reference import build_reference
-        from services.planner.optimizer import ReplanConfig
-
-        self.reference = build_reference(scenario, scenario.total_time_s)
-        self.trajectory = self.reference
-        v = scenario.vehicle or {}
-        self.config = ReplanConfig(max_speed=float(v.get("max_speed", 10.0)), max_accel=float(v.get("max_accel", 10.0)))
-        self.edf = TiledEdf()
-        self.state = None
-        self.latency_s = latency_s
-        self.sensing_range = sensing_range
-        self._quiet_until = -1.0      # sim s: no own replans before (after an infeasible one)
-
-    def on_state(self, state) -> None:
-        self.state = state
-
-    def on_tile(self, tile) -> None:
-        self.edf.apply(tile.to_edf_wire() if hasattr(tile, "to_edf_wire") else tile)
-
-    def set_trajectory(self, trajectory) -> None:
-        self.trajectory = trajectory
-
-    def _t_start(self, t=None) -> float:
-        t_now = (0.0 if self.state is None else float(self.state.t)) + self.latency_s
-        if t is not None:
-            t_now = max(t_now, float(t))
-        return min(max(t_now, self.trajectory.t0), self.trajectory.t_end)
-
-    def needs_replan(self) -> bool:
-        """Whether the trajectory ahead (``sensing_range`` m of path from now) comes closer
-        than epsilon to an obstacle of the current map."""
-        if self.state is None or self.edf.n_tiles == 0 or self.state.t < self._quiet_until:
-            return False
-        traj = self.trajectory
-        t_vehicle = min(max(float(self.state.t), traj.t0), traj.t_end)
-        # Only what a replan can still change: from the first knot after the replan start.
-        t_start = self._t_start()
-        t0 = min(traj.t0 + math.ceil((t_start - traj.t0) / traj.dt - 1e-9) * traj.dt, traj.t_end)
-        speed = max(float(np.linalg.norm(self.state.v)), 0.5)
-        t1 = min(traj.t_end, t_vehicle + 2.0 * self.sensing_range / speed)
-        if t1 <= t0:
-            return False
-        t = np.linspace(t_vehicle, t1, 96)
-        p = traj(t)
-        along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
-        ahead = (t >= t0) & (along <= self.sensing_range)
-        if not ahead.any():
-            return False
-        d, _ = self.edf.query(p[ahead])
-        return bool(np.any(d < self.config.epsilon))
-
-    def warm_up(self) -> None:
-        """One replan on an empty map, so the first real one does not pay for compilation."""
-        from common.edf import TiledEdf
-        from services.planner.optimizer import replan
-
-        t = self.reference.t0 + 0.3 * (self.reference.t_end - self.reference.t0)
-        replan(self.reference, self.reference, TiledEdf(), t, "htp", self.reference(t + 1.0), self.config)
-
-    def replan(self, mode, guidance, t=None):
-        from types import SimpleNamespace
-
-        from services.planner.optimizer import replan
-
-        try:
-            result = replan(self.trajectory, self.reference, self.edf, self._t_start(t), mode,
-                            None if guidance is None else np.asarray(guidance, dtype=float), self.config)
-        except ValueError as exc:   # e.g. too close to the trajectory's end to free control points
-            log.info("replan not possible: %s", exc)
-            if self.state is not None:
-                self._quiet_until = float(self.state.t) + 0.2
-            return SimpleNamespace(status="infeasible", trajectory=self.trajectory, segment=None, iterations=0,
-                                   evaluations=0, opt_ms=0.0, costs={}, message=str(exc))
-        if str(getattr(result.status, "value", result.status)) == "ok":
-            self.trajectory = result.trajectory
-        elif self.state is not None:
-            self._quiet_until = float(self.state.t) + 0.2
-        return result
-
-
 def make_core(scenario, args):
-    """The planner core for a scenario (its reference built from the prior map):
-    ``services.planner.core.PlannerCore``, or the interim one while that is missing."""
-    try:
-        from services.planner.core import PlannerCore
-    except ImportError:
-        log.warning("services.planner.core is not available; using the interim planner core")
-        return InterimPlannerCore(scenario)
-    return PlannerCore(scenario)
+    """The planner core for a scenario (its reference built from the prior map)."""
+    from dataclasses import replace
+
+    from services.planner.config import PlannerConfig
+    from services.planner.core import PlannerCore
+
+    return PlannerCore(scenario, replace(PlannerConfig(), mode=getattr(args, "mode", "htp")))
+
+
+def warm_up(core) -> None:
+    """One optimizer call on an empty map, so the first real replan does not pay for the
+    compilation of the optimizer's kernels (seconds).  The core's state is not touched."""
+    from common.edf import TiledEdf
+    from services.planner.optimizer import replan
+
+    ref = core.reference
+    t = ref.t0 + 0.3 * (ref.t_end - ref.t0)
+    replan(ref, ref, TiledEdf(), t, "htp", ref(t + 1.0), core.config.replan)
 
 
 def run(args, core_factory=make_core, shutdown: Shutdown | None = None) -> int:
@@ -342,10 +270,13 @@ def run(args, core_factory=make_core, shutdown: Shutdown | None = None) -> int:
     if args.total_time is not None:
         scenario = scenario.with_total_time(args.total_time)
     core = core_factory(scenario, args)
-    if hasattr(core, "warm_up"):
+    if getattr(args, "warm_up", True) and hasattr(core, "reference") and hasattr(core, "config"):
         t_warm = time.perf_counter()
-        core.warm_up()
-        log.info("planner warmed up in %.0f ms", (time.perf_counter() - t_warm) * 1e3)
+        try:
+            warm_up(core)
+            log.info("planner warmed up in %.0f ms", (time.perf_counter() - t_warm) * 1e3)
+        except Exception as exc:  # only a first-call delay is at stake
+            log.warning("warm-up failed: %s", exc)
     tc = transport_config_from_args(args)
     shutdown = shutdown or Shutdown()
     limits = msgs.Limits.for_world(scenario.world_size, margin=1.0)

@@ -22,7 +22,8 @@ SCENARIO = "services/sim/scenarios/short_course_changed.toml"
 
 
 class ScriptedCore:
-    """Stands in for PlannerCore: records the threads it runs on, sleeps ``delay`` s per replan."""
+    """Stands in for PlannerCore (same methods the node calls): records the threads it
+    runs on, sleeps ``delay`` s per replan."""
 
     def __init__(self, delay=0.0):
         self.delay = delay
@@ -30,24 +31,30 @@ class ScriptedCore:
                                                                     np.full(26, 1.5)]))
         self.threads = set()
         self.states = 0
-        self.tiles = 0
+        self.edf = None
         self.obstacle = False
         self.replans = []
 
-    def on_state(self, state):
+    @property
+    def tiles(self):
+        return 0 if self.edf is None else self.edf.n_tiles
+
+    def set_state(self, t, p, v):
         self.states += 1
 
-    def on_tile(self, tile):
-        self.tiles += 1
+    def set_edf(self, edf):
+        self.edf = edf
 
-    def needs_replan(self):
-        hit, self.obstacle = self.obstacle, False
-        return hit
+    def auto_replan(self):
+        if not self.obstacle:
+            return None
+        self.obstacle = False
+        return self.handle_replan("htp", None, None, trigger="obstacle")
 
-    def replan(self, mode, guidance, t):
+    def handle_replan(self, mode, guidance=None, t_request=None, trigger="request"):
         self.threads.add(threading.current_thread().name)
         time.sleep(self.delay)
-        self.replans.append((mode, None if guidance is None else np.asarray(guidance).tolist(), t))
+        self.replans.append((mode, None if guidance is None else np.asarray(guidance).tolist(), t_request))
         self.trajectory = UniformBSpline(self.trajectory.t0, self.trajectory.dt, self.trajectory.ctrl + 0.01)
         return SimpleNamespace(status="ok", trajectory=self.trajectory, segment=(3, 8), iterations=5, evaluations=9,
                                opt_ms=1.5, costs={"total": 1.0, "hg": float("nan")})
