@@ -105,11 +105,13 @@ class TrackingController:
         self.params, self.gains = params, gains
         self._kp, self._kv, self._ki = (np.asarray(g, dtype=float) for g in (gains.kp, gains.kv, gains.ki))
         self._k_att = np.asarray(gains.k_att, dtype=float)
+        self._kp_f, self._kv_f, self._ki_f = (tuple(float(x) for x in k) for k in (gains.kp, gains.kv, gains.ki))
+        self._integral_f = [0.0, 0.0, 0.0]
+        self._tan_tilt = math.tan(gains.max_tilt)
         self.trajectory = None
         self._sampler = None
         self.mode = ControlMode.HOLDING
         self._hold = None            # (t_entry, p_entry, v_entry, brake decel vector, brake time)
-        self._integral = np.zeros(3)
         self._yaw_ref = float(yaw0)
         self._last_t = None
         self.last_reference: Reference | None = None
@@ -162,51 +164,72 @@ class TrackingController:
                 self._hold = None
             ref = self._hold_reference(t, state)
         self.last_reference = ref
-        prm, g = self.params, self.gains
+        return self._cascade(state, ref, h)
 
-        e_p = ref.p - state.p
-        e_v = ref.v - state.v
-        # conditional integration: only small errors feed the integral, so a large step
-        # or a braking manoeuvre cannot wind it up (overshoot)
-        near = np.abs(e_p) < g.integral_zone
-        self._integral = np.clip(self._integral + near * self._ki * e_p * h, -g.integral_limit, g.integral_limit)
-        acc = ref.a + self._kp * e_p + self._kv * e_v + self._integral
+    def _cascade(self, state: VehicleState, ref: Reference, h: float) -> VehicleCommand:
+        # Written on Python floats: it runs at every physics step, and numpy's per-call
+        # overhead on 3-vectors (~1-5 us each) would dominate the ~40 operations here.
+        prm, g = self.params, self.gains
+        px, py, pz = state.p.tolist()
+        vx, vy, vz = state.v.tolist()
+        rpx, rpy, rpz = ref.p.tolist()
+        rvx, rvy, rvz = ref.v.tolist()
+        rax, ray, raz = ref.a.tolist()
+        rjx, rjy, rjz = ref.j.tolist()
+        kp, kv, ki = self._kp_f, self._kv_f, self._ki_f
+
+        # position / velocity PID with acceleration feed-forward; conditional integration:
+        # only small errors feed the integral, so a large step or a braking manoeuvre
+        # cannot wind it up (overshoot)
+        e_p = (rpx - px, rpy - py, rpz - pz)
+        e_v = (rvx - vx, rvy - vy, rvz - vz)
+        lim, zone = g.integral_limit, g.integral_zone
+        integ = self._integral_f
+        integ = [min(max(integ[i] + (ki[i] * e_p[i] * h if abs(e_p[i]) < zone else 0.0), -lim), lim)
+                 for i in range(3)]
+        self._integral_f = integ
+        ax = rax + kp[0] * e_p[0] + kv[0] * e_v[0] + integ[0]
+        ay = ray + kp[1] * e_p[1] + kv[1] * e_v[1] + integ[1]
+        az = raz + kp[2] * e_p[2] + kv[2] * e_v[2] + integ[2]
 
         # desired thrust vector (N, world), drag compensated, tilt and thrust limited
-        f = prm.mass * (acc + GRAVITY * _EZ) + prm.drag * state.v
-        f[2] = max(f[2], prm.min_thrust)
-        horiz = math.hypot(f[0], f[1])
-        horiz_max = f[2] * math.tan(g.max_tilt)
-        if f[2] > prm.max_thrust:
-            f[2] = prm.max_thrust
-        horiz_max = min(horiz_max, math.sqrt(max(prm.max_thrust ** 2 - f[2] ** 2, 0.0)))
+        m = prm.mass
+        fx, fy = m * ax + prm.drag * vx, m * ay + prm.drag * vy
+        fz = min(max(m * (az + GRAVITY) + prm.drag * vz, prm.min_thrust), prm.max_thrust)
+        horiz = math.hypot(fx, fy)
+        horiz_max = min(fz * self._tan_tilt, math.sqrt(max(prm.max_thrust ** 2 - fz * fz, 0.0)))
         if horiz > horiz_max:
-            f[:2] *= horiz_max / horiz
-        f_norm = math.sqrt(float(f @ f))
-        z_d = f / f_norm
+            fx, fy = fx * horiz_max / horiz, fy * horiz_max / horiz
+        f_norm = math.sqrt(fx * fx + fy * fy + fz * fz)
+        zdx, zdy, zdz = fx / f_norm, fy / f_norm, fz / f_norm
 
         # yaw: face the reference's horizontal direction of flight
-        speed_h = math.hypot(ref.v[0], ref.v[1])
+        speed_h = math.hypot(rvx, rvy)
         yaw_rate_ff = 0.0
         if speed_h > g.yaw_speed_min:
-            self._yaw_ref = math.atan2(ref.v[1], ref.v[0])
-            yaw_rate_ff = (ref.v[0] * ref.a[1] - ref.v[1] * ref.a[0]) / (speed_h * speed_h)
-        x_c = np.array([math.cos(self._yaw_ref), math.sin(self._yaw_ref), 0.0])
-        y_d = cross3(z_d, x_c)
-        y_d /= math.sqrt(float(y_d @ y_d))
-        x_d = cross3(y_d, z_d)
-        R_d = np.column_stack([x_d, y_d, z_d])
+            self._yaw_ref = math.atan2(rvy, rvx)
+            yaw_rate_ff = (rvx * ray - rvy * rax) / (speed_h * speed_h)
+        cx, cy = math.cos(self._yaw_ref), math.sin(self._yaw_ref)
+        # y_d = z_d x x_c (normalized), x_d = y_d x z_d
+        ydx, ydy, ydz = -zdz * cy, zdz * cx, zdx * cy - zdy * cx
+        n = math.sqrt(ydx * ydx + ydy * ydy + ydz * ydz)
+        ydx, ydy, ydz = ydx / n, ydy / n, ydz / n
+        xdx, xdy, xdz = ydy * zdz - ydz * zdy, ydz * zdx - ydx * zdz, ydx * zdy - ydy * zdx
+        R_d = np.array([[xdx, ydx, zdx], [xdy, ydy, zdy], [xdz, ydz, zdz]])
 
+        # attitude error e_R = vee(R_d^T R - R^T R_d) / 2 -> body rates, plus the body-rate
+        # feed-forward from the reference jerk (differential flatness)
         R = rot_single(state.q)
-        E = R_d.T @ R - R.T @ R_d
-        e_R = 0.5 * np.array([E[2, 1], E[0, 2], E[1, 0]])
-
-        # body-rate feed-forward from the reference jerk (differential flatness)
-        h_w = prm.mass / f_norm * (ref.j - (z_d @ ref.j) * z_d)
-        w_ff_des = np.array([-(h_w @ y_d), h_w @ x_d, yaw_rate_ff * z_d[2]])
-        w_cmd = -self._k_att * e_R + R.T @ (R_d @ w_ff_des)
-
-        return VehicleCommand(thrust=float(f @ R[:, 2]), body_rates=w_cmd)
+        E = R_d.T @ R
+        e_R = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+        jz = rjx * zdx + rjy * zdy + rjz * zdz
+        s_ = m / f_norm
+        hwx, hwy, hwz = s_ * (rjx - jz * zdx), s_ * (rjy - jz * zdy), s_ * (rjz - jz * zdz)
+        w_ff_des = np.array([-(hwx * ydx + hwy * ydy + hwz * ydz), hwx * xdx + hwy * xdy + hwz * xdz,
+                             yaw_rate_ff * zdz])
+        w_cmd = -self._k_att * e_R + E.T @ w_ff_des
+        thrust = fx * R[0, 2] + fy * R[1, 2] + fz * R[2, 2]
+        return VehicleCommand(thrust=float(thrust), body_rates=w_cmd)
 
     @property
     def yaw_reference(self) -> float:

@@ -73,6 +73,7 @@ class Referee:
         g = scenario.gates
         self._centers = np.array([x.center for x in g])
         self._normals = np.array([x.normal for x in g])
+        self._offsets = np.einsum("ij,ij->i", self._normals, self._centers)
         self._laterals = np.array([x.lateral for x in g])
         self._half = np.array([[x.inner[0] / 2, x.inner[1] / 2] for x in g])
 
@@ -100,16 +101,16 @@ class Referee:
         n = len(self.scenario.gates)
         if self.next_gate >= n:
             return []
-        idx = np.arange(self.next_gate, n)
-        s0 = np.einsum("ij,ij->i", p_prev - self._centers[idx], self._normals[idx])
-        s1 = np.einsum("ij,ij->i", p - self._centers[idx], self._normals[idx])
+        # signed distances of both ends of the move to every gate plane (along the normal)
+        s0 = self._normals @ p_prev - self._offsets
+        s1 = self._normals @ p - self._offsets
         crossing = (s0 < 0) & (s1 >= 0)
+        crossing[:self.next_gate] = False
         if not crossing.any():
             return []
         events = []
-        for k in np.flatnonzero(crossing):
-            i = int(idx[k])
-            x = p_prev + (p - p_prev) * (-s0[k] / (s1[k] - s0[k]))
+        for i in map(int, np.flatnonzero(crossing)):
+            x = p_prev + (p - p_prev) * (-s0[i] / (s1[i] - s0[i]))
             rel = x - self._centers[i]
             lat, up = float(rel @ self._laterals[i]), float(rel[2])
             half_w, half_h = self._half[i]

@@ -118,27 +118,44 @@ class Quadrotor:
         self._J = params.inertia_diag
         self._tau_max = np.asarray(params.max_torque, dtype=float)
         self._rate_max = np.array([params.max_body_rate, params.max_body_rate, params.max_yaw_rate])
+        self._Jf = tuple(float(x) for x in self._J)
+        self._tau_max_f = tuple(float(x) for x in self._tau_max)
+        self._rate_max_f = tuple(float(x) for x in self._rate_max)
 
     def state(self, t: float) -> VehicleState:
         return VehicleState(float(t), self.p.copy(), self.v.copy(), self.a.copy(), self.q.copy(), self.w.copy())
 
     def step(self, cmd: VehicleCommand, h: float) -> None:
         """Advance the state by ``h`` s under command ``cmd`` (clipped to the limits)."""
+        # On Python floats: this runs 200+ times per simulated second and numpy's per-call
+        # overhead on 3-vectors would cost more than the arithmetic.
         prm = self.params
         thrust_cmd = min(max(float(cmd.thrust), prm.min_thrust), prm.max_thrust)
         self.thrust += (1.0 - math.exp(-h / prm.thrust_tau)) * (thrust_cmd - self.thrust)
 
-        w_cmd = np.clip(np.asarray(cmd.body_rates, dtype=float), -self._rate_max, self._rate_max)
-        gyro = cross3(self.w, self._J * self.w)
-        torque = np.clip(self._J * prm.rate_gain * (w_cmd - self.w) + gyro, -self._tau_max, self._tau_max)
-        self.w = self.w + h * (torque - gyro) / self._J
+        J = self._Jf
+        w = self.w.tolist()
+        w_cmd = [min(max(float(c), -lim), lim) for c, lim in zip(cmd.body_rates, self._rate_max_f)]
+        Jw = [J[0] * w[0], J[1] * w[1], J[2] * w[2]]
+        gyro = [w[1] * Jw[2] - w[2] * Jw[1], w[2] * Jw[0] - w[0] * Jw[2], w[0] * Jw[1] - w[1] * Jw[0]]
+        w_new = []
+        for i in range(3):
+            torque = J[i] * prm.rate_gain * (w_cmd[i] - w[i]) + gyro[i]
+            torque = min(max(torque, -self._tau_max_f[i]), self._tau_max_f[i])
+            w_new.append(w[i] + h * (torque - gyro[i]) / J[i])
+        self.w = np.array(w_new)
 
-        self.q = quat_step(self.q, self.w, h)
-        body_z = rot_single(self.q)[:, 2]
-        self.a = body_z * (self.thrust / prm.mass) - prm.drag / prm.mass * self.v
-        self.a[2] -= GRAVITY
-        self.v = self.v + h * self.a
-        self.p = self.p + h * self.v
+        self.q = quat_step(self.q, w_new, h)
+        qw, qx, qy, qz = self.q.tolist()
+        body_z = (2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy))
+        ta, dm = self.thrust / prm.mass, prm.drag / prm.mass
+        v = self.v.tolist()
+        a = [body_z[0] * ta - dm * v[0], body_z[1] * ta - dm * v[1], body_z[2] * ta - dm * v[2] - GRAVITY]
+        v = [v[i] + h * a[i] for i in range(3)]
+        p = self.p.tolist()
+        self.a = np.array(a)
+        self.v = np.array(v)
+        self.p = np.array([p[i] + h * v[i] for i in range(3)])
 
 
 # The single-vector helpers below run 200-400 times per simulated second; numpy's general
