@@ -246,3 +246,59 @@ class PlannerCore:
             if t_now - t_given <= self.config.guidance_ttl_s and (point - self._state.p) @ self._state.v > 0:
                 guidance = point
         return self.handle_replan(self.config.mode, guidance, None, trigger="obstacle")
+
+    # ------------------------------------------------------------------ node / lockstep interface
+    # The planner node (services/planner/node.py) and the lockstep runner drive the core
+    # through these names; they map onto the methods above.
+    def on_state(self, state) -> None:
+        """A vehicle state object with ``t``, ``p``, ``v`` (sim VehicleState or State message)."""
+        self.set_state(float(state.t), state.p, state.v)
+
+    def on_tile(self, tile) -> None:
+        """An EDF tile (EdfTile message, TileUpdate, DecodedTile or wire dict) into the held
+        TiledEdf (created on the first tile; the field adopts the tile's layout)."""
+        from common.edf import TiledEdf
+
+        if not isinstance(self._edf, TiledEdf):
+            self.set_edf(TiledEdf())
+        self._edf.apply(tile.to_edf_wire() if hasattr(tile, "to_edf_wire") else tile)
+
+    def needs_replan(self) -> bool:
+        """check_obstacle at the latest state's time, at most every auto_replan_interval_s."""
+        if self._state is None:
+            return False
+        t = self._state.t
+        if t - self._last_auto_t < self.config.auto_replan_interval_s or not self.check_obstacle(t):
+            return False
+        self._last_auto_t = t
+        return True
+
+    def replan(self, mode, guidance=None, t: float | None = None) -> ReplanOutcome:
+        """handle_replan(mode, guidance, t); a time outside the trajectory is clamped to its
+        domain (the node validates requests before this)."""
+        if t is not None:
+            t = min(max(float(t), self.reference.t0), self.reference.t_end)
+        return self.handle_replan(mode, guidance, t)
+
+    def warm_up(self) -> float:
+        """One throwaway replan on a small synthetic field so numba's kernels are loaded
+        (or compiled) before the first real replan.  Touches no state.  Returns ms."""
+        import time
+
+        from common.edf import TiledEdf
+
+        w0 = time.perf_counter()
+        ref = self.reference
+        t_mid = ref.t0 + 0.5 * (ref.t_end - ref.t0)
+        p = ref(t_mid + 0.5)
+        origin = np.floor((p - 1.0) / 0.05) * 0.05
+        axes = [origin[i] + (np.arange(40) + 0.5) * 0.05 for i in range(3)]
+        gx, gy, gz = np.meshgrid(*axes, indexing="ij")
+        dist = np.sqrt((gx - p[0]) ** 2 + (gy - p[1]) ** 2 + (gz - p[2]) ** 2) - 0.3
+        field = TiledEdf.from_dense(np.clip(dist, 0.0, 1.0).astype(np.float32), origin, 0.05, 1.0)
+        for mode, g in ((Mode.HTP, p + np.array([0.0, 0.0, 0.6])), (Mode.NON_HG, None)):
+            try:
+                replan(ref, ref, field, t_mid, mode, g, self.config.replan)
+            except ValueError:
+                pass
+        return (time.perf_counter() - w0) * 1e3

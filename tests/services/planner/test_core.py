@@ -151,3 +151,24 @@ def test_bad_requests_raise(scenario, pole_edf):
         core.set_state(float("nan"), [0, 0, 0], [0, 0, 0])
     with pytest.raises(ValueError, match="knot_refinement"):
         PlannerConfig(knot_refinement=0)
+
+
+def test_node_interface(scenario, pole_edf):
+    """The names the planner node and the lockstep runner use."""
+    from types import SimpleNamespace
+
+    from common.edf import TileUpdate, encode_tile
+
+    core = PlannerCore(scenario, PlannerConfig(sensing_range=6.0))
+    assert core.warm_up() > 0 and core.version == 0
+    t_pole = pole_time(core, scenario)
+    speed = np.linalg.norm(core.reference(t_pole, 1))
+    t_now = t_pole - 5.0 / speed
+    core.on_state(SimpleNamespace(t=t_now, p=core.reference(t_now), v=core.reference(t_now, 1)))
+    for index in pole_edf.tile_indices:
+        update = TileUpdate(index, 1, pole_edf.tile_distances(index))
+        core.on_tile(encode_tile(update, pole_edf.layout, pole_edf.d_max))  # wire tiles carry the layout
+    assert core.needs_replan()
+    assert not core.needs_replan()  # rate-limited
+    out = core.replan("htp", None, t=None)
+    assert out.ok and core.trajectory is out.trajectory
