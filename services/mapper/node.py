@@ -6,8 +6,9 @@ callback); publishes every changed tile on ``map/edf/<ix>/<iy>/<iz>``; answers a
 query never waits for an integration).
 
 The depth inbox is bounded (``--queue``); when integration falls behind, the oldest
-cloud is dropped (counted as ``depth_dropped``).  Latency measured here:
-``depth_to_tile`` (ms) = tile publish stamp - the depth cloud's stamp.
+cloud is dropped (counted as ``depth_dropped``).  Latency measured here, once per cloud
+that changed the map: ``depth_to_tile`` (ms) = publish stamp of its last changed tile - the
+depth cloud's stamp.
 """
 from __future__ import annotations
 
@@ -128,6 +129,8 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                         tiles[key] = payload
                     bus.session.put(key, payload)
                     bus.stats.add("published", "map/edf")
+                if updates:
+                    # one sample per cloud: until its last changed tile was out
                     metrics.latency("depth_to_tile", (stamp - msg.stamp_ns) / 1e6)
                 metrics.count("tiles_published", len(updates))
         finally:

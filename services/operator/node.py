@@ -6,7 +6,9 @@ clicks of a recorded session, re-issued at their sim times), ``console`` (the br
 console; its URL is logged and printed) or ``none``.  Each click becomes guidance through
 the core; the node publishes ``operator/click`` and ``operator/guidance``, sends the replan
 request as a get on ``planner/replan`` (non-blocking) and records the reply.  For recording,
-each request and reply is republished on ``operator/request`` / ``operator/reply``.
+each request and reply is republished on ``operator/request`` / ``operator/reply``.  In
+``non_hg`` mode the baseline ignores the person: clicks and guidance are published for
+comparison, but no request is sent (``--query-non-hg`` sends guidance-free requests).
 
 Latency measured here: ``click_to_reply`` (ms) = reply arrival - click stamp.  With
 ``--session-out PATH`` the session log (clicks, guidance, replies) is written as JSON at exit.
@@ -38,6 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--console-port", type=int, default=8080, help="console HTTP port (0 = any free)")
     parser.add_argument("--console-token", default=None, help="console access token (required off loopback)")
     parser.add_argument("--replan-timeout", type=float, default=2.0, help="s to wait for a replan reply")
+    parser.add_argument("--query-non-hg", action="store_true",
+                        help="in non_hg mode still send each click as a replan request (without guidance)")
     parser.add_argument("--session-out", type=Path, default=None, help="write the session log (JSON) here at exit")
     add_transport_arguments(parser)
 
@@ -187,6 +191,8 @@ def run(args, shutdown: Shutdown | None = None) -> int:
             pub_guid.send(outcome.guidance, stamp_ns=outcome.guidance.stamp_ns)
             if feed is not None:
                 feed.on_guidance(outcome.guidance)
+            if args.mode == "non_hg" and not args.query_non_hg:
+                return   # the baseline ignores the person: guidance is published for comparison only
             payload = msgs.encode(outcome.request)
             pub_req.send(outcome.request, stamp_ns=outcome.request.stamp_ns)
             bus.get_async(bus.keys.replan, on_reply, payload=payload, timeout=args.replan_timeout, label="replan")
