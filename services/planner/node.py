@@ -273,7 +273,7 @@ def run(args, core_factory=make_core, shutdown: Shutdown | None = None) -> int:
     if getattr(args, "warm_up", True) and hasattr(core, "reference") and hasattr(core, "config"):
         t_warm = time.perf_counter()
         try:
-            warm_up(core)
+            core.warm_up() if hasattr(core, "warm_up") else warm_up(core)
             log.info("planner warmed up in %.0f ms", (time.perf_counter() - t_warm) * 1e3)
         except Exception as exc:  # only a first-call delay is at stake
             log.warning("warm-up failed: %s", exc)
