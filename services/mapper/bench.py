@@ -31,6 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=320)
     parser.add_argument("--height", type=int, default=240)
     parser.add_argument("--hfov-deg", type=float, default=90.0)
+    parser.add_argument("--pitch-deg", type=float, default=0.0,
+                        help="extra nose-down camera pitch, deg (20 keeps the floor in view: a heavier map)")
     parser.add_argument("--max-seconds", type=float, default=None, help="fly only the first S seconds")
     parser.add_argument("--quick", action="store_true", help="first 8 s of the course, fewer EDT samples")
     parser.add_argument("--no-camera", action="store_true",
@@ -51,11 +53,25 @@ class _Frame:
         self.camera = frame.camera if with_camera else None
 
 
+def flat_attitude(acc: np.ndarray, yaw: float, pitch: float = 0.0) -> np.ndarray:
+    """Quadrotor attitude (w, x, y, z) flying acceleration ``acc`` (3,) m/s^2 with heading
+    ``yaw``: thrust axis along acc + g (differential flatness), then ``pitch`` rad nose-down."""
+    from common.geometry import quat_from_rotvec, quat_mul, rot_to_quat
+
+    z_b = acc + np.array([0.0, 0.0, 9.81])
+    z_b /= np.linalg.norm(z_b)
+    y_b = np.cross(z_b, [math.cos(yaw), math.sin(yaw), 0.0])
+    y_b /= np.linalg.norm(y_b)
+    rot = np.column_stack([np.cross(y_b, z_b), y_b, z_b])
+    return quat_mul(rot_to_quat(rot), quat_from_rotvec(np.array([0.0, pitch, 0.0])))
+
+
 def render_course(scenario_name: str, total_time: float | None, hz: float, width: int, height: int,
-                  hfov_deg: float, range_max: float, max_seconds: float | None):
-    """Depth frames (sim DepthFrame) along the course's reference, camera along the velocity."""
+                  hfov_deg: float, range_max: float, max_seconds: float | None, pitch_deg: float = 0.0):
+    """Depth frames (sim DepthFrame) along the course's reference; the body follows the
+    reference's velocity heading with the attitude its acceleration needs."""
     from common.camera import PinholeCamera, camera_pose_from_body
-    from common.geometry import Pose, yaw_to_quat
+    from common.geometry import Pose
     from common.reference import build_reference
     from common.scenario import load_scenario
     from services.sim.sensors import DepthCamera
@@ -64,16 +80,17 @@ def render_course(scenario_name: str, total_time: float | None, hz: float, width
     scenario = load_scenario(scenario_name)
     reference = build_reference(scenario, total_time)
     world = World(scenario)
+    render_course.world = world  # kept for the accuracy check
     camera = DepthCamera(PinholeCamera.from_fov(width, height, math.radians(hfov_deg)), range_max)
     t_end = reference.t_end if max_seconds is None else min(reference.t_end, max_seconds)
     times = np.arange(reference.t0, t_end, 1.0 / hz)
-    pos, vel = reference(times), reference(times, nu=1)
+    pos, vel, acc = reference(times), reference(times, nu=1), reference(times, nu=2)
     frames = []
     yaw = float(getattr(scenario, "start_yaw", 0.0))
     for i, t in enumerate(times):
         if np.linalg.norm(vel[i, :2]) > 0.2:
             yaw = math.atan2(vel[i, 1], vel[i, 0])
-        pose = camera_pose_from_body(Pose(pos[i], yaw_to_quat(yaw)))
+        pose = camera_pose_from_body(Pose(pos[i], flat_attitude(acc[i], yaw, math.radians(pitch_deg))))
         frames.append(camera.render(world, pose, t=float(t), seq=i))
     return scenario, frames
 
@@ -109,6 +126,22 @@ def edt_comparison(core, n_boxes: int, rng: np.random.Generator) -> dict:
     return res
 
 
+def edf_accuracy(world, frames, edf, rng: np.random.Generator, n: int = 200_000) -> dict:
+    """|EDF - truth| at random points within d_max of a surface point that was observed
+    (a return within 5 cm of it); truth is RaycastingScene's exact distance."""
+    from scipy.spatial import cKDTree
+
+    hits = np.concatenate([f.points for f in frames if len(f.points)])
+    hits = hits[rng.choice(len(hits), size=min(len(hits), 400_000), replace=False)]
+    pts = hits[rng.integers(0, len(hits), n)] + rng.uniform(-edf.d_max, edf.d_max, (n, 3))
+    pts = pts[pts[:, 2] > 0.0]
+    dist, closest, _ = world.closest(pts)
+    seen = (dist < edf.d_max) & (cKDTree(hits).query(closest, distance_upper_bound=0.05)[0] < 0.05)
+    err = np.abs(edf.query(pts[seen])[0] - dist[seen])
+    return {"points": int(seen.sum()), "err_p50_m": _pct(err, 50), "err_p95_m": _pct(err, 95),
+            "within_5cm": float(np.mean(err <= 0.05))}
+
+
 def run(args) -> int:
     from common.edf import TiledEdf
     from services.mapper.config import config_from_args
@@ -119,7 +152,7 @@ def run(args) -> int:
     max_seconds = 8.0 if args.quick and args.max_seconds is None else args.max_seconds
     t0 = time.perf_counter()
     scenario, frames = render_course(args.scenario, args.total_time, args.hz, args.width, args.height,
-                                     args.hfov_deg, config.range_max, max_seconds)
+                                     args.hfov_deg, config.range_max, max_seconds, args.pitch_deg)
     render_s = time.perf_counter() - t0
     if args.world_size is None:
         from dataclasses import replace
@@ -127,15 +160,17 @@ def run(args) -> int:
         config = replace(config, world_min=(0.0, 0.0, 0.0), world_max=tuple(float(v) for v in scenario.world_size))
     core = MapperCore(config)
     client = TiledEdf(core.layout, core.d_max)
+    cpu: list[float] = []
     latency, stages, n_updates, n_points = [], {k: [] for k in ("hits", "occupancy", "edf", "encode")}, [], []
     for frame in frames:
         f = _Frame(frame, not args.no_camera)
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.thread_time()
         updates = core.integrate(f)
         t_enc = time.perf_counter()
         wire = [core.encode(u) for u in updates]
         done = time.perf_counter()
         latency.append((done - start) * 1e3)
+        cpu.append((time.thread_time() - cpu_start) * 1e3)
         for k in ("hits", "occupancy", "edf"):
             stages[k].append(core.last_timing_ms[k])
         stages["encode"].append((done - t_enc) * 1e3)
@@ -170,14 +205,17 @@ def run(args) -> int:
         o3d.t.geometry.PointCloud(o3d.core.Tensor(frame.points)).voxel_down_sample(config.resolution)
         vox["open3d"].append((time.perf_counter() - s) * 1e3)
     edt_cmp = edt_comparison(core, 6 if args.quick else 24, np.random.default_rng(0))
+    accuracy = edf_accuracy(render_course.world, frames, client, np.random.default_rng(1))
 
     stats = core.stats
     result = {
-        "scenario": args.scenario, "frames": len(frames), "hz": args.hz, "resolution": [args.width, args.height],
+        "scenario": args.scenario, "pitch_deg": args.pitch_deg, "frames": len(frames), "hz": args.hz, "resolution": [args.width, args.height],
         "course_s": len(frames) / args.hz, "render_s": render_s, "points_mean": float(np.mean(n_points)),
         "camera_intrinsics": not args.no_camera, "edt_method": config.edt_method if config.edt_method != "auto"
         else ("edt" if _edt_pkg is not None else "scipy"),
         "latency_ms": {"p50": _pct(latency, 50), "p95": _pct(latency, 95), "max": float(np.max(latency))},
+        "cpu_ms": {"p50": _pct(cpu, 50), "p95": _pct(cpu, 95), "max": float(np.max(cpu))},
+        "load_average": _load(),
         "stages_ms_p50": {k: _pct(v, 50) for k, v in stages.items()},
         "stages_ms_p95": {k: _pct(v, 95) for k, v in stages.items()},
         "stream": {"latency_p50": _pct(stream_latency, 50), "latency_p95": _pct(stream_latency, 95),
@@ -188,6 +226,7 @@ def run(args) -> int:
                    "occupancy_blocks": stats.occupancy_blocks, "client_bytes": client.memory_bytes},
         "voxelize_ms_median": {k: _pct(v, 50) for k, v in vox.items()},
         "edt_comparison": edt_cmp,
+        "accuracy": accuracy,
     }
     _print_table(result)
     if args.json:
@@ -196,15 +235,26 @@ def run(args) -> int:
     return 0
 
 
+def _load() -> list[float] | None:
+    try:
+        import os
+
+        return [round(v, 2) for v in os.getloadavg()]
+    except OSError:  # pragma: no cover
+        return None
+
+
 def _print_table(r: dict) -> None:
     lat, st = r["latency_ms"], r["stream"]
     rows = [
-        ("course", f"{r['scenario']}, {r['frames']} frames at {r['hz']:g} Hz ({r['course_s']:.1f} s), "
+        ("course", f"{r['scenario']} (+{r['pitch_deg']:g} deg pitch), {r['frames']} frames at {r['hz']:g} Hz ({r['course_s']:.1f} s), "
                    f"{r['resolution'][0]}x{r['resolution'][1]}, {r['points_mean']:.0f} points/frame"),
         ("clearing", "pinhole range image" if r["camera_intrinsics"] else "angular range image (no intrinsics)"),
         ("integrate->tiles p50 / p95 / max", f"{lat['p50']:.1f} / {lat['p95']:.1f} / {lat['max']:.1f} ms "
                                              f"(targets 30 / 60)"),
     ]
+    rows.append(("  thread CPU p50 / p95 / max", f"{r['cpu_ms']['p50']:.1f} / {r['cpu_ms']['p95']:.1f} / "
+                                                 f"{r['cpu_ms']['max']:.1f} ms (load average {r['load_average']})"))
     for k in r["stages_ms_p50"]:
         rows.append((f"  {k} p50 / p95", f"{r['stages_ms_p50'][k]:.2f} / {r['stages_ms_p95'][k]:.2f} ms"))
     rows += [
@@ -218,6 +268,9 @@ def _print_table(r: dict) -> None:
         ("voxelize median: numpy / open3d", f"{r['voxelize_ms_median']['numpy']:.2f} / "
                                             f"{r['voxelize_ms_median']['open3d']:.2f} ms"),
     ]
+    a = r["accuracy"]
+    rows.append(("EDF |error| near observed surfaces", f"p50 {100 * a['err_p50_m']:.1f} cm, p95 {100 * a['err_p95_m']:.1f} cm, "
+                                                    f"{100 * a['within_5cm']:.1f} % <= 5 cm ({a['points']} points)"))
     e = r["edt_comparison"]
     if e:
         line = f"scipy {e['scipy_ms_median']:.1f} (p95 {e['scipy_ms_p95']:.1f}) ms"

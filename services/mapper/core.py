@@ -5,8 +5,11 @@ Pure (no transport), deterministic given its inputs.  Per frame (:meth:`MapperCo
 1. **Validate** the frame (points (N, 3) finite, N <= ``max_points``, pose, range): a bad
    frame raises ValueError and changes nothing (the node logs, counts and drops it).
 2. **Hits**: points within the sensing range of the camera and inside the mapped box
-   -> distinct voxels (sort-unique on packed keys; open3d's tensor ``voxel_down_sample``
-   is selectable and gives the same voxels, but costs 30+ ms per 76 800-point frame here).
+   -> distinct voxels.  Sort-unique on packed int64 keys (numpy, no Python loop) rather
+   than open3d's tensor ``voxel_down_sample``: the two give the same voxels (open3d's grid
+   is aligned at the origin too), but open3d takes ~10x longer here (0.8 vs 9 ms on a
+   9 000-point frame, 30+ ms on a full 76 800-point frame; ``htp bench mapper``), and
+   the stage must fit a 30 ms budget.  ``downsample = "open3d"`` selects it anyway.
 3. **Clearing**: the occupied voxels near the camera are projected into the frame's
    range image and those seen through lose log-odds (see services/mapper/occupancy.py).
 4. **EDF**: only tiles within ``d_max`` of a voxel whose occupied *state* flipped are
@@ -19,7 +22,9 @@ Pure (no transport), deterministic given its inputs.  Per frame (:meth:`MapperCo
 
 EDF values are distances between voxel centres (the occupied voxel's centre stands for
 the surface inside it), at most half a voxel diagonal (0.043 m at 0.05 m) from the true
-surface distance.
+surface distance; a surface on a voxel boundary (the floor at z = 0, whose returns are
+clamped into the z = 0 voxel layer) reads half a voxel (0.025 m) too close, which errs on
+the safe side.  Measured on the soccer-field course: |error| p50 2.5 cm, > 95 % <= 5 cm.
 
 Tile existence: a tile is created the first time it holds a distance below ``d_max``;
 tiles that were never near an obstacle do not exist (they read as free under the
@@ -47,7 +52,7 @@ from common.geometry import Pose
 from services.mapper.config import MapperConfig
 from services.mapper.occupancy import OccupancyGrid, RangeImage, pack_keys, unique_voxels
 
-BRUTE_FORCE_MAX_VOXELS = 32  # added voxels per cluster up to which direct distances beat an EDT
+BRUTE_FORCE_RATIO = 8  # direct distances when (added voxels x cube volume) <= this x EDT box volume
 CLUSTER_BLOCK = 8  # voxels; changed voxels are grouped on blocks this big (0.4 m) into EDT boxes
 
 try:  # the faster EDT (measured in `htp bench mapper`); scipy is the fallback
@@ -290,7 +295,9 @@ class MapperCore:
                 if np.any(out_hi <= out_lo):
                     continue
                 inside = added[np.all((added >= out_lo) & (added < out_hi), axis=1)]
-                if len(inside) <= BRUTE_FORCE_MAX_VOXELS:
+                # Direct distances cost ~5 ns per voxel of each added voxel's d_max cube, an EDT
+                # ~40 ns per voxel of the box (measured): pick the cheaper.
+                if len(inside) * (2 * h + 1) ** 3 <= BRUTE_FORCE_RATIO * np.prod(out_hi - out_lo):
                     dist = self._distance_to_voxels(out_lo, out_hi, inside)
                 else:
                     occ = np.zeros(tuple(out_hi - out_lo), dtype=bool)

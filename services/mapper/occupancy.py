@@ -114,6 +114,7 @@ class OccupancyGrid:
         self._pool = np.zeros((8, t, t, t), dtype=np.int8)
         self._count = np.zeros(8, dtype=np.int64)  # occupied voxels per slot
         self._tile_of_slot: dict[int, tuple[int, int, int]] = {}
+        self._slot_first = np.zeros((8, 3), dtype=np.int64)  # first voxel index of each slot's tile
         self._slots = TileSlotMap(default=_NO_BLOCK)
         self._next_slot = 1
         self._hit = params.steps(params.l_hit)
@@ -141,11 +142,13 @@ class OccupancyGrid:
                 n = len(self._pool)
                 self._pool = np.concatenate([self._pool, np.zeros_like(self._pool)])
                 self._count = np.concatenate([self._count, np.zeros(n, dtype=np.int64)])
+                self._slot_first = np.concatenate([self._slot_first, np.zeros((n, 3), dtype=np.int64)])
             slot = self._next_slot
             self._next_slot += 1
             key = (int(tile[0]), int(tile[1]), int(tile[2]))
             self._slots.set_one(key, slot)
             self._tile_of_slot[slot] = key
+            self._slot_first[slot] = np.asarray(key, dtype=np.int64) * self.layout.tile_size
 
     def _flat(self, keys: np.ndarray, allocate: bool) -> np.ndarray:
         """Flat pool indices (M,) of voxels (M, 3); -1 for voxels without a block."""
@@ -171,6 +174,14 @@ class OccupancyGrid:
         flat = self._flat(np.asarray(keys, dtype=np.int64).reshape(-1, 3), allocate=False)
         return (flat >= 0) & (self._pool.reshape(-1)[np.maximum(flat, 0)] > self._thr)
 
+    def _occupied_slots(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Slots holding occupied voxels whose tiles overlap the voxel box [lo, hi)."""
+        t = self.layout.tile_size
+        first = self._slot_first[: self._next_slot]
+        hit = (self._count[: self._next_slot] > 0) & np.all((first < hi) & (first + t > lo), axis=1)
+        hit[_NO_BLOCK] = False
+        return np.flatnonzero(hit)
+
     def occupied_in_box(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """Indices (M, 3) of the occupied voxels in the voxel box [lo, hi)."""
         t = self.layout.tile_size
@@ -179,14 +190,10 @@ class OccupancyGrid:
         if np.any(hi <= lo):
             return np.zeros((0, 3), dtype=np.int64)
         out = []
-        for slot, tile in self._tile_of_slot.items():
-            if self._count[slot] == 0:
-                continue
-            first = np.asarray(tile, dtype=np.int64) * t
-            a = np.clip(lo - first, 0, t)
-            b = np.clip(hi - first, 0, t)
-            if np.any(b <= a):
-                continue
+        for slot in self._occupied_slots(lo, hi):
+            first = self._slot_first[slot]
+            a = np.minimum(np.maximum(lo - first, 0), t)
+            b = np.minimum(np.maximum(hi - first, 0), t)
             block = self._pool[slot, a[0] : b[0], a[1] : b[1], a[2] : b[2]]
             local = np.argwhere(block > self._thr)
             if len(local):
@@ -200,14 +207,10 @@ class OccupancyGrid:
         lo = np.asarray(lo, dtype=np.int64)
         hi = np.asarray(hi, dtype=np.int64)
         out = np.zeros(tuple(hi - lo), dtype=bool)
-        for slot, tile in self._tile_of_slot.items():
-            if self._count[slot] == 0:
-                continue
-            first = np.asarray(tile, dtype=np.int64) * t
+        for slot in self._occupied_slots(lo, hi):
+            first = self._slot_first[slot]
             a = np.maximum(lo, first)
             b = np.minimum(hi, first + t)
-            if np.any(b <= a):
-                continue
             src = self._pool[slot, a[0] - first[0] : b[0] - first[0], a[1] - first[1] : b[1] - first[1],
                              a[2] - first[2] : b[2] - first[2]]
             out[a[0] - lo[0] : b[0] - lo[0], a[1] - lo[1] : b[1] - lo[1], a[2] - lo[2] : b[2] - lo[2]] = src > self._thr
