@@ -242,7 +242,9 @@ def fly_processes(args) -> dict | None:
                           end_time_s=collector.t_last,
                           extras={"end": collector.end_kind, "wall_time_s": time.monotonic() - started,
                                   "rtf": args.rtf, "exit_codes": codes, "logs": str(log_dir),
-                                  "recording": None if args.record is None else str(args.record)})
+                                  "recording": None if args.record is None else str(args.record),
+                                  "latency_samples_ms": {k: [round(x, 3) for x in v]
+                                                         for k, v in collector.log.latency_ms.items()}})
     write_report(report, args.report)
     return report
 

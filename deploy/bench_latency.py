@@ -1,0 +1,77 @@
+"""``htp bench latency``: end-to-end latencies of the process deployment, as a table.
+
+Flies whole missions through ``htp fly`` (separate processes over Zenoh, free loopback
+ports) and prints, per latency, the sample count, median, p95, p99 and max in ms, from the
+message stamps the nodes measure (see deploy/fly.py), plus the flight outcome:
+
+- click_to_reply: click stamp -> replan reply at the operator (target p50 <= 10 ms, p99 <= 30 ms);
+- depth_to_tile: depth cloud stamp -> its last changed tile published (target p50 <= 30 ms);
+- tile_to_planner: tile stamp -> applied to the planner's map;
+- replan_to_applied: replan request (or obstacle detection) -> trajectory taken by the sim.
+
+Default: the changed soccer field at T = 35 s (4.30 m/s), synthetic pilot, one run.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+NAMES = ("click_to_reply", "depth_to_tile", "tile_to_planner", "replan_to_applied")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default="services/sim/scenarios/soccer_field_changed.toml")
+    parser.add_argument("--total-time", type=float, default=35.0, help="mission time, s (35 s = 4.30 m/s)")
+    parser.add_argument("--mode", choices=("htp", "non_hg"), default="htp")
+    parser.add_argument("--pilot", default="synthetic")
+    parser.add_argument("--runs", type=int, default=1)
+    parser.add_argument("--seed", type=int, default=0, help="first seed; run i uses seed + i")
+    parser.add_argument("--quick", action="store_true", help="short_course_changed at its own mission time")
+    parser.add_argument("--out", type=Path, default=Path("out/bench-latency"), help="reports and logs here")
+
+
+def run(args) -> int:
+    from deploy import fly
+
+    scenario, total = args.scenario, args.total_time
+    if args.quick:
+        scenario, total = "services/sim/scenarios/short_course_changed.toml", None
+    samples = {name: [] for name in NAMES}
+    outcomes = []
+    for i in range(args.runs):
+        report_path = args.out / f"run{i}.json"
+        fa = argparse.Namespace(scenario=scenario, mode=args.mode, pilot=args.pilot, total_time=total,
+                                seed=args.seed + i, lockstep=False, report=report_path, rtf=1.0, timeout=None,
+                                logs=args.out / f"run{i}-logs", record=None, record_exclude=None, connect=None,
+                                console_port=0, sim_set=[])
+        report = fly.fly_processes(fa)
+        if report is None:
+            print(f"run {i}: the deployment did not come up (logs in {fa.logs})")
+            return 1
+        outcomes.append(report)
+        # the raw samples are not in the report; re-read them from the per-run summary
+        for name in NAMES:
+            samples[name].extend(_samples(report, name))
+    print(f"\nlatency, ms ({args.runs} run(s) of {Path(scenario).stem}, {args.mode}, {args.pilot} pilot, processes)")
+    print(f"{'latency':<20}{'n':>7}{'median':>9}{'p95':>9}{'p99':>9}{'max':>9}")
+    for name in NAMES:
+        a = np.asarray(samples[name], dtype=float)
+        if a.size == 0:
+            print(f"{name:<20}{0:>7}{'-':>9}{'-':>9}{'-':>9}{'-':>9}")
+            continue
+        print(f"{name:<20}{a.size:>7}{np.median(a):>9.1f}{np.percentile(a, 95):>9.1f}"
+              f"{np.percentile(a, 99):>9.1f}{a.max():>9.1f}")
+    print(f"\n{'run':<5}{'seed':>5}{'gates':>8}{'collisions':>12}{'finished':>10}{'replans':>9}{'wall s':>8}")
+    for i, r in enumerate(outcomes):
+        print(f"{i:<5}{r['seed']:>5}{r['gates_passed']:>5}/{r['gates_total']:<2}{r['collisions']:>12}"
+              f"{str(r['finished']):>10}{r['replans']:>9}{r.get('wall_time_s', math.nan):>8.0f}")
+    (args.out / "latency.json").write_text(json.dumps({n: samples[n] for n in NAMES}) + "\n")
+    return 0
+
+
+def _samples(report: dict, name: str) -> list[float]:
+    return list(report.get("latency_samples_ms", {}).get(name, []))
