@@ -352,6 +352,10 @@ class TiledEdf:
     newer than the held one is ignored, so out-of-order or duplicated deliveries from the
     subscription and the snapshot query are harmless) and query it with :meth:`query`.
     The planner accepts any object with ``.query(points)`` and ``.d_max``.
+
+    Not thread-safe: applying a tile may reallocate the pool and the slot map, so apply
+    and query from one thread (e.g. queue received tiles and apply them between replans)
+    or guard both with one lock.
     """
 
     def __init__(self, layout: TileLayout | None = None, d_max: float = 1.0, unobserved: str | Unobserved = "free"):
