@@ -282,3 +282,11 @@ def _print_table(r: dict) -> None:
     print("-" * (width + 60))
     for k, v in rows:
         print(f"{k:<{width}}  {v}")
+
+
+if __name__ == "__main__":  # `python -m services.mapper.bench` until `htp bench mapper` dispatches here
+    import sys
+
+    _parser = argparse.ArgumentParser(prog="htp bench mapper", description=__doc__.splitlines()[0])
+    add_arguments(_parser)
+    sys.exit(run(_parser.parse_args()))
