@@ -77,8 +77,6 @@ import numpy as np
 QUANT_MAX = 65535  # uint16 code of d_max
 WIRE_ENCODING = "u16"
 
-# The 8 corner offsets of a trilinear cell, (8, 3), in the order x-major (bit 2 = x).
-_CORNERS = np.array([[(c >> 2) & 1, (c >> 1) & 1, c & 1] for c in range(8)], dtype=np.int64)
 
 _SLOT_UNOBSERVED = 0
 _SLOT_FREE = 1
@@ -170,32 +168,39 @@ class TileSlotMap:
 
     Covers the bounding box of the tiles set so far (grown with a margin, so a map
     built tile by tile reallocates O(log n) times); tiles outside it read ``default``.
-    Lookups are vectorized (:meth:`get`), which lets the EDF query and the occupancy
-    grid address every tile's voxels in one fancy-indexing step.
+    The array is stored with a one-cell border of ``default`` (``padded``), so a lookup
+    clips indices into the padded array instead of masking: any tile outside the box
+    lands on the border.  Lookups are vectorized, which lets the EDF query and the
+    occupancy grid address every tile's voxels in one fancy-indexing step.
     """
 
     def __init__(self, default: int = 0):
         self.default = int(default)
         self.lo = np.zeros(3, dtype=np.int64)  # tile index of map cell (0, 0, 0)
-        self.map = np.full((0, 0, 0), self.default, dtype=np.int32)
+        self.padded = np.full((2, 2, 2), self.default, dtype=np.int32)
+
+    @property
+    def map(self) -> np.ndarray:
+        """The map without its border, (X, Y, Z) int32 (a view)."""
+        return self.padded[1:-1, 1:-1, 1:-1]
 
     @property
     def nbytes(self) -> int:
-        return int(self.map.nbytes)
+        return int(self.padded.nbytes)
+
+    def padded_cells(self, tiles: np.ndarray, axis: int) -> np.ndarray:
+        """Indices into ``padded`` along ``axis`` of tile indices (any shape) on that axis."""
+        return np.clip(tiles - (self.lo[axis] - 1), 0, self.padded.shape[axis] - 1)
 
     def get(self, tiles: np.ndarray) -> np.ndarray:
         """Slots (...) int32 of tile indices (..., 3); ``default`` outside the map."""
         tiles = np.asarray(tiles, dtype=np.int64)
-        if self.map.size == 0:
-            return np.full(tiles.shape[:-1], self.default, dtype=np.int32)
-        cell = tiles - self.lo
-        inside = np.all((cell >= 0) & (cell < self.map.shape), axis=-1)
-        cell = np.where(inside[..., None], cell, 0)
-        return np.where(inside, self.map[cell[..., 0], cell[..., 1], cell[..., 2]], self.default).astype(np.int32)
+        return self.padded[self.padded_cells(tiles[..., 0], 0), self.padded_cells(tiles[..., 1], 1),
+                           self.padded_cells(tiles[..., 2], 2)]
 
     def get_one(self, tile: Sequence[int]) -> int:
         cell = np.asarray(tile, dtype=np.int64) - self.lo
-        if self.map.size == 0 or np.any(cell < 0) or np.any(cell >= self.map.shape):
+        if np.any(cell < 0) or np.any(cell >= self.map.shape):
             return self.default
         return int(self.map[tuple(cell)])
 
@@ -206,9 +211,10 @@ class TileSlotMap:
 
     def _ensure(self, key: np.ndarray) -> None:
         shape = np.asarray(self.map.shape, dtype=np.int64)
-        if self.map.size and np.all(key >= self.lo) and np.all(key < self.lo + shape):
+        empty = self.map.size == 0
+        if not empty and np.all(key >= self.lo) and np.all(key < self.lo + shape):
             return
-        if self.map.size == 0:
+        if empty:
             lo, hi = key, key + 1
         else:
             lo = np.minimum(self.lo, key)
@@ -216,11 +222,11 @@ class TileSlotMap:
             margin = np.maximum(2, (hi - lo) // 4)
             lo = np.where(key < self.lo, lo - margin, lo)
             hi = np.where(key >= self.lo + shape, hi + margin, hi)
-        grown = np.full(tuple(hi - lo), self.default, dtype=np.int32)
-        if self.map.size:
-            off = self.lo - lo
+        grown = np.full(tuple(hi - lo + 2), self.default, dtype=np.int32)
+        if not empty:
+            off = self.lo - lo + 1
             grown[off[0] : off[0] + shape[0], off[1] : off[1] + shape[1], off[2] : off[2] + shape[2]] = self.map
-        self.map, self.lo = grown, lo
+        self.padded, self.lo = grown, lo
 
 
 @dataclass(frozen=True)
@@ -551,10 +557,11 @@ class TiledEdf:
     def _allocate_slot(self) -> int:
         if not self._free_slots:
             old = len(self._pool)
-            grown = np.empty((2 * old,) + self._pool.shape[1:], dtype=np.uint16)
+            size = old + max(8, old // 2)  # grow by half: bounded over-allocation for a large map
+            grown = np.empty((size,) + self._pool.shape[1:], dtype=np.uint16)
             grown[:old] = self._pool
             self._pool = grown
-            self._free_slots = list(range(2 * old - 1, old - 1, -1))
+            self._free_slots = list(range(size - 1, old - 1, -1))
         return self._free_slots.pop()
 
     # ----------------------------------------------------------------- query
@@ -569,13 +576,19 @@ class TiledEdf:
         c = (points - lay.origin_array) * (1.0 / lay.resolution) - 0.5  # continuous index of voxel centres
         base = np.floor(c)
         frac = c - base
-        idx = base.astype(np.int64)[:, None, :] + _CORNERS  # (N, 8, 3) global voxel indices
+        lo = base.astype(np.int64)
         t = lay.tile_size
-        tile = idx // t
-        local = idx - tile * t
-        slot = self._slots.get(tile).astype(np.int64)
-        flat = ((slot * t + local[..., 0]) * t + local[..., 1]) * t + local[..., 2]
-        values = self._pool.reshape(-1)[flat].astype(np.float64) * float(self._scale)
+        # Per axis, the two corner voxels' tile (as padded slot-map cells) and local index: (N, 2).
+        cells, local = [], []
+        for axis in range(3):
+            v = np.stack([lo[:, axis], lo[:, axis] + 1], axis=1)
+            tile = v // t
+            cells.append(self._slots.padded_cells(tile, axis))
+            local.append(v - tile * t)
+        slot = self._slots.padded[cells[0][:, :, None, None], cells[1][:, None, :, None], cells[2][:, None, None, :]]
+        flat = ((slot.astype(np.int64) * t + local[0][:, :, None, None]) * t + local[1][:, None, :, None]) * t \
+            + local[2][:, None, None, :]
+        values = self._pool.reshape(-1)[flat.reshape(-1, 8)].astype(np.float64) * float(self._scale)
         return frac, values
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -5,6 +5,7 @@ import pytest
 from common.edf import (
     QUANT_MAX,
     TiledEdf,
+    TileSlotMap,
     TileLayout,
     TileUpdate,
     decode_tile,
@@ -234,3 +235,18 @@ def test_from_meshes_matches_raycasting_distance():
     assert np.max(np.abs(dist - truth)) <= np.sqrt(3) / 2 * RES
     assert np.mean(np.abs(dist - truth) < 0.01) > 0.9
     assert edf.n_tiles == 4 * 4 * 3  # every tile overlapping the bounds (0.8 m tiles)
+
+
+def test_slot_map_reads_default_outside_and_keeps_slots_when_growing():
+    m = TileSlotMap(default=-1)
+    assert m.get(np.array([[0, 0, 0], [5, -7, 2]])).tolist() == [-1, -1]
+    rng = np.random.default_rng(6)
+    tiles = rng.integers(-40, 40, (300, 3))
+    truth = {}
+    for i, tile in enumerate(tiles):
+        m.set_one(tile, i)
+        truth[tuple(tile)] = i
+    keys = np.array(list(truth))
+    assert m.get(keys).tolist() == list(truth.values())
+    far = np.array([[10**6, 0, 0], [0, -(10**6), 0], [41, 41, 41]])
+    assert m.get(far).tolist() == [-1, -1, -1] and m.get_one((10**6, 0, 0)) == -1
