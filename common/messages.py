@@ -730,8 +730,9 @@ COST_KEYS = ("hg", "col", "ref", "smooth", "fea", "total")
 class ReplanReply(Message):
     """The planner's answer to a :class:`ReplanRequest` (same ``seq``).  ``trajectory`` is the
     new whole trajectory (a UniformBSpline) or None when ``status`` is not ok; ``segment`` the
-    (first, last) optimized control point indices; ``opt_ms`` optimizer wall time, ms;
-    ``request_stamp_ns`` (extension) echoes the request's stamp."""
+    (first, last) optimized control point indices; ``opt_ms`` optimizer wall time, ms.
+    Extensions: ``request_stamp_ns`` echoes the request's stamp; ``t`` is the planner's latest
+    state time and ``t_start`` the sim time the change starts from (s)."""
 
     MAX_BYTES: ClassVar[int] = 4 * 1024 * 1024
     seq: int
@@ -744,6 +745,7 @@ class ReplanReply(Message):
     costs: dict = field(default_factory=dict)
     request_stamp_ns: int | None = None
     t: float | None = None
+    t_start: float | None = None
     stamp_ns: int = 0
 
     def to_wire(self) -> dict:
@@ -756,6 +758,8 @@ class ReplanReply(Message):
             d["request_stamp_ns"] = int(self.request_stamp_ns)
         if self.t is not None:
             d["t"] = float(self.t)
+        if self.t_start is not None:
+            d["t_start"] = float(self.t_start)
         return d
 
     @classmethod
@@ -780,13 +784,15 @@ class ReplanReply(Message):
                     costs[k] = v
                 else:
                     costs[k] = _as_float(v, f"{w}.costs.{k}")
-        rs, t = d.get("request_stamp_ns"), d.get("t")
+        rs, t, ts = d.get("request_stamp_ns"), d.get("t"), d.get("t_start")
         return cls(seq=_seq(d, w), status=status, trajectory=traj, segment=seg,
                    iterations=_as_int(d.get("iterations", 0), f"{w}.iterations"),
                    evaluations=_as_int(d.get("evaluations", 0), f"{w}.evaluations"),
                    opt_ms=_as_float(d.get("opt_ms", 0.0), f"{w}.opt_ms", lo=0.0), costs=costs,
                    request_stamp_ns=None if rs is None else _as_int(rs, f"{w}.request_stamp_ns"),
                    t=None if t is None else _as_float(t, f"{w}.t", lo=0.0, hi=limits.max_time_s),
+                   t_start=None if ts is None else _as_float(ts, f"{w}.t_start", lo=-limits.max_time_s,
+                                                             hi=limits.max_time_s),
                    stamp_ns=_stamp(d, w))
 
 

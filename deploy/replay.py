@@ -147,7 +147,9 @@ def offline_comparisons(path: Path, core_factory) -> list[Comparison]:
                 core.set_state(state.t, state.p, state.v)
             if traj is not None:
                 core.set_trajectory(traj)
-            result = core.handle_replan(msg.mode.value, msg.guidance, msg.t)
+            # the recorded start time makes the re-run independent of this machine's timing
+            t_request = recorded.t_start if recorded.t_start is not None else msg.t
+            result = core.handle_replan(msg.mode.value, msg.guidance, t_request)
             status = str(getattr(result.status, "value", result.status))
             dev = None
             if status == "ok" and recorded.trajectory is not None and result.trajectory is not None:
@@ -167,7 +169,13 @@ def run_offline(args, meta: dict) -> int:
         float(meta["total_time_s"]) if meta.get("total_time_s") else None)
     if total is not None:
         scenario = scenario.with_total_time(total)
-    rows = offline_comparisons(args.path, lambda: make_core(scenario, args))
+    def factory():
+        core = make_core(scenario, args)
+        if hasattr(core, "warm_up"):
+            core.warm_up()
+        return core
+
+    rows = offline_comparisons(args.path, factory)
     bad = [r for r in rows if not r.same_status or (r.max_deviation_m is not None and r.max_deviation_m > args.tolerance)]
     print(f"{'seq':>4} {'t':>7} {'recorded':>10} {'replayed':>10} {'dev m':>8} {'rec ms':>8} {'new ms':>8}")
     for r in rows:

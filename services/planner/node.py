@@ -210,7 +210,8 @@ class PlannerNode:
                                  segment=tuple(int(i) for i in result.segment) if result.segment is not None else None,
                                  iterations=int(result.iterations), evaluations=int(result.evaluations),
                                  opt_ms=float(result.opt_ms), costs=_finite(result.costs),
-                                 request_stamp_ns=req.stamp_ns, t=None if self.state is None else self.state.t)
+                                 request_stamp_ns=req.stamp_ns, t=None if self.state is None else self.state.t,
+                                 t_start=_finite_or_none(getattr(result, "t_start", None)))
         job.query.reply(self.bus.keys.replan, msgs.encode(reply))
         job.query.drop()
 
@@ -229,6 +230,10 @@ class PlannerNode:
             costs=_finite(result.costs), guidance=None if guidance is None else np.asarray(guidance, dtype=float)))
         self.log_seq += 1
         return traj_seq
+
+
+def _finite_or_none(x) -> float | None:
+    return None if x is None or not np.isfinite(float(x)) else float(x)
 
 
 def _status(result) -> str:
@@ -251,7 +256,7 @@ def make_core(scenario, args):
     from services.planner.config import PlannerConfig
     from services.planner.core import PlannerCore
 
-    return PlannerCore(scenario, replace(PlannerConfig(), mode=getattr(args, "mode", "htp")))
+    return PlannerCore(scenario, replace(PlannerConfig(), mode=getattr(args, "mode", None) or "htp"))
 
 
 def warm_up(core) -> None:

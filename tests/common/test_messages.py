@@ -45,7 +45,7 @@ def examples(seed=0) -> list[m.Message]:
                         click_stamp_ns=15, stamp_ns=19),
         m.ReplanReply(seq=5, status=m.ReplanStatus.OK, trajectory=_spline(), segment=(3, 8), iterations=22,
                       evaluations=40, opt_ms=12.5, costs={k: 1.0 for k in m.COST_KEYS}, request_stamp_ns=19, t=4.1,
-                      stamp_ns=21),
+                      t_start=4.3, stamp_ns=21),
         m.TrajectoryMsg(t=4.1, seq=2, trajectory=_spline(), reason=m.TrajectoryReason.GUIDANCE, replan_seq=5,
                         trigger_stamp_ns=19, stamp_ns=23),
         m.Metrics(t=5.0, seq=3, service="mapper", latency_ms={"depth_to_tile": [1.5, 2.5]}, counters={"tiles": 4},
