@@ -100,9 +100,6 @@ class _RayCache:
         self.camera = camera
         self.xs = ((np.arange(camera.width) + 0.5 - camera.cx) / camera.fx).astype(np.float32)    # (W,)
         self.ys = ((np.arange(camera.height) + 0.5 - camera.cy) / camera.fy).astype(np.float32)   # (H,)
-        # centres of 2 x 2 pixel blocks (coarse casting of near, large objects)
-        self.xs_block = ((np.arange(camera.width // 2) * 2 + 1.0 - camera.cx) / camera.fx).astype(np.float32)
-        self.ys_block = ((np.arange(camera.height // 2) * 2 + 1.0 - camera.cy) / camera.fy).astype(np.float32)
         norm = np.sqrt(self.xs[None, :] ** 2 + self.ys[:, None] ** 2 + 1.0).astype(np.float32)
         self.norm = norm.ravel()                 # (N,) range per unit of z-depth
         self.inv_norm = (1.0 / norm).ravel()     # (N,) camera-frame z of each unit ray
@@ -120,10 +117,12 @@ class _RayCache:
         return out.reshape(3, h * w)
 
 
-def _screen_rects(world: World, camera: PinholeCamera, pose: Pose, max_range: float) -> list[tuple[int, int, int, int]]:
-    """Pixel rectangles (x0, x1, y0, y1), end-exclusive, bounding each solid part (gate
-    bar, obstacle) that lies in front of the camera within ``max_range`` m: exact bounds
-    of its box clipped at the near plane, grown by one pixel."""
+def _screen_rects(world: World, camera: PinholeCamera, pose: Pose, max_range: float) -> list[tuple]:
+    """Pixel rectangles (x0, x1, y0, y1, thin_px), end-exclusive, bounding each solid part
+    (gate bar, obstacle) that lies in front of the camera within ``max_range`` m: exact
+    bounds of its box clipped at the near plane, grown by one pixel.  ``thin_px`` is a
+    lower bound of the part's on-screen thickness in pixels: its thinnest edge seen
+    from its farthest corner's depth."""
     boxes = world.part_boxes                                     # (K, 8, 3)
     if len(boxes) == 0:
         return []
@@ -131,6 +130,7 @@ def _screen_rects(world: World, camera: PinholeCamera, pose: Pose, max_range: fl
     near_enough = np.einsum("ij,ij->i", gap, gap) <= max_range * max_range
     cam_pts = pose.inverse_transform(boxes[near_enough])        # (K', 8, 3) camera frame
     z = cam_pts[..., 2]
+    thin_px = world.part_thickness[near_enough] * min(camera.fx, camera.fy) / np.maximum(z.max(axis=1), NEAR)
     in_front = np.all(z >= NEAR, axis=1)
     rects = []
     # boxes wholly in front: project all corners at once
@@ -139,9 +139,10 @@ def _screen_rects(world: World, camera: PinholeCamera, pose: Pose, max_range: fl
         zz = pts[..., 2]
         x = camera.fx * pts[..., 0] / zz + camera.cx
         y = camera.fy * pts[..., 1] / zz + camera.cy
-        rects += zip(x.min(1), x.max(1), y.min(1), y.max(1))
+        rects += zip(x.min(1), x.max(1), y.min(1), y.max(1), thin_px[in_front])
     # boxes straddling the near plane: clip their edges first
-    for pts in cam_pts[~in_front & np.any(z >= NEAR, axis=1)]:
+    straddling = ~in_front & np.any(z >= NEAR, axis=1)
+    for pts, thin in zip(cam_pts[straddling], thin_px[straddling]):
         zp = pts[:, 2]
         a, b = pts[_EDGES[:, 0]], pts[_EDGES[:, 1]]
         za, zb = a[:, 2], b[:, 2]
@@ -149,13 +150,13 @@ def _screen_rects(world: World, camera: PinholeCamera, pose: Pose, max_range: fl
         s_ = (NEAR - za[cut]) / (zb[cut] - za[cut])
         clipped = np.vstack([pts[zp >= NEAR], a[cut] + (b[cut] - a[cut]) * s_[:, None]])
         px, _ = camera.project(clipped)
-        rects.append((px[:, 0].min(), px[:, 0].max(), px[:, 1].min(), px[:, 1].max()))
+        rects.append((px[:, 0].min(), px[:, 0].max(), px[:, 1].min(), px[:, 1].max(), thin))
     out = []
-    for x0, x1, y0, y1 in rects:
+    for x0, x1, y0, y1, thin in rects:
         x0, y0 = max(int(np.floor(x0)) - 1, 0), max(int(np.floor(y0)) - 1, 0)
         x1, y1 = min(int(np.ceil(x1)) + 1, camera.width), min(int(np.ceil(y1)) + 1, camera.height)
         if x0 < x1 and y0 < y1:
-            out.append((x0, x1, y0, y1))
+            out.append((x0, x1, y0, y1, float(thin)))
     return out
 
 
@@ -163,7 +164,11 @@ def _screen_rects(world: World, camera: PinholeCamera, pose: Pose, max_range: fl
 _EDGES = np.array([[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [5, 7], [0, 4], [1, 5], [2, 6], [3, 7]])
 
 
-LOD_AREA = 12000   # px: a part whose screen bounds exceed this is cast in 2 x 2 pixel blocks
+# FPV level of detail: a part is cast once per 2 x 2 pixel block when it is at least
+# LOD_MIN_THICKNESS_PX pixels thick everywhere on screen (so no sliver of it can fall
+# between block centres) and its bounds are large enough for blocks to pay off.
+LOD_MIN_THICKNESS_PX = 4.0
+LOD_MIN_AREA = 1024
 
 
 @dataclass(frozen=True)
@@ -178,87 +183,65 @@ class SolidHits:
     normals: np.ndarray
 
 
-def _floor_depth(rays: _RayCache, R: np.ndarray, z0: float, px: np.ndarray) -> np.ndarray:
-    """Camera-frame depth (same shape as px) at which pixels px (flat indices) see the
-    floor z = 0 from height z0 (inf where they look up)."""
-    yy, xx = np.divmod(px, rays.camera.width)
+def _floor_depth(rays: _RayCache, R: np.ndarray, z0: float, xx: np.ndarray, yy: np.ndarray) -> np.ndarray:
+    """Camera-frame depth (M,) at which pixels (xx, yy) (M,) see the floor z = 0 from
+    height z0 (inf where they look up)."""
     dz = R[2, 0] * rays.xs[xx] + R[2, 1] * rays.ys[yy] + R[2, 2]
-    out = np.full(px.shape, np.inf, dtype=np.float32)
+    out = np.full(xx.shape, np.inf, dtype=np.float32)
     if z0 > 0:
         np.divide(-np.float32(z0), dz, out=out, where=dz < -1e-6)
     return out
 
 
-def solid_hits(world: World, rays: _RayCache, pose: Pose, max_range: float, cull: bool = True,
-               lod: bool = True) -> SolidHits:
-    """Ray-cast the solids (floor excluded) for the pixels inside their parts' screen
-    bounds (every pixel unless ``cull``), keeping hits nearer than the floor and within
-    ``max_range`` m.
-
-    With ``lod``, parts whose screen bounds exceed ``LOD_AREA`` pixels (near ones) are
-    cast once per 2 x 2 pixel block: a part that large is at most a few tens of metres
-    away, where even a 0.2 m gate bar is several pixels wide, so nothing disappears and
-    the ray count of a close pass through a gate drops fourfold.  Far, small parts are
-    always cast per pixel."""
-    cam = rays.camera
+def _part_masks(world: World, cam: PinholeCamera, pose: Pose, max_range: float, cull: bool,
+                lod: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """Which pixels (H, W) bool to cast one by one, and which 2 x 2 blocks (H/2, W/2)
+    bool (None without ``lod``) to cast once per block."""
     w, h = cam.width, cam.height
-    empty = SolidHits(np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros(0, np.int32),
-                      np.zeros((0, 3), np.float32))
-    if not world.solids:
-        return empty
-    rects = _screen_rects(world, cam, pose, max_range) if cull else [(0, w, 0, h)]
-    if not rects:
-        return empty
-    use_lod = lod and w % 2 == 0 and h % 2 == 0
+    rects = _screen_rects(world, cam, pose, max_range) if cull else [(0, w, 0, h, 0.0)]
     fine = np.zeros((h, w), dtype=bool)
-    coarse = np.zeros((h // 2, w // 2), dtype=bool)
-    for x0, x1, y0, y1 in rects:
-        if use_lod and (x1 - x0) * (y1 - y0) > LOD_AREA:
+    coarse = np.zeros((h // 2, w // 2), dtype=bool) if lod else None
+    for x0, x1, y0, y1, thin in rects:
+        if lod and thin >= LOD_MIN_THICKNESS_PX and (x1 - x0) * (y1 - y0) >= LOD_MIN_AREA:
             coarse[y0 // 2:(y1 + 1) // 2, x0 // 2:(x1 + 1) // 2] = True
         else:
             fine[y0:y1, x0:x1] = True
+    return fine, coarse
+
+
+def _cast_camera_rays(world: World, pose: Pose, xs: np.ndarray, ys: np.ndarray):
+    """Cast camera-frame rays (xs, ys, 1) (M,) each from the camera ``pose`` against the
+    solids; ``t_hit`` is then camera-frame depth."""
     R = pose.rotation.astype(np.float32)
-    o = pose.p.astype(np.float32)
-    n = w * h
-    zbuf = np.full(n, np.inf, dtype=np.float32)
-    idbuf = np.zeros(n, dtype=np.int32)
-    nbuf = np.empty((n, 3), dtype=np.float32)          # valid where zbuf is finite
-
-    def cast_into(cam_dirs: np.ndarray, targets: np.ndarray) -> None:
-        # rays (M, 3) camera frame (z = 1) -> world; write hits nearer than what the M x B
-        # target pixels hold, than the floor and than the range sphere (a z-buffer)
-        r = np.empty((len(cam_dirs), 6), dtype=np.float32)
-        r[:, :3] = o
-        r[:, 3:] = cam_dirs @ R.T
-        hits = world.cast(r, include_floor=False)
-        t = np.repeat(hits.t_hit[:, None], targets.shape[1], axis=1)
-        limit = np.minimum(np.minimum(zbuf[targets], _floor_depth(rays, R, o[2], targets)),
-                           np.float32(max_range) * rays.inv_norm[targets])
-        closer = t < limit
-        px = targets[closer]
-        row = np.nonzero(closer)[0]
-        zbuf[px] = t[closer]
-        idbuf[px] = hits.object_ids[row]
-        nbuf[px] = hits.normals[row]
-
-    if coarse.any():
-        by, bx = np.nonzero(coarse)
-        cam_dirs = np.stack([rays.xs_block[bx], rays.ys_block[by], np.ones(len(bx), np.float32)], axis=1)
-        first = (2 * by) * w + 2 * bx
-        cast_into(cam_dirs, first[:, None] + np.array([0, 1, w, w + 1]))
-    cand = np.flatnonzero(fine)
-    if cand.size:
-        yy, xx = np.divmod(cand, w)
-        cast_into(np.stack([rays.xs[xx], rays.ys[yy], np.ones(len(cand), np.float32)], axis=1), cand[:, None])
-    px = np.flatnonzero(np.isfinite(zbuf))
-    return SolidHits(px, zbuf[px], idbuf[px], nbuf[px])
+    r = np.empty((len(xs), 6), dtype=np.float32)
+    r[:, :3] = pose.p.astype(np.float32)
+    for i in range(3):
+        r[:, 3 + i] = R[i, 0] * xs + R[i, 1] * ys + R[i, 2]
+    return world.cast(r, include_floor=False)
 
 
-def cast_view(world: World, rays: _RayCache, pose: Pose, max_range: float, cull: bool = True,
-              lod: bool = False) -> ViewHits:
+def solid_hits(world: World, rays: _RayCache, pose: Pose, max_range: float, cull: bool = True) -> SolidHits:
+    """Ray-cast the solids (floor excluded) for every pixel inside their parts' screen
+    bounds (every pixel unless ``cull``), keeping hits nearer than the floor and within
+    ``max_range`` m.  Exact, one ray per pixel."""
+    cam = rays.camera
+    if not world.solids:
+        return SolidHits(np.zeros(0, np.int64), np.zeros(0, np.float32), np.zeros(0, np.int32),
+                         np.zeros((0, 3), np.float32))
+    fine, _ = _part_masks(world, cam, pose, max_range, cull, lod=False)
+    px = np.flatnonzero(fine)
+    yy, xx = np.divmod(px, cam.width)
+    hits = _cast_camera_rays(world, pose, rays.xs[xx], rays.ys[yy])
+    limit = np.minimum(_floor_depth(rays, pose.rotation, pose.p[2], xx, yy),
+                       np.float32(max_range) * rays.inv_norm[px])
+    keep = hits.t_hit < limit
+    return SolidHits(px[keep], hits.t_hit[keep], hits.object_ids[keep], hits.normals[keep])
+
+
+def cast_view(world: World, rays: _RayCache, pose: Pose, max_range: float, cull: bool = True) -> ViewHits:
     """Depth and object id of every pixel seen from camera ``pose``: the floor
     analytically, the solids by ray casting (``solid_hits``).  Surfaces farther than
-    ``max_range`` m are not seen."""
+    ``max_range`` m are not seen.  Exact: one ray per pixel."""
     cam = rays.camera
     n = cam.width * cam.height
     dirs = rays.world_dirs(pose.rotation)
@@ -271,7 +254,7 @@ def cast_view(world: World, rays: _RayCache, pose: Pose, max_range: float, cull:
         np.divide(-o[2], dirs[2], out=zdepth, where=dirs[2] < -1e-6)
         zdepth[zdepth > zmax] = np.inf
     ids = np.isfinite(zdepth).astype(np.int32)                          # FLOOR_ID = 1, SKY_ID = 0
-    solids = solid_hits(world, rays, pose, max_range, cull=cull, lod=lod)
+    solids = solid_hits(world, rays, pose, max_range, cull=cull)
     zdepth[solids.px] = solids.zdepth
     ids[solids.px] = solids.object_ids
     return ViewHits(dirs, zdepth, ids, solids.px, solids.normals)
@@ -289,8 +272,8 @@ class DepthCamera:
         self._rays = _RayCache(camera)
 
     def render(self, world: World, pose: Pose, t: float = 0.0, seq: int = 0,
-               rng: np.random.Generator | None = None, cull: bool = True, lod: bool = False) -> DepthFrame:
-        view = cast_view(world, self._rays, pose, self.range_max, cull=cull, lod=lod)
+               rng: np.random.Generator | None = None, cull: bool = True) -> DepthFrame:
+        view = cast_view(world, self._rays, pose, self.range_max, cull=cull)
         valid = np.flatnonzero(np.isfinite(view.zdepth))
         z = view.zdepth[valid]
         if self.noise_std > 0:
@@ -365,9 +348,10 @@ class FpvCamera:
             solids.append((col[:, None, :] + (self._hor - col[:, None, :]) * fog[None, :, None]).reshape(-1, 3))
         return (np.vstack([sky] + floors + solids) * 255 + 0.5).astype(np.uint8)
 
-    def _background(self, rays: _RayCache, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
-        """LUT indices (N,) int32 and object ids (N,) (floor or sky) of every pixel of
-        ``rays``' camera, as if there were no solids."""
+    def _background(self, rays: _RayCache, pose: Pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For every pixel of ``rays``' camera, as if there were no solids: LUT index (N,)
+        int32, object id (N,) int32 (floor or sky) and depth (N,) float32 (floor depth,
+        or the range sphere's where the floor is out of range or not seen)."""
         f32 = np.float32
         pal = self.palette
         dirs = rays.world_dirs(pose.rotation)
@@ -388,39 +372,71 @@ class FpvCamera:
         fade = np.minimum(z * (rays.norm * f32((self.FADE_LEVELS - 1) / self.range_max)),
                           f32(self.FADE_LEVELS - 1)).astype(np.int32)
         floor_idx = (self.SKY_LEVELS + parity * self.FADE_LEVELS) + fade
-        return np.where(is_floor, floor_idx, sky_idx), is_floor.astype(np.int32)
+        return np.where(is_floor, floor_idx, sky_idx), is_floor.astype(np.int32), z
+
+    def _solid_index(self, hits, keep: np.ndarray, norm: np.ndarray, pose: Pose) -> np.ndarray:
+        """LUT indices of the kept solid hits: shade level from the normal (two-sided
+        Lambert under the sun plus a head-light along the camera axis), fog level from
+        the distance (``norm``: range per unit depth of each kept ray)."""
+        f32 = np.float32
+        nrm = hits.normals[keep]
+        sun, axis = self._light, pose.rotation[:, 2].astype(np.float32)
+        # explicit column sums: (M, 3) @ (3, 2) would go to multi-threaded BLAS
+        lam = np.abs(nrm[:, 0] * sun[0] + nrm[:, 1] * sun[1] + nrm[:, 2] * sun[2])
+        head = np.abs(nrm[:, 0] * axis[0] + nrm[:, 1] * axis[1] + nrm[:, 2] * axis[2])
+        shade = lam * f32(0.45 * self._shade_scale) + head * f32(0.35 * self._shade_scale)
+        shade_lvl = np.minimum(shade, f32(self.SHADE_LEVELS - 1)).astype(np.int32)
+        fog = hits.t_hit[keep] * norm * f32((self.FOG_LEVELS - 1) / self.range_max)
+        fog_lvl = np.minimum(fog, f32(self.FOG_LEVELS - 1)).astype(np.int32)
+        cls = (hits.object_ids[keep] >= OBSTACLE_ID0).astype(np.int32)
+        return self._solid_base + (cls * self.SHADE_LEVELS + shade_lvl) * self.FOG_LEVELS + fog_lvl
 
     def render(self, world: World, pose: Pose, t: float = 0.0, seq: int = 0, cull: bool = True,
                lod: bool = True) -> FpvFrame:
-        """Render a frame.  With ``lod`` (default) the floor and sky are computed in
-        2 x 2 pixel blocks (they are smooth: a checker and a gradient) and near, large
-        solids are cast per block (see ``solid_hits``); far solids are always exact."""
-        f32 = np.float32
-        h, w = self.camera.height, self.camera.width
-        if lod and self._half is not None:
-            idx_h, ids_h = self._background(self._half, pose)
-            hh, wh = h // 2, w // 2
-            rgb_h = np.take(self._lut, idx_h, axis=0).reshape(hh, wh, 3)
-            rgb = np.repeat(np.repeat(rgb_h, 2, axis=0), 2, axis=1).reshape(-1, 3)
-            ids = np.repeat(np.repeat(ids_h.reshape(hh, wh), 2, axis=0), 2, axis=1).reshape(-1)
-        else:
-            idx, ids = self._background(self._rays, pose)
-            rgb = np.take(self._lut, idx, axis=0)                           # (N, 3) uint8
+        """Render a frame.
 
-        # solids: shade level from the normal (two-sided Lambert under the sun plus a
-        # head-light along the camera axis), fog level from the distance, both into the LUT
-        solids = solid_hits(world, self._rays, pose, self.range_max, cull=cull, lod=lod)
-        px = solids.px
-        if px.size:
-            lights = np.stack([self._light, pose.rotation[:, 2].astype(np.float32)], axis=1)     # (3, 2)
-            ll = np.abs(solids.normals @ lights)
-            shade = ll[:, 0] * f32(0.45 * self._shade_scale) + ll[:, 1] * f32(0.35 * self._shade_scale)
-            shade_lvl = np.minimum(shade, f32(self.SHADE_LEVELS - 1)).astype(np.int32)
-            fog_lvl = np.minimum(solids.zdepth * self._fog_scale[px], f32(self.FOG_LEVELS - 1)).astype(np.int32)
-            cls = (solids.object_ids >= OBSTACLE_ID0).astype(np.int32)
-            sidx = self._solid_base + (cls * self.SHADE_LEVELS + shade_lvl) * self.FOG_LEVELS + fog_lvl
-            rgb[px] = np.take(self._lut, sidx, axis=0)
-            ids[px] = solids.object_ids
+        With ``lod`` (default) the floor and sky are computed per 2 x 2 pixel block (they
+        are smooth: a checker and a gradient), and solid parts whose screen bounds exceed
+        solid parts that are at least ``LOD_MIN_THICKNESS_PX`` thick everywhere on screen
+        (near ones) are cast once per block: no sliver of them can fall between block
+        centres, and a close pass through a gate costs a quarter of the rays.  Far, thin
+        parts are always cast per pixel, so distant gates keep their exact outline.  Without ``lod`` every pixel is exact."""
+        h, w = self.camera.height, self.camera.width
+        lod = lod and self._half is not None
+        blocks = self._half if lod else self._rays
+        idx_b, ids_b, z_b = self._background(blocks, pose)
+        fine, coarse = _part_masks(world, self.camera, pose, self.range_max, cull, lod) if world.solids \
+            else (None, None)
+        z_solid_b = None
+        if coarse is not None and coarse.any():
+            c = np.flatnonzero(coarse)
+            by, bx = np.divmod(c, w // 2)
+            hits = _cast_camera_rays(world, pose, blocks.xs[bx], blocks.ys[by])
+            keep = hits.t_hit < z_b[c]
+            ck = c[keep]
+            idx_b[ck] = self._solid_index(hits, keep, blocks.norm[ck], pose)
+            ids_b[ck] = hits.object_ids[keep]
+            z_solid_b = np.full(z_b.shape, np.inf, dtype=np.float32)
+            z_solid_b[ck] = hits.t_hit[keep]
+        rgb = np.take(self._lut, idx_b, axis=0)                             # (N_blocks, 3) uint8
+        if lod:
+            hh, wh = h // 2, w // 2
+            rgb = np.repeat(np.repeat(rgb.reshape(hh, wh, 3), 2, axis=0), 2, axis=1).reshape(-1, 3)
+            ids = np.repeat(np.repeat(ids_b.reshape(hh, wh), 2, axis=0), 2, axis=1).reshape(-1)
+        else:
+            ids = ids_b
+        if fine is not None and fine.any():
+            px = np.flatnonzero(fine)
+            yy, xx = np.divmod(px, w)
+            hits = _cast_camera_rays(world, pose, self._rays.xs[xx], self._rays.ys[yy])
+            limit = np.minimum(_floor_depth(self._rays, pose.rotation, pose.p[2], xx, yy),
+                               np.float32(self.range_max) * self._rays.inv_norm[px])
+            if z_solid_b is not None:
+                limit = np.minimum(limit, z_solid_b[(yy // 2) * (w // 2) + xx // 2])
+            keep = hits.t_hit < limit
+            pk = px[keep]
+            rgb[pk] = np.take(self._lut, self._solid_index(hits, keep, self._rays.norm[pk], pose), axis=0)
+            ids[pk] = hits.object_ids[keep]
         return FpvFrame(float(t), int(seq), self.camera, pose, rgb.reshape(h, w, 3), ids.reshape(h, w))
 
 

@@ -191,6 +191,9 @@ class World:
         self.part_boxes = np.array([c for _, c in parts], dtype=float).reshape(-1, 8, 3)
         self.part_lo = self.part_boxes.min(axis=1)
         self.part_hi = self.part_boxes.max(axis=1)
+        # thinnest edge (K,) m of each part box (corner 0 to its x, y, z neighbours 4, 2, 1)
+        edges = self.part_boxes[:, [4, 2, 1], :] - self.part_boxes[:, :1, :]
+        self.part_thickness = np.linalg.norm(edges, axis=-1).min(axis=1) if len(parts) else np.zeros(0)
         self._by_id = {obj.object_id: obj for obj in self.objects}
 
     def _solid_sources(self):

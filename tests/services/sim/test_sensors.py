@@ -95,7 +95,7 @@ def test_culled_rendering_equals_casting_every_pixel():
     rays = _RayCache(PinholeCamera.from_fov(160, 120, math.radians(90)))
     seen_solid = 0
     for pose in random_poses(world, 12, seed=3):
-        a = cast_view(world, rays, pose, 100.0, cull=True, lod=False)
+        a = cast_view(world, rays, pose, 100.0, cull=True)
         b = cast_view(world, rays, pose, 100.0, cull=False)
         assert np.array_equal(a.object_ids, b.object_ids)
         assert np.array_equal(a.zdepth, b.zdepth)
@@ -103,21 +103,31 @@ def test_culled_rendering_equals_casting_every_pixel():
     assert seen_solid > 0
 
 
-def test_block_casting_of_near_objects_changes_only_edge_pixels():
+def test_fpv_block_rendering_changes_only_edge_pixels():
     world = World(load_scenario("soccer_field_changed"), nthreads=0)
-    rays = _RayCache(PinholeCamera.from_fov(640, 480, math.radians(90)))
+    fpv = FpvCamera(PinholeCamera.from_fov(640, 480, math.radians(90)))
     compared = 0
-    for pose in random_poses(world, 0, seed=0):      # views from inside gates: near bars fill the view
-        a = cast_view(world, rays, pose, 100.0, lod=True)
-        b = cast_view(world, rays, pose, 100.0, lod=False)
+    for pose in random_poses(world, 4, seed=0):      # includes views from inside gates: near bars fill the view
+        a = fpv.render(world, pose, lod=True)
+        b = fpv.render(world, pose, lod=False)
         solid = b.object_ids >= 100
         compared += solid.sum()
         assert np.mean(a.object_ids == b.object_ids) > 0.99
         assert np.mean(a.object_ids[solid] == b.object_ids[solid]) > 0.97
+        assert np.abs(a.rgb.astype(int) - b.rgb.astype(int)).max(axis=-1).mean() < 3
         # every object seen exactly (beyond a sliver at another's edge) is also seen in blocks
         ids, counts = np.unique(b.object_ids, return_counts=True)
         assert set(ids[counts > 50]) <= set(np.unique(a.object_ids))
     assert compared > 10000
+
+
+def test_exact_fpv_agrees_with_the_exact_view():
+    world = World(load_scenario("soccer_field_changed"), nthreads=0)
+    cam = PinholeCamera.from_fov(160, 120, math.radians(90))
+    fpv, rays = FpvCamera(cam), _RayCache(cam)
+    for pose in random_poses(world, 3, seed=5):
+        assert np.array_equal(fpv.render(world, pose, lod=False).object_ids.ravel(),
+                              cast_view(world, rays, pose, 100.0).object_ids)
 
 
 def test_fpv_shows_gates_in_their_colour_where_they_project():
