@@ -164,13 +164,13 @@ def run(args) -> int:
     latency, stages, n_updates, n_points = [], {k: [] for k in ("hits", "occupancy", "edf", "encode")}, [], []
     for frame in frames:
         f = _Frame(frame, not args.no_camera)
-        start, cpu_start = time.perf_counter(), time.thread_time()
+        start, cpu_start = time.perf_counter(), time.process_time()
         updates = core.integrate(f)
         t_enc = time.perf_counter()
         wire = [core.encode(u) for u in updates]
         done = time.perf_counter()
         latency.append((done - start) * 1e3)
-        cpu.append((time.thread_time() - cpu_start) * 1e3)
+        cpu.append((time.process_time() - cpu_start) * 1e3)
         for k in ("hits", "occupancy", "edf"):
             stages[k].append(core.last_timing_ms[k])
         stages["encode"].append((done - t_enc) * 1e3)
@@ -253,7 +253,7 @@ def _print_table(r: dict) -> None:
         ("integrate->tiles p50 / p95 / max", f"{lat['p50']:.1f} / {lat['p95']:.1f} / {lat['max']:.1f} ms "
                                              f"(targets 30 / 60)"),
     ]
-    rows.append(("  thread CPU p50 / p95 / max", f"{r['cpu_ms']['p50']:.1f} / {r['cpu_ms']['p95']:.1f} / "
+    rows.append(("  process CPU p50 / p95 / max", f"{r['cpu_ms']['p50']:.1f} / {r['cpu_ms']['p95']:.1f} / "
                                                  f"{r['cpu_ms']['max']:.1f} ms (load average {r['load_average']})"))
     for k in r["stages_ms_p50"]:
         rows.append((f"  {k} p50 / p95", f"{r['stages_ms_p50'][k]:.2f} / {r['stages_ms_p95'][k]:.2f} ms"))
