@@ -38,7 +38,7 @@ class ControllerGains:
 
     kp: tuple = (7.0, 7.0, 9.0)          # 1/s^2, position error -> acceleration
     kv: tuple = (5.0, 5.0, 6.0)          # 1/s, velocity error -> acceleration
-    ki: tuple = (0.3, 0.3, 0.6)          # 1/s^3, integrated position error -> acceleration
+    ki: tuple = (1.0, 1.0, 3.0)          # 1/s^3, integrated position error -> acceleration
     integral_limit: float = 2.0          # m/s^2, anti-windup bound of the integral term
     integral_zone: float = 0.2           # m, position errors beyond this are not integrated
     k_att: tuple = (14.0, 14.0, 5.0)     # 1/s, attitude error -> body rate (roll, pitch, yaw)

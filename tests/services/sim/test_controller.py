@@ -28,21 +28,28 @@ def constant_spline(point, t0=0.0, duration=20.0):
     return UniformBSpline(t0, duration / 4, np.tile(np.asarray(point, float), (9, 1)))
 
 
+# The controller's model of the vehicle is off (3 % light, a third less drag), so the
+# integral action has something to do.
+MODEL = VehicleParams(mass=0.97, drag=0.1)
+
+
 def test_hover_holds_within_5_cm_for_10_s_without_a_trajectory():
-    prm = VehicleParams()
-    quad = Quadrotor(prm, [3.0, 3.0, 1.5])
-    ctl = TrackingController(prm)
-    _, ps, _, _ = fly(prm, ctl, quad, 10.0)
+    quad = Quadrotor(VehicleParams(), [3.0, 3.0, 1.5])
+    quad.v = np.array([0.3, -0.15, 0.0])          # a gust at the start
+    ctl = TrackingController(MODEL)
+    _, ps, _, _ = fly(None, ctl, quad, 10.0)
     assert ctl.mode is ControlMode.HOLDING
-    assert np.max(np.linalg.norm(ps - [3.0, 3.0, 1.5], axis=1)) <= 0.05
+    dev = np.linalg.norm(ps - [3.0, 3.0, 1.5], axis=1)
+    assert dev.max() <= 0.05
+    assert dev[-1] <= 0.015
 
 
-@pytest.mark.parametrize("step", [(1.0, 0, 0), (0, -2.0, 0), (0, 0, 1.0), (1.5, 1.5, -0.5)])
+@pytest.mark.parametrize("step", [(1.0, 0, 0), (0, -2.0, 0), (0, 0, 1.0), (0, 0, -1.0), (1.5, 1.5, -0.5)])
 def test_position_step_settles_without_overshoot_beyond_10_percent(step):
     prm = VehicleParams()
     start = np.array([5.0, 5.0, 2.0])
     quad = Quadrotor(prm, start)
-    ctl = TrackingController(prm)
+    ctl = TrackingController(MODEL)
     target = start + step
     ctl.set_trajectory(constant_spline(target))
     _, ps, _, _ = fly(prm, ctl, quad, 6.0)
@@ -60,7 +67,7 @@ def test_tracks_the_reference_through_the_short_course_at_6_mps():
     ref = build_reference(sc, length / 6.0)
     prm = VehicleParams.from_overrides(sc.vehicle)
     quad = Quadrotor(prm, sc.start_position, sc.start_yaw)
-    ctl = TrackingController(prm, yaw0=sc.start_yaw)
+    ctl = TrackingController(MODEL, yaw0=sc.start_yaw)
     ctl.set_trajectory(ref)
     ts, ps, vs, yaws = fly(prm, ctl, quad, ref.t_end)
     ok = ts <= ref.t_end
