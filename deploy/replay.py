@@ -40,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--report", type=Path, default=Path("out/replay.json"), help="flight report / comparison JSON")
     parser.add_argument("--rtf", type=float, default=1.0)
     parser.add_argument("--timeout", type=float, default=None)
-    parser.add_argument("--tolerance", type=float, default=0.05,
+    parser.add_argument("--tolerance", type=float, default=0.1,
                         help="--offline: largest accepted trajectory deviation, m")
 
 

@@ -1,0 +1,65 @@
+"""`htp replay --offline` on the shipped sessions: every recorded request is re-run against a
+local PlannerCore rebuilt from the recording; the re-run is deterministic and mostly
+reproduces the recorded replies (same status, trajectories within centimetres)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.recording import read_metadata, read_session
+from common.scenario import load_scenario
+from deploy.replay import offline_comparisons, trajectory_deviation
+
+REPO = Path(__file__).resolve().parents[2]
+SESSIONS = sorted((REPO / "tests/data").glob("*.mcap"))
+pytestmark = [pytest.mark.timeout(240), pytest.mark.skipif(not SESSIONS, reason="no sessions in tests/data")]
+
+
+def _factory(path):
+    from services.planner.config import PlannerConfig
+    from services.planner.core import PlannerCore
+
+    meta = read_metadata(path)
+    scenario = load_scenario(meta["scenario"]).with_total_time(float(meta["total_time_s"]))
+
+    def make():
+        core = PlannerCore(scenario, PlannerConfig())
+        core.warm_up()
+        return core
+
+    return make
+
+
+@pytest.mark.parametrize("path", SESSIONS, ids=lambda p: p.stem)
+def test_sessions_hold_what_replay_needs(path):
+    meta = read_metadata(path)
+    assert {"scenario", "mode", "pilot", "seed", "total_time_s"} <= set(meta)
+    suffixes = {r.suffix().rsplit("/", 3)[0] if r.suffix().startswith("map/edf") else r.suffix()
+                for r in read_session(path)}
+    assert {"operator/click", "operator/request", "operator/reply", "sim/state", "map/edf",
+            "planner/trajectory", "sim/event"} <= suffixes
+
+
+def test_offline_rerun_is_deterministic_and_reproduces_the_recording():
+    path = SESSIONS[0]
+    first = offline_comparisons(path, _factory(path))
+    second = offline_comparisons(path, _factory(path))
+    assert first and len(first) == len(second)
+    assert [r.replayed_status for r in first] == [r.replayed_status for r in second]
+    assert [r.replayed_segment for r in first] == [r.replayed_segment for r in second]
+    same = [r for r in first if r.same_status]
+    assert len(same) >= 0.75 * len(first)
+    devs = [r.max_deviation_m for r in same if r.max_deviation_m is not None]
+    assert devs and np.median(devs) < 0.1
+
+
+def test_trajectory_deviation_is_a_distance():
+    from common.bspline import UniformBSpline
+
+    ctrl = np.column_stack([np.linspace(0, 10, 12), np.zeros(12), np.ones(12)])
+    a = UniformBSpline(0.0, 0.5, ctrl)
+    b = UniformBSpline(0.0, 0.5, ctrl + [0.0, 0.3, 0.0])
+    assert trajectory_deviation(a, a) == 0.0
+    assert trajectory_deviation(a, b) == pytest.approx(0.3)
