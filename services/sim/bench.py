@@ -27,6 +27,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fpv-size", default="640x480", help="FPV WxH (default 640x480)")
     parser.add_argument("--depth-size", default="320x240", help="depth WxH (default 320x240)")
     parser.add_argument("--encode", choices=["jpeg", "png", "none"], default="jpeg", help="FPV encoding to time")
+    parser.add_argument("--fpv-mode", choices=["lod", "exact", "naive"], default="lod",
+                        help="FPV renderer: lod (default: 2x2 blocks near the camera), exact (every pixel, "
+                             "culled casts), naive (every pixel cast, no culling) -- for comparison")
     parser.add_argument("--seed", type=int, default=0)
 
 
@@ -54,7 +57,7 @@ class _Timer:
 
 def measure(scenario_name: str = "soccer_field_changed", seconds: float = 10.0, total_time: float = 25.0,
             threads: int = 1, fpv_size=(640, 480), depth_size=(320, 240), encode: str = "jpeg",
-            seed: int = 0) -> dict:
+            seed: int = 0, fpv_mode: str = "lod") -> dict:
     """Fly ``seconds`` of sim time; returns {part: _Timer} plus the config used."""
     from common.reference import build_reference
     from common.scenario import load_scenario
@@ -82,22 +85,28 @@ def measure(scenario_name: str = "soccer_field_changed", seconds: float = 10.0, 
             points.append(len(frame.points))
         if core.fpv_due():
             with parts["fpv"]:
-                fpv = core.fpv_frame()
+                if fpv_mode == "lod":
+                    fpv = core.fpv_frame()
+                else:   # the same frame without the shortcuts, for comparison
+                    fpv = core.fpv_camera.render(core.world, core.camera_pose(), core.t, cull=fpv_mode == "exact",
+                                                 lod=False)
+                    core.skip_fpv()
             if encode != "none":
                 with parts["encode"]:
                     encode_image(fpv.rgb, encode, config.fpv_jpeg_quality)
         with parts["physics"]:
             core.step(h)
     return {"parts": parts, "config": config, "sim_seconds": core.t, "points": points, "encode": encode,
+            "fpv_mode": fpv_mode,
             "events": [e.kind.value for e in core.events()]}
 
 
 def _row(name, rate_hz, t: _Timer):
     if not t.cpu:
-        return f"| {name:<28} | {rate_hz:>6.0f} | {0:>5} | {'-':>9} | {'-':>9} | {'-':>9} | {'-':>9} | {'-':>10} |", 0.0
+        return f"| {name:<34} | {rate_hz:>6.0f} | {0:>5} | {'-':>9} | {'-':>9} | {'-':>9} | {'-':>9} | {'-':>10} |", 0.0
     w, c = np.array(t.wall) * 1e3, np.array(t.cpu) * 1e3
     per_sim_s = float(np.mean(c)) * rate_hz
-    return (f"| {name:<28} | {rate_hz:>6.0f} | {len(c):>5} | {np.median(w):>9.3f} | {np.percentile(w, 95):>9.3f} "
+    return (f"| {name:<34} | {rate_hz:>6.0f} | {len(c):>5} | {np.median(w):>9.3f} | {np.percentile(w, 95):>9.3f} "
             f"| {np.median(c):>9.3f} | {np.percentile(c, 95):>9.3f} | {per_sim_s:>10.1f} |"), per_sim_s
 
 
@@ -107,10 +116,10 @@ def format_table(result: dict) -> str:
     enc = result["encode"]
     rows = [("physics step (dyn+ctl+ref)", cfg.physics_hz, p["physics"]),
             (f"depth {cfg.depth_width}x{cfg.depth_height}", cfg.depth_hz, p["depth"]),
-            (f"fpv {cfg.fpv_width}x{cfg.fpv_height} render", cfg.fpv_hz, p["fpv"]),
+            (f"fpv {cfg.fpv_width}x{cfg.fpv_height} render ({result['fpv_mode']})", cfg.fpv_hz, p["fpv"]),
             (f"fpv encode {enc}", cfg.fpv_hz, p["encode"])]
-    lines = ["| part                         | rate Hz |     n | wall med  | wall p95  | cpu med   | cpu p95   | cpu ms/sim-s |",
-             "|------------------------------|--------:|------:|----------:|----------:|----------:|----------:|-------------:|"]
+    lines = ["| part                               | rate Hz |     n | wall med  | wall p95  | cpu med   | cpu p95   | cpu ms/sim-s |",
+             "|------------------------------------|--------:|------:|----------:|----------:|----------:|----------:|-------------:|"]
     totals = {}
     for name, rate, timer in rows:
         line, per = _row(name, rate, timer)
@@ -134,7 +143,7 @@ def format_table(result: dict) -> str:
 
 def run(args) -> int:
     result = measure(args.scenario, args.seconds, args.total_time, args.threads, _size(args.fpv_size),
-                     _size(args.depth_size), args.encode, args.seed)
+                     _size(args.depth_size), args.encode, args.seed, args.fpv_mode)
     print(f"htp bench sim: {args.scenario}, {result['sim_seconds']:.1f} sim s, reference T = {args.total_time} s")
     print(format_table(result))
     return 0
