@@ -234,13 +234,10 @@ class MapperCore:
         """Projective free-space clearing of the occupied voxels near the camera; returns the
         voxels that became free."""
         c = self.config
-        reach = f.range_max + c.resolution
-        lo = self.layout.voxel_index(f.pose.p - reach)
-        hi = self.layout.voxel_index(f.pose.p + reach) + 1
-        cand = self.grid.occupied_in_box(lo, hi)
+        rot = f.pose.rotation
+        cand = self.grid.occupied_in_view(f.pose.p, rot[:, 2], f.range_max + c.resolution)
         if len(cand) == 0 or (len(f.points) == 0 and (f.camera is None or not c.clear_no_return)):
             return np.zeros((0, 3), dtype=np.int64)  # nothing to clear, or no evidence
-        rot = f.pose.rotation
         cand_cam = (self.layout.voxel_center(cand) - f.pose.p) @ rot
         points_cam = (f.points - f.pose.p) @ rot
         if f.camera is not None:

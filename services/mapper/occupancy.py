@@ -200,6 +200,25 @@ class OccupancyGrid:
                 out.append(local + first + a)
         return np.concatenate(out) if out else np.zeros((0, 3), dtype=np.int64)
 
+    def occupied_in_view(self, eye: np.ndarray, forward: np.ndarray, reach: float) -> np.ndarray:
+        """Indices (M, 3) of the occupied voxels in tiles that may hold points within
+        ``reach`` m of ``eye`` (3,) m and not entirely behind the plane through ``eye``
+        normal to the unit ``forward`` (3,): the candidates a camera there can see."""
+        t = self.layout.tile_size
+        res = self.layout.resolution
+        half_diag = 0.5 * math.sqrt(3.0) * self.layout.tile_extent
+        first = self._slot_first[: self._next_slot]
+        centre = self.layout.origin_array + (first + 0.5 * t) * res - eye
+        keep = (self._count[: self._next_slot] > 0) & (np.linalg.norm(centre, axis=1) <= reach + half_diag)
+        keep &= centre @ forward >= -half_diag
+        keep[_NO_BLOCK] = False
+        out = []
+        for slot in np.flatnonzero(keep):
+            local = np.argwhere(self._pool[slot] > self._thr)
+            if len(local):
+                out.append(local + self._slot_first[slot])
+        return np.concatenate(out) if out else np.zeros((0, 3), dtype=np.int64)
+
     def occupied_dense(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """Bool array (hi - lo) of occupancy over the voxel box [lo, hi) (may exceed the
         stored box; outside it nothing is occupied)."""
