@@ -96,7 +96,7 @@ def render_course(scenario_name: str, total_time: float | None, hz: float, width
 
 
 def edt_comparison(core, n_boxes: int, rng: np.random.Generator) -> dict:
-    """Time scipy vs edt on tile + halo boxes around occupied voxels of the final map."""
+    """CPU time of scipy vs edt on tile + halo boxes around occupied voxels of the final map."""
     from services.mapper.core import _edt_pkg, truncated_edt
 
     t = core.layout.tile_size
@@ -114,9 +114,9 @@ def edt_comparison(core, n_boxes: int, rng: np.random.Generator) -> dict:
         occ = core.grid.occupied_dense(lo, lo + t + 2 * h)
         out = {}
         for m in methods:
-            t0 = time.perf_counter()
+            c0 = time.process_time()
             out[m] = truncated_edt(occ, core.config.resolution, core.d_max, m)
-            times[m].append((time.perf_counter() - t0) * 1e3)
+            times[m].append((time.process_time() - c0) * 1e3)  # CPU: robust to a loaded machine
         if "edt" in out:
             max_diff = max(max_diff, float(np.max(np.abs(out["edt"] - out["scipy"]))))
     for m in methods:
@@ -273,7 +273,7 @@ def _print_table(r: dict) -> None:
                                                     f"{100 * a['within_5cm']:.1f} % <= 5 cm ({a['points']} points)"))
     e = r["edt_comparison"]
     if e:
-        line = f"scipy {e['scipy_ms_median']:.1f} (p95 {e['scipy_ms_p95']:.1f}) ms"
+        line = f"CPU scipy {e['scipy_ms_median']:.1f} (p95 {e['scipy_ms_p95']:.1f}) ms"
         if "edt_ms_median" in e:
             line += f", edt {e['edt_ms_median']:.1f} (p95 {e['edt_ms_p95']:.1f}) ms, max diff {e['max_abs_diff_m']:.1e} m"
         rows.append((f"EDT on {e['boxes']} boxes of {e['box_voxels']} voxels", line))
