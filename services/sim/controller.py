@@ -25,11 +25,9 @@ import numpy as np
 
 from common.bspline import UniformBSpline, basis_matrix
 from common.geometry import quat_to_yaw
-from services.sim.vehicle import GRAVITY, VehicleCommand, VehicleParams, VehicleState, cross3, rot_single
+from services.sim.vehicle import GRAVITY, VehicleCommand, VehicleParams, VehicleState, rot_single
 
-__all__ = ["ControllerGains", "ControlMode", "TrackingController", "Reference"]
-
-_EZ = np.array([0.0, 0.0, 1.0])
+__all__ = ["ControllerGains", "ControlMode", "TrackingController", "Reference", "heading_of"]
 
 
 @dataclass(frozen=True)
@@ -103,7 +101,6 @@ class TrackingController:
 
     def __init__(self, params: VehicleParams, gains: ControllerGains = ControllerGains(), yaw0: float = 0.0):
         self.params, self.gains = params, gains
-        self._kp, self._kv, self._ki = (np.asarray(g, dtype=float) for g in (gains.kp, gains.kv, gains.ki))
         self._k_att = np.asarray(gains.k_att, dtype=float)
         self._kp_f, self._kv_f, self._ki_f = (tuple(float(x) for x in k) for k in (gains.kp, gains.kv, gains.ki))
         self._integral_f = [0.0, 0.0, 0.0]

@@ -4,11 +4,14 @@ camera for the person (shaded image + per-pixel object ids).
 Both cameras use the same renderer:
 - the floor (z = 0) is intersected analytically for every pixel (one division), and
 - open3d's RaycastingScene (services/sim/world.py, floor excluded) is asked only about
-  the pixels inside the screen-space bounds of the solids that are in front of the camera
-  and within range.
+  the pixels inside the screen-space bounds of the solid parts (gate bars, obstacles)
+  that are in front of the camera and within range.
 Casting every pixel costs ~55 ns per ray on one core (~17 ms for 640 x 480) even when
 nearly all rays miss; gates and obstacles usually cover a small part of the view, so the
 culled cast is several times cheaper and gives the same image (tests compare the two).
+The FPV camera additionally works in 2 x 2 pixel blocks where that cannot lose detail
+(floor, sky, parts at least 4 px thick on screen); the depth camera is always exact.
+BENCHMARKS.md ("Simulator") has the costs.
 
 Frames: camera frame x right, y down, z forward (common/camera.py); poses and points are
 world frame, m.  Object ids: 0 sky, 1 floor, 100 + i gate i, 200 + j obstacle j.
@@ -22,7 +25,7 @@ import numpy as np
 
 from common.camera import PinholeCamera
 from common.geometry import Pose
-from services.sim.world import FLOOR_ID, GATE_ID0, OBSTACLE_ID0, SKY_ID, World
+from services.sim.world import GATE_ID0, OBSTACLE_ID0, World
 
 __all__ = ["DepthFrame", "FpvFrame", "DepthCamera", "FpvCamera", "Palette", "encode_image", "decode_image",
            "cast_view"]
