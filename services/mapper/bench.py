@@ -95,6 +95,23 @@ def render_course(scenario_name: str, total_time: float | None, hz: float, width
     return scenario, frames
 
 
+def replay_stream(service_ms: list[float], period_ms: float) -> dict:
+    """Frames arriving every ``period_ms`` through a FIFO served one at a time with the given
+    service times: latency (arrival -> done) p50 / p95, the longest queue, the latency trend
+    (mean of the second half minus the first: > 0 is a growing backlog), the busy fraction."""
+    finish, queue_max, lat, finishes = 0.0, 0, [], []
+    for i, service in enumerate(service_ms):
+        arrival = i * period_ms
+        finish = max(arrival, finish) + service
+        finishes.append(finish)
+        lat.append(finish - arrival)
+        queue_max = max(queue_max, sum(1 for f in finishes[-200:-1] if f > arrival))
+    half = max(len(lat) // 2, 1)
+    return {"latency_p50": _pct(lat, 50), "latency_p95": _pct(lat, 95), "queue_max": queue_max,
+            "latency_trend_ms": float(np.mean(lat[-half:]) - np.mean(lat[:half])),
+            "busy_fraction": float(np.sum(service_ms) / (len(service_ms) * period_ms))}
+
+
 def edt_comparison(core, n_boxes: int, rng: np.random.Generator) -> dict:
     """CPU time of scipy vs edt on tile + halo boxes around occupied voxels of the final map."""
     from services.mapper.core import _edt_pkg, truncated_edt
@@ -178,19 +195,9 @@ def run(args) -> int:
         n_points.append(len(frame.points))
         for w in wire:
             client.apply(w)
-    # Backlog: replay the measured service times against the frame clock.
     period = 1e3 / args.hz
-    finish, queue_max, stream_latency = 0.0, 0, []
-    finishes = []
-    for i, service in enumerate(latency):
-        arrival = i * period
-        begin = max(arrival, finish)
-        finish = begin + service
-        finishes.append(finish)
-        stream_latency.append(finish - arrival)
-        queue_max = max(queue_max, sum(1 for f_ in finishes[:-1] if f_ > arrival))
-    half = len(stream_latency) // 2
-    trend = (np.mean(stream_latency[-max(half, 1):]) - np.mean(stream_latency[:max(half, 1)])) if half else 0.0
+    wall_stream = replay_stream(latency, period)
+    cpu_stream = replay_stream(cpu, period)
 
     # Voxelization methods on a sample of frames.
     import open3d as o3d
@@ -218,9 +225,8 @@ def run(args) -> int:
         "load_average": _load(),
         "stages_ms_p50": {k: _pct(v, 50) for k, v in stages.items()},
         "stages_ms_p95": {k: _pct(v, 95) for k, v in stages.items()},
-        "stream": {"latency_p50": _pct(stream_latency, 50), "latency_p95": _pct(stream_latency, 95),
-                   "queue_max": queue_max, "latency_trend_ms": float(trend),
-                   "busy_fraction": float(np.sum(latency) / (len(latency) * period))},
+        "stream": wall_stream,
+        "stream_cpu": cpu_stream,
         "updates_per_frame_mean": float(np.mean(n_updates)), "tiles_published": stats.tiles_published,
         "memory": {"mapper_bytes": stats.memory_bytes, "tiles": stats.tiles,
                    "occupancy_blocks": stats.occupancy_blocks, "client_bytes": client.memory_bytes},
@@ -245,7 +251,7 @@ def _load() -> list[float] | None:
 
 
 def _print_table(r: dict) -> None:
-    lat, st = r["latency_ms"], r["stream"]
+    lat = r["latency_ms"]
     rows = [
         ("course", f"{r['scenario']} (+{r['pitch_deg']:g} deg pitch), {r['frames']} frames at {r['hz']:g} Hz ({r['course_s']:.1f} s), "
                    f"{r['resolution'][0]}x{r['resolution'][1]}, {r['points_mean']:.0f} points/frame"),
@@ -257,10 +263,13 @@ def _print_table(r: dict) -> None:
                                                  f"{r['cpu_ms']['max']:.1f} ms (load average {r['load_average']})"))
     for k in r["stages_ms_p50"]:
         rows.append((f"  {k} p50 / p95", f"{r['stages_ms_p50'][k]:.2f} / {r['stages_ms_p95'][k]:.2f} ms"))
+    for label, st in (("wall", r["stream"]), ("CPU", r["stream_cpu"])):
+        rows += [
+            (f"20 Hz stream ({label} times) latency p50 / p95", f"{st['latency_p50']:.1f} / {st['latency_p95']:.1f} ms"),
+            (f"  backlog: max queue, trend, busy", f"{st['queue_max']} frames, {st['latency_trend_ms']:+.1f} ms, "
+                                               f"{100 * st['busy_fraction']:.0f} % of the frame period"),
+        ]
     rows += [
-        ("20 Hz stream latency p50 / p95", f"{st['latency_p50']:.1f} / {st['latency_p95']:.1f} ms"),
-        ("backlog: max queue, trend, busy", f"{st['queue_max']} frames, {st['latency_trend_ms']:+.1f} ms, "
-                                           f"{100 * st['busy_fraction']:.0f} % of the frame period"),
         ("tile updates / frame (total)", f"{r['updates_per_frame_mean']:.1f} ({r['tiles_published']})"),
         ("memory after course", f"mapper {r['memory']['mapper_bytes'] / 2**20:.1f} MiB "
                                 f"({r['memory']['tiles']} tiles, {r['memory']['occupancy_blocks']} occupancy blocks), "
