@@ -15,7 +15,7 @@ from deploy import fuzz
 
 SCENARIOS_DIR = Path(__file__).resolve().parents[2] / "services" / "sim" / "scenarios"
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 
 SERVICES = ("mapper", "planner", "operator", "sim")
 
@@ -31,15 +31,20 @@ def _rejections_in_log(text: str) -> int:
 
 def test_flight_survives_ten_thousand_malformed_messages(live_system):
     scenario = load_scenario(str(SCENARIOS_DIR / "short_course.toml"))
+    t_start = time.monotonic()
     system = live_system(scenario="short_course.toml")
     assert system.wait_sim_time(0.2, 60.0), system.logs()
+    t_flying = time.monotonic()
     attacker = zenoh.open(_client_config(system.endpoint))
     try:
         # ~1,200 messages per wall second: the whole fuzz run fits inside the flight.
         result = fuzz.run_fuzz(attacker, system.ns, 10_000, seed=7, rate_hz=1200.0, query_every=10)
     finally:
         attacker.close()
+    t_fuzzed = time.monotonic()
     print(result.table())
+    print(f"startup {t_flying - t_start:.1f} s, fuzzing {t_fuzzed - t_flying:.1f} s, "
+          f"sim time at the end of fuzzing {system.observed.last_state().t:.1f} s")
     assert result.total == 10_000
     # every bad query answered with an error, never accepted, never left without a reply
     assert result.ok_replies == 0 and result.unanswered == 0 and result.bad_err_payloads == 0
