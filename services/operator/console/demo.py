@@ -13,18 +13,18 @@ README's picture).
 from __future__ import annotations
 
 import argparse
-import collections
 import logging
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 
 from common import messages as msgs
+from services.operator.config import OperatorConfig
 from services.operator.console.feed import ConsoleFeed
 from services.operator.console.server import ConsoleServer
+from services.operator.core import OperatorCore
 
 log = logging.getLogger("htp.operator.console.demo")
 
@@ -64,7 +64,7 @@ class Demo:
         for event in self.sim.events():
             self.feed.on_event(msgs.Event(t=event.t, kind=msgs.EventKind(event.kind.value), gate=event.gate,
                                           detail=event.detail))
-        self._frames = collections.OrderedDict()  # seq -> FpvFrame message, for clicks
+        self.core = OperatorCore(OperatorConfig(mode="htp"))  # remembers the frames clicks refer to
         self._lock = threading.Lock()
         self._running = threading.Event()
         self._stop = threading.Event()
@@ -93,21 +93,17 @@ class Demo:
         self.feed.set_mission("running" if name == "start" else "paused")
 
     def _on_click(self, u: float, v: float, frame_seq: int) -> None:
-        from services.operator.guidance import click_to_guidance
-        from services.operator.core import frame_meta
-
+        # The operator's own core turns the click into guidance, as in the deployed system.
         with self._lock:
-            frame = self._frames.get(frame_seq)
-            state = self.sim.state()
-        if frame is None:
-            log.info("click on frame %d, which is no longer known", frame_seq)
-            return
-        meta = frame_meta(frame)
-        point = click_to_guidance(u, v, meta.camera, {"p": meta.p, "q": meta.q}, float(np.linalg.norm(state.v)),
-                                  1.0, 2.5, 20.0)
-        self.feed.on_guidance(msgs.Guidance(t=frame.t, seq=self._click_seq, p=point, click_seq=self._click_seq))
-        self.feed.on_reply(_Reply())
+            t = self.sim.t
+            outcome = self.core.click(msgs.Click(t=t, seq=self._click_seq, u=u, v=v, source=msgs.ClickSource.CONSOLE,
+                                                 frame_seq=frame_seq))
         self._click_seq += 1
+        if outcome.guidance is None:
+            log.info("click not used: %s", outcome.message)
+            return
+        self.feed.on_guidance(outcome.guidance)
+        self.feed.on_reply(_Reply())
 
     def _observe_depth(self) -> None:
         # No mapper here: the depth camera's points go straight onto the map.
@@ -119,10 +115,9 @@ class Demo:
 
         with self._lock:
             frame = to_fpv_msg(self.sim.fpv_frame())
-            self._frames[frame.seq] = frame
-            while len(self._frames) > 64:
-                self._frames.popitem(last=False)
             state = self.sim.state()
+            self.core.on_fpv(frame)
+            self.core.on_state(state)
         self.feed.on_state(msgs.State(t=state.t, p=state.p, v=state.v, a=state.a, q=state.q, w=state.w))
         self.feed.on_fpv(frame)
         self.feed.tick()
