@@ -23,6 +23,9 @@ class GuidanceConfig:
     t_pred: float = 1.0          # s, prediction time: depth = speed * t_pred
     min_depth: float = 2.5       # m, depth floor (a hovering drone still gets a usable point)
     max_depth: float = 20.0      # m, depth cap (keeps the point inside the local horizon)
+    compensate_age: bool = False  # add the frame's age at click time to t_pred (see guidance.py):
+    #                              the point stays t_pred ahead of the drone, not of the old frame
+    #                              (off by default: DESIGN.md cuts the ray at speed x t_pred)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.t_pred) and self.t_pred > 0):
@@ -46,10 +49,13 @@ class PilotConfig:
     pixel_noise_px: float = 3.0      # px, std of the Gaussian aim error (each axis)
     min_gate_pixels: int = 12        # px count: fewer gate pixels = the gate is not seen
     min_opening_pixels: int = 6      # px count: fewer visible opening pixels = no clear target
-    clearance_frac: float = 0.3      # of the opening's apparent width: wanted gap to an obstacle
-    obstacle_in_way_frac: float = 0.12   # of the image width: an obstacle this wide near the aim blocks it
-    side_margin_frac: float = 0.6    # of the blocking obstacle's apparent width: how far beside it to click
+    clearance_frac: float = 0.3      # of the opening's apparent size: wanted gap to its bars
+    near_obstacle_frac: float = 0.04     # of the image width: an obstacle this thick looks near
+    obstacle_in_way_frac: float = 0.08   # of the image width: this thick and ahead, it blocks a hidden gate
+    obstacle_gap_widths: float = 2.0     # gap kept from a near obstacle, in its apparent thicknesses
     center_band_frac: float = 0.25   # of the image width: half-width of the "way ahead" band
+    drop_stale_clicks: bool = True   # a click still pending for a gate just passed is withdrawn
+    #                                  (the person sees the gate is behind; they do not click through it)
 
     def __post_init__(self) -> None:
         _check_range("reaction_delay_s", *self.reaction_delay_s, positive=False)
@@ -60,7 +66,8 @@ class PilotConfig:
             raise ValueError(f"pixel_noise_px must be >= 0, got {self.pixel_noise_px!r}")
         if self.min_gate_pixels < 1 or self.min_opening_pixels < 1:
             raise ValueError("min_gate_pixels and min_opening_pixels must be >= 1")
-        for name in ("clearance_frac", "obstacle_in_way_frac", "side_margin_frac", "center_band_frac"):
+        for name in ("clearance_frac", "near_obstacle_frac", "obstacle_in_way_frac", "obstacle_gap_widths",
+                     "center_band_frac"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be >= 0, got {value!r}")

@@ -6,7 +6,9 @@ clicks and replan replies; it answers with typed messages (``common.messages``) 
 A click refers to the frame it was made on (``frame_seq``): the core keeps the camera
 and pose of the last ``frame_ring`` frames, so a click that arrives a reaction delay
 late is still cast from the pose the person saw.  The guidance depth uses the latest
-known speed (paper, section V-B: depth = speed x t_pred).
+known speed (paper, section V-B: depth = speed x t_pred), plus the distance flown since the
+frame (speed x the frame's age when the click lands), so the point is t_pred ahead of
+the drone, not of the pose the person saw.
 """
 from __future__ import annotations
 
@@ -156,8 +158,9 @@ class OperatorCore:
             return self._reject(msg, status, f"click {msg.seq} on frame {msg.frame_seq}: {status.value}")
         g = self.config.guidance
         try:
+            age = max(0.0, msg.t - meta.t) if g.compensate_age else 0.0
             point = click_to_guidance(msg.u, msg.v, meta.camera, {"p": meta.p, "q": meta.q},
-                                      self.speed or 0.0, g.t_pred, g.min_depth, g.max_depth)
+                                      self.speed or 0.0, g.t_pred, g.min_depth, g.max_depth, age_s=age)
         except ValueError as exc:
             return self._reject(msg, ClickStatus.INVALID, f"click {msg.seq}: {exc}")
         guidance = Guidance(t=msg.t, seq=self._guidance_seq, p=point, click_seq=msg.seq, stamp_ns=stamp_ns)

@@ -79,53 +79,105 @@ class AimPoint:
     intent: ClickIntent
 
 
-def _blocking_obstacle(ids: np.ndarray, row: float, col: float, config: PilotConfig):
-    """The obstacle blob (bool mask (H, W)) in the way of an aim at pixel (row, col): an
-    obstacle component that covers the aim's neighbourhood in the image and looks big
-    (apparent width >= obstacle_in_way_frac * W, i.e. it is near).  None if the way is clear."""
-    h, w = ids.shape
+@dataclass(frozen=True, eq=False)
+class _Blob:
+    """One obstacle as seen: its pixels (bool (H, W)) and its apparent thickness (px, the
+    diameter of the largest disc inside it: a pole's apparent width, whatever the roll)."""
+
+    mask: np.ndarray
+    thickness: float
+
+
+def _near_obstacles(ids: np.ndarray, config: PilotConfig) -> list[_Blob]:
+    """The obstacles that look near: apparent thickness >= ``near_obstacle_frac`` x W."""
     obstacle = ids >= OBSTACLE_ID_BASE
     if not obstacle.any():
-        return None
-    band = max(1, int(round(config.center_band_frac * w * 0.5)))
-    r = int(np.clip(round(row), 0, h - 1))
-    c0, c1 = max(0, int(col) - band), min(w, int(col) + band + 1)
-    r0, r1 = max(0, r - band), min(h, r + band + 1)
-    if not obstacle[r0:r1, c0:c1].any():
-        return None
+        return []
     labels, _ = ndimage.label(obstacle)
-    candidates = np.unique(labels[r0:r1, c0:c1])
-    best, best_width = None, 0
-    for lab in candidates[candidates > 0]:
-        cols = np.nonzero((labels == lab).any(axis=0))[0]
-        width = cols[-1] - cols[0] + 1
-        if width > best_width:
-            best, best_width = lab, width
-    if best is None or best_width < config.obstacle_in_way_frac * w:
-        return None
-    return labels == best
+    out = []
+    for lab, sl in enumerate(ndimage.find_objects(labels), start=1):
+        if sl is None:
+            continue
+        sub = labels[sl] == lab
+        thickness = 2.0 * float(ndimage.distance_transform_edt(np.pad(sub, 1)).max())
+        if thickness >= config.near_obstacle_frac * ids.shape[1]:
+            mask = np.zeros(ids.shape, bool)
+            mask[sl] = sub
+            out.append(_Blob(mask, thickness))
+    return out
 
 
-def _beside(blob: np.ndarray, row: float, prefer_x: float | None, config: PilotConfig) -> AimPoint | None:
-    """A click in free space beside an obstacle blob (bool (H, W)), at image row ``row``:
-    just past its left or right edge by ``side_margin_frac`` of its apparent width, on the
-    side of ``prefer_x`` (px) when given, else on the side with more room in the image."""
-    h, w = blob.shape
-    r = int(np.clip(round(row), 0, h - 1))
-    cols = np.nonzero(blob[r])[0]
-    if cols.size == 0:
-        cols = np.nonzero(blob.any(axis=0))[0]
-    left, right = float(cols[0]), float(cols[-1])
-    margin = config.side_margin_frac * (right - left + 1)
-    x_left, x_right = left - margin, right + margin
-    if prefer_x is not None:
-        order = [x_left, x_right] if prefer_x < 0.5 * (left + right) else [x_right, x_left]
+def _blocking(blobs: list[_Blob], row: float, col: float, config: PilotConfig) -> _Blob | None:
+    """The near obstacle closest to the aim (row, col) px if it comes within its gap
+    (``obstacle_gap_widths`` x its thickness) of the aim; None if the way is clear."""
+    r, c = int(round(row)), int(round(col))
+    best, best_excess = None, 0.0
+    for blob in blobs:
+        rows, cols = np.nonzero(blob.mask)
+        dist = float(np.sqrt(np.min((rows - r) ** 2 + (cols - c) ** 2)))
+        excess = config.obstacle_gap_widths * blob.thickness - dist
+        if excess > best_excess:
+            best, best_excess = blob, excess
+    return best
+
+
+def _beside(blob: _Blob, row: float, col: float, prefer: tuple[float, float] | None,
+            config: PilotConfig) -> AimPoint | None:
+    """A click in free space beside an obstacle: from the point of the obstacle's image
+    axis nearest the aim (``row``, ``col`` px), sideways (perpendicular to that axis, so
+    horizontally in the world for a pole, whatever the camera's roll) by half its
+    thickness plus ``obstacle_gap_widths`` thicknesses.  The side of ``prefer`` (x, y px)
+    when given, else the side with more room in the image; None if both fall outside."""
+    h, w = blob.mask.shape
+    ys, xs = np.nonzero(blob.mask)
+    pts = np.stack([xs, ys], axis=1).astype(float)
+    mean = pts.mean(axis=0)
+    cov = np.cov(pts.T) if len(pts) > 2 else np.eye(2)
+    evals, evecs = np.linalg.eigh(cov)
+    axis = evecs[:, 1] if evals[1] > 1.5 * evals[0] else np.array([0.0, 1.0])   # blob's long axis
+    normal = np.array([-axis[1], axis[0]])
+    foot = mean + ((np.array([col, row]) - mean) @ axis) * axis
+    reach = 0.5 * blob.thickness + config.obstacle_gap_widths * blob.thickness
+    # the obstacle's extent across its axis at the foot may exceed the thickness (a box seen
+    # from its corner): measure it on the pixels near the foot
+    near = np.abs((pts - foot) @ axis) <= max(2.0, 0.5 * blob.thickness)
+    across = (pts[near] - foot) @ normal if near.any() else np.array([0.0])
+    sides = [foot + normal * (across.max() + reach - 0.5 * blob.thickness),
+             foot + normal * (across.min() - reach + 0.5 * blob.thickness)]
+    if prefer is not None:
+        sign = (np.asarray(prefer, dtype=float) - foot) @ normal
+        order = sides if sign >= 0 else sides[::-1]
     else:
-        order = [x_left, x_right] if left > (w - 1 - right) else [x_right, x_left]
-    for x in order:
-        if 0.0 <= x <= w - 1:
-            return AimPoint(x, float(r), ClickIntent.AVOID)
+        def room(p):
+            return min(p[0], w - 1 - p[0], p[1], h - 1 - p[1])
+        order = sorted(sides, key=room, reverse=True)
+    for p in order:
+        if 0.0 <= p[0] <= w - 1 and 0.0 <= p[1] <= h - 1:
+            return AimPoint(float(p[0]), float(p[1]), ClickIntent.AVOID)
+    # Neither full gap fits in the view: as far out as the image allows, if that still
+    # clears the obstacle by a quarter of its thickness.
+    for p in order:
+        q = np.clip(p, [0.0, 0.0], [w - 1.0, h - 1.0])
+        ys_, xs_ = np.nonzero(blob.mask)
+        if np.sqrt(np.min((xs_ - q[0]) ** 2 + (ys_ - q[1]) ** 2)) >= 0.25 * blob.thickness:
+            return AimPoint(float(q[0]), float(q[1]), ClickIntent.AVOID)
     return None
+
+
+def _cut_gate_centre(r0: int, r1: int, c0: int, c1: int, h: int, w: int) -> tuple[float, float]:
+    """Where the centre of a square gate cut by the image border lies (px, maybe outside
+    the image): its uncut extent gives its size, the uncut edge its place."""
+    side = max(r1 - r0, c1 - c0)
+    x, y = 0.5 * (c0 + c1 - 1), 0.5 * (r0 + r1 - 1)
+    if c0 == 0 and c1 < w:
+        x = c1 - 1 - 0.5 * side
+    elif c1 == w and c0 > 0:
+        x = c0 + 0.5 * side
+    if r0 == 0 and r1 < h:
+        y = r1 - 1 - 0.5 * side
+    elif r1 == h and r0 > 0:
+        y = r0 + 0.5 * side
+    return x, y
 
 
 def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
@@ -135,10 +187,12 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
     The opening is the hole inside the bounding box of the gate's pixels: the region the
     frame bars (and any obstacle in front) enclose.  The aim is the visible opening pixel
     nearest the opening's centre that keeps ``clearance_frac`` of the opening's apparent
-    size from bars and obstacles (else the most open visible pixel).  A gate cut by the
-    image border is aimed at its pixels' bbox centre.  A gate hidden behind a near
-    obstacle (or not seen at all while an obstacle blocks the way ahead) gives a click in
-    free space beside that obstacle.  None: nothing worth a click.
+    size from the bars (else the most open one) and a gap of ``obstacle_gap_widths`` times
+    their apparent thickness from near obstacles.  When no such pixel exists the near
+    obstacle stands in the way: the click goes to free space beside it.  A gate cut by
+    the image border is aimed at its estimated centre, clipped to the image.  A gate not
+    seen gives a click only when a near obstacle fills the way ahead (beside it, on the
+    side the gate was last seen).  None: nothing worth a click.
     """
     ids = np.asarray(ids)
     if ids.ndim != 2:
@@ -146,10 +200,17 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
     h, w = ids.shape
     gate_mask = ids == GATE_ID_BASE + gate
     obstacle = ids >= OBSTACLE_ID_BASE
+    blobs = _near_obstacles(ids, config)
     if int(gate_mask.sum()) < config.min_gate_pixels:
         # Gate not seen: only an obstacle filling the way ahead is worth a click.
-        blob = _blocking_obstacle(ids, 0.5 * (h - 1), 0.5 * (w - 1), config)
-        return None if blob is None else _beside(blob, 0.5 * (h - 1), last_gate_x, config)
+        centre_band = [b for b in blobs
+                       if b.mask[:, int(w * (0.5 - config.center_band_frac)):int(w * (0.5 + config.center_band_frac))].any()
+                       and b.thickness >= config.obstacle_in_way_frac * w]
+        if not centre_band:
+            return None
+        blob = max(centre_band, key=lambda b: b.thickness)
+        prefer = None if last_gate_x is None else (last_gate_x, 0.5 * (h - 1))
+        return _beside(blob, 0.5 * (h - 1), 0.5 * (w - 1), prefer, config)
 
     rows, cols = np.nonzero(gate_mask)
     r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
@@ -160,14 +221,19 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
     opening = enclosed & ~gate_mask[r0:r1, c0:c1]          # the hole, occluded parts included
     visible = enclosed & ~solid                             # the part of it one sees through
     if int(visible.sum()) < config.min_opening_pixels:
-        blob = _blocking_obstacle(ids, bbox_centre[1], bbox_centre[0], config)
+        if cut_by_border:
+            # At the image's edge (the drone still turns towards it): aim where its centre is.
+            x, y = _cut_gate_centre(r0, r1, c0, c1, h, w)
+            x, y = float(np.clip(x, 0, w - 1)), float(np.clip(y, 0, h - 1))
+        elif opening.any():
+            return None            # the opening is hidden behind the bars (seen edge-on): wait
+        else:
+            x, y = bbox_centre
+        blob = _blocking(blobs, y, x, config)
         if blob is not None:
-            return _beside(blob, bbox_centre[1], bbox_centre[0], config)
-        if cut_by_border or not opening.any():
-            # The gate is at the image's edge (the drone still turns towards it) or seen
-            # edge-on: aim at where its frame is.
-            return AimPoint(bbox_centre[0], bbox_centre[1], ClickIntent.GATE)
-        return None
+            return _beside(blob, y, x, (x, y), config)
+        return AimPoint(x, y, ClickIntent.GATE)
+
     orow, ocol = np.nonzero(opening)
     centre = np.array([ocol.mean(), orow.mean()])
     vrow, vcol = np.nonzero(visible)
@@ -175,10 +241,27 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
     room = ndimage.distance_transform_edt(np.pad(visible, 1))[1:-1, 1:-1][vrow, vcol]
     want = config.clearance_frac * math.sqrt(opening.sum())
     ok = room >= min(want, room.max())
-    d2 = (vcol[ok] - centre[0]) ** 2 + (vrow[ok] - centre[1]) ** 2
+    gap_ratio = np.full(vrow.shape, np.inf)    # min over near obstacles of distance / wanted gap
+    for blob in blobs:
+        d = ndimage.distance_transform_edt(~blob.mask)[vrow + r0, vcol + c0]
+        gap_ratio = np.minimum(gap_ratio, d / (config.obstacle_gap_widths * blob.thickness))
+    clear = ok & (gap_ratio >= 1.0)
+    if not clear.any():
+        # A near obstacle stands in the way of every open part of the gate: go beside it.
+        cy, cx = centre[1] + r0, centre[0] + c0
+        blob = _blocking(blobs, cy, cx, config)
+        beside = None if blob is None else _beside(blob, cy, cx, (cx, cy), config)
+        if beside is not None:
+            return beside
+        k = int(np.argmax(np.where(ok, gap_ratio, -np.inf)))          # the least bad open pixel
+        return AimPoint(float(vcol[k] + c0), float(vrow[k] + r0), ClickIntent.AVOID)
+    d2 = np.where(clear, (vcol - centre[0]) ** 2 + (vrow - centre[1]) ** 2, np.inf)
     k = int(np.argmin(d2))
-    intent = ClickIntent.AVOID if (obstacle[r0:r1, c0:c1] & opening).any() else ClickIntent.GATE
-    return AimPoint(float(vcol[ok][k] + c0), float(vrow[ok][k] + r0), intent)
+    # AVOID when an obstacle pushed the aim off the opening's centre (one merely seen far
+    # behind, through the opening, does not).
+    moved = math.sqrt(float(d2[k])) > 0.1 * math.sqrt(opening.sum())
+    intent = ClickIntent.AVOID if moved and (blobs or (obstacle[r0:r1, c0:c1] & opening).any()) else ClickIntent.GATE
+    return AimPoint(float(vcol[k] + c0), float(vrow[k] + r0), intent)
 
 
 class SyntheticPilot:
@@ -223,6 +306,11 @@ class SyntheticPilot:
         if gate > self.next_gate:
             self.next_gate = gate
             self._last_gate_x = None
+            if self.config.drop_stale_clicks:
+                before = len(self._pending)
+                self._pending = [c for c in self._pending if c.gate is None or c.gate >= gate]
+                if len(self._pending) < before:
+                    self._next_decision = -math.inf   # look again at once for the new next gate
         if self.n_gates is not None and self.next_gate >= self.n_gates:
             self.finished = True
 

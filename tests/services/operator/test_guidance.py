@@ -63,3 +63,13 @@ def test_bad_pose_is_rejected():
         click_to_guidance(0.5, 0.5, CAM, {"p": [0, 0, 0], "q": [2, 0, 0, 0]}, 5.0)
     with pytest.raises(ValueError):
         click_to_guidance(0.5, 0.5, CAM, {"p": [0, math.nan, 0], "q": [1, 0, 0, 0]}, 5.0)
+
+
+def test_frame_age_pushes_the_point_out_by_the_distance_flown_since():
+    pose = Pose(np.array([1.0, 2.0, 1.5]), quat_from_rotvec([0.1, -0.2, 0.7]))
+    fresh = click_to_guidance(0.4, 0.55, CAM, pose, 4.0, t_pred=1.0, min_depth=0.0)
+    aged = click_to_guidance(0.4, 0.55, CAM, pose, 4.0, t_pred=1.0, min_depth=0.0, age_s=0.5)
+    ray = (fresh - pose.p) / np.linalg.norm(fresh - pose.p)
+    np.testing.assert_allclose(aged, pose.p + 6.0 * ray, atol=1e-9)
+    with pytest.raises(ValueError):
+        click_to_guidance(0.4, 0.55, CAM, pose, 4.0, age_s=-0.1)

@@ -98,10 +98,17 @@ def test_an_obstacle_in_the_opening_is_clicked_around():
     ids, box0, _ = two_gate_frame()
     r0, r1, c0, c1 = box0
     ids[:, c0 + 4:c0 + 16] = 200        # a pole in front of the gate, left of the opening's centre
-    aim = gate_aim(ids, 0)
+    cfg = PilotConfig()
+    aim = gate_aim(ids, 0, cfg)
     assert aim.intent is ClickIntent.AVOID
     assert ids[int(aim.y), int(aim.x)] < 100
-    assert c0 + 16 <= aim.x < c1 and r0 <= aim.y < r1   # in the free part of the opening
+    # on the side of the opening's free part, a gap of obstacle_gap_widths x its width away
+    assert aim.x >= c0 + 15 + cfg.obstacle_gap_widths * 12 - 1 and r0 <= aim.y < r1
+    # a far (thin) obstacle is no reason to leave the opening: the aim stays inside it
+    ids2, box, _ = two_gate_frame()
+    ids2[box[0]:box[1], box[2] + 2:box[2] + 4] = 200
+    aim2 = gate_aim(ids2, 0, cfg)
+    assert box[2] + 4 <= aim2.x < box[3] and box[0] <= aim2.y < box[1]
 
 
 def test_a_hidden_gate_behind_a_near_obstacle_gives_a_click_beside_it():
@@ -110,7 +117,7 @@ def test_a_hidden_gate_behind_a_near_obstacle_gives_a_click_beside_it():
     aim = gate_aim(ids, 0)
     assert aim is not None and aim.intent is ClickIntent.AVOID
     assert not (60 <= aim.x < 100)
-    assert aim.x < 60 - 0.3 * 40 or aim.x >= 100 + 0.3 * 40
+    assert aim.x < 60 - 0.25 * 40 or aim.x >= 100 + 0.25 * 40
 
 
 def test_nothing_in_view_means_no_click():
@@ -147,3 +154,40 @@ def test_replay_rejects_bad_records():
         ReplayPilot([{"t": 0.1, "u": 1.5, "v": 0.5}])
     with pytest.raises(ValueError):
         ReplayPilot([{"u": 0.5, "v": 0.5}])
+
+
+def test_clicks_pending_for_a_passed_gate_are_withdrawn():
+    ids, _, _ = two_gate_frame()
+    pilot = SyntheticPilot(2)
+    assert pilot.observe(Frame(0.0, 0, ids)) == []      # decided, due a reaction delay later
+    assert pilot.next_due() is not None
+    pilot.on_event({"kind": "gate_passed", "gate": 0})
+    assert pilot.next_due() is None and pilot.poll(10.0) == []
+
+
+def test_a_gate_cut_by_the_top_border_is_aimed_above_its_visible_part():
+    ids = np.ones((H, W), np.int32)
+    ids[:40] = 0
+    # a 40 px square gate whose top 20 rows lie above the image: only its lower half shows
+    full = np.zeros((H + 20, W), np.int32)
+    ring(full, 0, 0, 60, 40, 5)
+    ids[full[20:] == 100] = 100
+    aim = gate_aim(ids, 0)
+    assert aim.intent is ClickIntent.GATE
+    assert aim.x == pytest.approx(79.5, abs=1.0)
+    assert aim.y == pytest.approx(0.0, abs=1.0)     # the true centre (row -0.5) clipped to the image
+
+
+def test_beside_a_rolled_pole_means_across_its_axis():
+    yy, xx = np.mgrid[0:H, 0:W]
+    ids = np.ones((H, W), np.int32)
+    # a pole tilted by 20 degrees (camera roll), 16 px thick, through the image centre
+    tilt = np.radians(20.0)
+    d = (xx - W / 2) * np.cos(tilt) - (yy - H / 2) * np.sin(tilt)
+    ids[np.abs(d) <= 8] = 200
+    aim = gate_aim(ids, 0)                      # gate hidden behind it: go beside
+    assert aim is not None and aim.intent is ClickIntent.AVOID
+    offset = np.array([aim.x - W / 2, aim.y - H / 2])
+    across = np.array([np.cos(tilt), -np.sin(tilt)])
+    assert abs(offset @ across) >= 8 + PilotConfig().obstacle_gap_widths * 16 - 2   # past the edge by the gap
+    assert ids[int(aim.y), int(aim.x)] == 1
