@@ -23,6 +23,11 @@ VEHICLE_OVERRIDE_KEYS = frozenset(
 )
 
 
+_TOP_KEYS = frozenset({"name", "prior", "world", "start", "mission", "vehicle", "gates", "obstacles"})
+_OBSTACLE_KEYS = {"box": frozenset({"name", "kind", "center", "size", "yaw_deg"}),
+                  "cylinder": frozenset({"name", "kind", "center", "radius", "height", "yaw_deg"})}
+
+
 class ScenarioError(ValueError):
     """A scenario file that cannot be used; the message names file, field and reason."""
 
@@ -155,6 +160,14 @@ class _Fields:
             raise ScenarioError(f"{path}: {where}: must be a table, got {type(table).__name__}")
         self.table, self.path, self.where = table, path, where
 
+    def only(self, known: set[str] | frozenset[str]) -> "_Fields":
+        """Reject keys outside ``known``: a misspelt field must not silently fall back to
+        its default (``yaw = 30`` instead of ``yaw_deg = 30`` would fly a 0 degree gate)."""
+        unknown = sorted(set(self.table) - set(known))
+        if unknown:
+            raise self._err(unknown[0], f"unknown field (known here: {', '.join(sorted(known))})")
+        return self
+
     def _err(self, key: str, why: str) -> ScenarioError:
         return ScenarioError(f"{self.path}: {self.where}{'.' if self.where else ''}{key}: {why}")
 
@@ -207,14 +220,14 @@ class _Fields:
 
 
 def _parse(raw: dict, path: Path) -> Scenario:
-    top = _Fields(raw, path, "")
+    top = _Fields(raw, path, "").only(_TOP_KEYS)
     name = top.string("name", default=path.stem)
-    world = _Fields(raw.get("world", {}), path, "world")
+    world = _Fields(raw.get("world", {}), path, "world").only({"size"})
     size = world.vector("size", 3, default=[55.0, 40.0, 5.0], positive=True)
-    start = _Fields(raw.get("start", {}), path, "start")
+    start = _Fields(raw.get("start", {}), path, "start").only({"position", "yaw_deg"})
     start_position = start.vector("position", 3)
     start_yaw = math.radians(start.number("yaw_deg", 0.0))
-    mission = _Fields(raw.get("mission", {}), path, "mission")
+    mission = _Fields(raw.get("mission", {}), path, "mission").only({"total_time_s"})
     total_time = mission.number("total_time_s", positive=True)
 
     vehicle_table = raw.get("vehicle", {})
@@ -230,7 +243,7 @@ def _parse(raw: dict, path: Path) -> Scenario:
         raise ScenarioError(f"{path}: gates: at least one [[gates]] entry is required")
     gates = []
     for i, g in enumerate(raw_gates):
-        f = _Fields(g, path, f"gates[{i}]")
+        f = _Fields(g, path, f"gates[{i}]").only({"name", "center", "yaw_deg", "inner", "frame"})
         inner = f.vector("inner", 2, default=[1.6, 1.6], positive=True)
         gates.append(Gate(
             name=f.string("name", default=f"gate{i + 1}"),
@@ -248,6 +261,7 @@ def _parse(raw: dict, path: Path) -> Scenario:
     for i, o in enumerate(raw_obstacles):
         f = _Fields(o, path, f"obstacles[{i}]")
         kind = f.string("kind", choices=("box", "cylinder"))
+        f.only(_OBSTACLE_KEYS[kind])
         center = f.vector("center", 3)
         yaw = math.radians(f.number("yaw_deg", 0.0))
         if kind == "box":

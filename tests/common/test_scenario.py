@@ -54,6 +54,11 @@ def test_a_minimal_file_loads_with_defaults(tmp_path):
      "obstacles[0].radius", "missing"),
     (lambda s: 'prior = "nowhere.toml"\n' + s, "prior", "no such file"),
     (lambda s: "obstacles = 3\n" + s, "obstacles", "array"),
+    (lambda s: s.replace("yaw_deg = 0.0", "yaw = 30.0"), "gates[0].yaw", "unknown field"),
+    (lambda s: s.replace("[start]", "[start]\nheading_deg = 3.0"), "start.heading_deg", "unknown field"),
+    (lambda s: "gravity = 9.81\n" + s, "gravity", "unknown field"),
+    (lambda s: s + '[[obstacles]]\nkind = "box"\ncenter = [5.0, 5.0, 1.0]\nsize = [1.0, 1.0, 1.0]\nradius = 2.0\n',
+     "obstacles[0].radius", "unknown field"),
     (lambda s: s.replace("[[gates]]", "[[gates]]\nname = 7"), "gates[0].name", "string"),
     (lambda s: "mission = 3\n" + s.replace("[mission]\ntotal_time_s = 5.0", ""), "mission", "table"),
 ])
