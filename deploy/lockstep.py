@@ -1,0 +1,428 @@
+"""Lockstep flights: the sim, mapper, planner and operator cores wired in one process.
+
+``htp fly --lockstep`` and ``htp bench paper`` (default) fly with this.  The same cores as
+the process deployment, called directly in sim-time order:
+
+- the sim steps at its physics rate; the planner and the operator see every state at
+  ``state_hz``;
+- depth frames (when due) -> ``MapperCore.integrate`` -> tile updates straight into the
+  ``PlannerCore``'s distance field;
+- FPV frames (when due, only when a pilot watches) -> the pilot -> clicks (at their due
+  sim time) -> ``OperatorCore`` -> guidance + replan request -> ``PlannerCore.replan``
+  (mode ``htp``); mode ``non_hg`` has no clicks: the planner replans only on obstacles;
+- the planner's own check (``needs_replan``) every ``check_period_s`` of sim time.
+
+Optimization time is real: a replan started at sim time t takes its *measured* wall time
+w, and its trajectory reaches the vehicle at t + w (the vehicle keeps flying the old one
+meanwhile), while the planner is busy until then (a click arriving meanwhile waits in a
+queue of one; a newer one replaces it, the older is answered ``busy``).  So a slow
+optimizer flies worse, as it would in flight.  Everything else is deterministic given
+the seed; ``opt_delay="none"`` (or a fixed number of seconds) makes the whole run
+reproducible bit for bit.
+
+Stops at the sim's terminal event (finished, timeout, out of bounds).  A collision is
+recorded and the flight goes on (``stop_on_collision`` ends it instead): the referee
+decides, the report counts.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from common import messages as msgs
+from common.scenario import Scenario, load_scenario
+from deploy.report import FlightLog, build_report, write_report
+
+log = logging.getLogger("htp.lockstep")
+
+TERMINAL = ("finished", "timeout", "out_of_bounds")
+
+
+@dataclass(frozen=True)
+class LockstepConfig:
+    """How the cores are stepped together."""
+
+    state_hz: float = 100.0          # Hz, planner/operator state updates and the flown-path samples
+    check_period_s: float = 0.1      # s (sim), the planner's own obstacle check period
+    guidance_ttl_s: float = 1.0      # s (sim), a guidance point older than this no longer steers obstacle replans
+    opt_delay: str | float = "measured"   # "measured" (optimizer wall time), "none", or a fixed delay in s
+    stop_on_collision: bool = False
+    max_time_s: float | None = None  # s (sim), hard stop (default: the sim's own timeout)
+    settle_s: float = 3.0            # s (sim) past the trajectory's end after which an unfinished
+    #                                  run stops (the referee would only time out at 2 T + 10 s)
+    warm_up: bool = True             # one throwaway replan before the flight (JIT caches, imports)
+    sim_overrides: dict = field(default_factory=dict)      # SimConfig field -> value
+    mapper_overrides: dict = field(default_factory=dict)   # MapperConfig field -> value
+
+    def __post_init__(self):
+        if not (self.state_hz > 0 and self.check_period_s > 0 and self.guidance_ttl_s >= 0):
+            raise ValueError("LockstepConfig: state_hz and check_period_s must be > 0, guidance_ttl_s >= 0")
+        if isinstance(self.opt_delay, str):
+            if self.opt_delay not in ("measured", "none"):
+                raise ValueError(f"opt_delay must be 'measured', 'none' or seconds, got {self.opt_delay!r}")
+        elif not (math.isfinite(self.opt_delay) and self.opt_delay >= 0):
+            raise ValueError(f"opt_delay must be >= 0 s, got {self.opt_delay!r}")
+
+
+@dataclass
+class _Job:
+    """A replan request waiting for the planner."""
+
+    request: msgs.ReplanRequest
+    t_click: float          # sim time the click was issued (s)
+
+
+def make_pilot(spec, seed: int, n_gates: int):
+    """A pilot from a spec: "synthetic", "replay:PATH", "none"/None, or a pilot object."""
+    from services.operator.pilot import ReplayPilot, SyntheticPilot
+
+    if spec is None or spec == "none":
+        return None, "none"
+    if not isinstance(spec, str):
+        return spec, getattr(spec, "source", type(spec).__name__)
+    if spec == "synthetic":
+        return SyntheticPilot(seed, n_gates=n_gates), "synthetic"
+    if spec.startswith("replay:"):
+        path = spec.split(":", 1)[1]
+        if not path:
+            raise ValueError("pilot replay:PATH needs a path")
+        return ReplayPilot(path), spec
+    if spec == "console":
+        raise ValueError("the console pilot needs a person in real time: use the process deployment (htp fly "
+                         "without --lockstep, or htp up)")
+    raise ValueError(f"pilot must be synthetic, replay:PATH or none, got {spec!r}")
+
+
+def _delay_s(config: LockstepConfig, opt_ms: float) -> float:
+    if config.opt_delay == "measured":
+        return max(0.0, float(opt_ms)) / 1e3
+    if config.opt_delay == "none":
+        return 0.0
+    return float(config.opt_delay)
+
+
+def warm_up(reference) -> float:
+    """One throwaway replan near an obstacle on ``reference`` so the optimizer's one-time
+    costs (numba kernels loaded from cache, lazy imports: ~0.7 s) are not charged to the
+    first replan of the flight.  Touches no planner state.  Returns its wall time, ms."""
+    from common.edf import TiledEdf
+    from services.planner.optimizer import replan
+
+    w0 = time.perf_counter()
+    t_mid = reference.t0 + 0.5 * (reference.t_end - reference.t0)
+    p = reference(t_mid + 0.5)
+    res = 0.05
+    n = 40
+    origin = np.floor((p - 1.0) / res) * res
+    axes = [origin[i] + (np.arange(n) + 0.5) * res for i in range(3)]
+    gx, gy, gz = np.meshgrid(*axes, indexing="ij")
+    dist = np.sqrt((gx - p[0]) ** 2 + (gy - p[1]) ** 2 + (gz - p[2]) ** 2) - 0.3
+    edf = TiledEdf.from_dense(np.clip(dist, 0.0, 1.0).astype(np.float32), origin, res, 1.0)
+    for mode, g in (("htp", p + np.array([0.0, 0.0, 0.6])), ("non_hg", None)):
+        try:
+            replan(reference, reference, edf, t_mid, mode, g)
+        except ValueError as exc:  # a warm-up must never stop a flight
+            log.debug("warm-up replan: %s", exc)
+    return (time.perf_counter() - w0) * 1e3
+
+
+def _status(result) -> str:
+    return str(getattr(result.status, "value", result.status))
+
+
+def _costs(result) -> dict:
+    return {str(k): float(v) for k, v in dict(getattr(result, "costs", {}) or {}).items() if np.isfinite(float(v))}
+
+
+class _PlannerPort:
+    """The planner core as the lockstep loop drives it.
+
+    ``PlannerCore`` (services/planner/core.py): ``set_state(t, p, v)``, ``set_edf(field)``,
+    ``handle_replan(mode, guidance, t_request, trigger)``, ``auto_replan(t)`` (it keeps
+    the last guidance point for obstacle replans itself).  A core with the node-side
+    interface (``on_state``, ``on_tile``, ``needs_replan``, ``replan(mode, guidance, t)``)
+    is accepted too, with the lockstep keeping the guidance for it."""
+
+    def __init__(self, core, mapper, mode: str, guidance_ttl_s: float):
+        from common.edf import TiledEdf
+
+        self.core = core
+        self.mode = mode
+        self.guidance_ttl_s = guidance_ttl_s
+        self.native = hasattr(core, "handle_replan")
+        self.edf = None
+        if self.native:
+            self.edf = TiledEdf(mapper.layout, d_max=mapper.d_max)
+            core.set_edf(self.edf)
+        self._guidance: tuple[float, np.ndarray] | None = None
+
+    @property
+    def trajectory(self):
+        return self.core.trajectory
+
+    @property
+    def reference(self):
+        return getattr(self.core, "reference_coarse", None) or self.core.reference
+
+    def state(self, s) -> None:
+        if self.native:
+            self.core.set_state(float(s.t), s.p, s.v)
+        else:
+            self.core.on_state(s)
+
+    def tile(self, update) -> None:
+        if self.native:
+            self.edf.apply(update)
+        else:
+            self.core.on_tile(update)
+
+    def request(self, t: float, guidance, t_request):
+        if guidance is not None:
+            self._guidance = (t, np.asarray(guidance, dtype=float))
+        if self.native:
+            return self.core.handle_replan(self.mode, guidance, t_request, trigger="request")
+        return self.core.replan(mode=self.mode, guidance=guidance, t=t_request)
+
+    def auto(self, t: float):
+        """The outcome of an obstacle replan, or None when none was needed; and the
+        guidance point it used."""
+        if self.native:
+            out = self.core.auto_replan(t)
+            if out is None:
+                return None, None
+            used = None
+            res = getattr(out, "result", None)
+            if res is not None and getattr(res, "t_guidance", None) is not None and self._guidance is not None:
+                used = self._guidance[1]
+            return out, used
+        if not self.core.needs_replan():
+            return None, None
+        g = None
+        if self.mode == "htp" and self._guidance is not None and t - self._guidance[0] <= self.guidance_ttl_s:
+            g = self._guidance[1]
+        return self.core.replan(mode=self.mode, guidance=g, t=None), g
+
+
+def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synthetic", total_time: float | None = None,
+                 seed: int = 0, config: LockstepConfig = LockstepConfig(), planner_factory=None,
+                 progress=None) -> dict:
+    """Fly one mission with all cores in this process; returns the flight report dict.
+
+    ``scenario``: a Scenario, a path or a bundled name; ``mode``: "htp" or "non_hg";
+    ``pilot``: "synthetic" | "replay:PATH" | "none" | a pilot object (ignored in non_hg:
+    the baseline has no person); ``total_time``: mission time T, s (default: the
+    scenario's); ``seed``: the pilot's and the sim's seed.  ``planner_factory(scenario)``
+    builds the planner core (default ``PlannerCore(scenario)``).  ``progress(t)`` is called
+    with the sim time now and then.
+    """
+    from services.mapper.config import MapperConfig
+    from services.mapper.core import MapperCore
+    from services.operator.config import OperatorConfig
+    from services.operator.core import ClickStatus, OperatorCore
+    from services.sim.config import SimConfig
+    from services.sim.core import SimCore
+
+    if mode not in ("htp", "non_hg"):
+        raise ValueError(f"mode must be 'htp' or 'non_hg', got {mode!r}")
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    if total_time is not None:
+        sc = sc.with_total_time(total_time)
+    wall0 = time.perf_counter()
+    sim = SimCore(sc, replace(SimConfig(), **config.sim_overrides), seed=seed)
+    mapper_cfg = replace(MapperConfig(), world_max=tuple(float(x) for x in sc.world_size),
+                         range_max=sim.config.depth_range, **config.mapper_overrides)
+    mapper = MapperCore(mapper_cfg)
+    if planner_factory is None:
+        from services.planner.config import PlannerConfig
+        from services.planner.core import PlannerCore
+
+        def planner_factory(s):
+            return PlannerCore(s, PlannerConfig(mode=mode))
+    planner = _PlannerPort(planner_factory(sc), mapper, mode, config.guidance_ttl_s)
+    operator = OperatorCore(OperatorConfig(mode=mode))
+    person, pilot_name = make_pilot(pilot if mode == "htp" else None, seed, len(sc.gates))
+    if mode == "non_hg":
+        pilot_name = "none"
+    flight = FlightLog()
+
+    reference = planner.reference
+    warm_ms = warm_up(planner.core.reference) if config.warm_up else None
+    sim.set_trajectory(planner.trajectory)
+    reference_speed = reference.length() / sc.total_time_s
+
+    dt = 1.0 / config.state_hz
+    t_stop = config.max_time_s if config.max_time_s is not None else math.inf
+    busy_until = -math.inf          # sim time the planner's current optimization ends
+    queued: _Job | None = None
+    next_check = 0.0
+    end_kind = None
+    next_progress = 0.0
+
+    def record(t: float, reason: str, result, guidance, req: msgs.ReplanRequest | None, t_click: float | None):
+        """Log one replan, hand its trajectory to the sim after the optimization time,
+        answer the operator."""
+        nonlocal busy_until
+        status = _status(result)
+        opt_ms = float(result.opt_ms)
+        ran = status in ("ok", "infeasible")
+        delay = _delay_s(config, opt_ms) if ran else 0.0
+        busy_until = t + delay
+        applied = None
+        if status == "ok":
+            applied = t + delay
+            sim.set_trajectory(result.trajectory, t_apply=applied)
+            flight.latency("replan_to_applied", delay * 1e3)
+        segment = getattr(result, "segment", None)
+        segment = None if segment is None else tuple(int(i) for i in segment)
+        flight.replan(t, reason, status, opt_ms, int(result.iterations), int(result.evaluations), segment,
+                      _costs(result), applied, None if guidance is None else np.asarray(guidance, dtype=float))
+        if req is not None:
+            reply = msgs.ReplanReply(seq=req.seq, status=msgs.ReplanStatus(status), segment=segment,
+                                     iterations=int(result.iterations), evaluations=int(result.evaluations),
+                                     opt_ms=opt_ms, costs=_costs(result), request_stamp_ns=req.stamp_ns, t=t + delay)
+            # Modelled click -> reply latency: waiting in the queue (sim time) + the optimization.
+            latency_ms = (t - t_click + delay) * 1e3
+            operator.on_reply(reply, received_ns=req.click_stamp_ns + int(latency_ms * 1e6), t=t + delay)
+            flight.latency("click_to_reply", latency_ms)
+
+    while not sim.done and sim.t < t_stop:
+        sim.step(dt)
+        t = sim.t
+        state = sim.state()
+        flight.sample(t, state.p, state.v)
+        operator.on_state(state)
+        planner.state(state)
+
+        for ev in sim.events():
+            kind = str(getattr(ev.kind, "value", ev.kind))
+            flight.event(ev.t, kind, ev.gate, ev.detail)
+            if person is not None:
+                person.on_event(ev)
+            if kind in TERMINAL:
+                end_kind = kind
+            elif kind == "collision" and config.stop_on_collision:
+                end_kind = "collision"
+        if end_kind is not None:
+            break
+        if t > planner.trajectory.t_end + config.settle_s:
+            end_kind = "trajectory_end"
+            break
+
+        if sim.depth_due():
+            frame = sim.depth_frame()
+            w0 = time.perf_counter()
+            updates = mapper.integrate(frame)
+            w1 = time.perf_counter()
+            for u in updates:
+                planner.tile(u)
+            w2 = time.perf_counter()
+            if updates:
+                flight.latency("depth_to_tile", (w1 - w0) * 1e3)
+                flight.latency("tile_to_planner", (w2 - w1) * 1e3)
+                flight.count("tiles", len(updates))
+            flight.count("depth_frames")
+
+        clicks = []
+        if person is not None:
+            if sim.fpv_due():
+                fpv = sim.fpv_frame()
+                operator.on_fpv(fpv)
+                clicks = person.observe(fpv, t)
+                flight.count("fpv_frames")
+            else:
+                clicks = person.poll(t)
+        elif sim.fpv_due():
+            sim.skip_fpv()
+        for click in clicks:
+            outcome = operator.click(click)
+            rec = click.to_dict() if hasattr(click, "to_dict") else dict(vars(click))
+            rec["status"] = outcome.status.name.lower()
+            flight.click(rec)
+            if outcome.status is not ClickStatus.OK:
+                flight.count("clicks_rejected")
+                continue
+            if queued is not None:   # a newer click replaces the one waiting for the planner
+                flight.replan(t, "guidance", "busy", guidance=queued.request.guidance)
+                operator.on_reply(msgs.ReplanReply(seq=queued.request.seq, status=msgs.ReplanStatus.BUSY),
+                                  received_ns=queued.request.click_stamp_ns, t=t)
+            queued = _Job(outcome.request, t)
+
+        if t >= busy_until:
+            if queued is not None:
+                job, queued = queued, None
+                g = None if job.request.guidance is None else np.asarray(job.request.guidance, dtype=float)
+                record(t, "guidance", planner.request(t, g, job.request.t), g, job.request, job.t_click)
+            elif t >= next_check:
+                next_check = t + config.check_period_s
+                outcome, used = planner.auto(t)
+                if outcome is not None:
+                    record(t, "obstacle", outcome, used, None, None)
+        if progress is not None and t >= next_progress:
+            progress(t)
+            next_progress = t + 1.0
+
+    if end_kind is None and not sim.done:
+        end_kind = "max_time"
+    wall = time.perf_counter() - wall0
+    extras = {"end": end_kind, "wall_time_s": wall, "rtf_achieved": sim.t / wall if wall > 0 else None,
+              "opt_delay": config.opt_delay, "sim_time_s": sim.t, "warm_up_ms": warm_ms,
+              "session": operator.session()}
+    return build_report(flight, scenario=sc.name, mode=mode, pilot=pilot_name, seed=seed, deployment="lockstep",
+                        total_time_s=sc.total_time_s, mean_speed_mps=reference_speed, gates_total=len(sc.gates),
+                        end_time_s=sim.t, extras=extras)
+
+
+# ----------------------------------------------------------------------------------------
+# htp fly --lockstep
+# ----------------------------------------------------------------------------------------
+def _parse_sets(items) -> dict:
+    """["field=value", ...] -> {field: value} with numbers / booleans / tuples parsed."""
+    import ast
+
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise SystemExit(f"--sim-set expects FIELD=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = ast.literal_eval(v.strip())
+        except (ValueError, SyntaxError):
+            out[k.strip()] = v.strip()
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments when run on its own (``htp fly --lockstep`` uses deploy/fly.py's)."""
+    parser.add_argument("--scenario", required=True)
+    parser.add_argument("--mode", choices=("htp", "non_hg"), default="htp")
+    parser.add_argument("--pilot", default="synthetic")
+    parser.add_argument("--total-time", type=float, default=None)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--report", type=Path, default=Path("out/flight.json"))
+    parser.add_argument("--sim-set", action="append", default=[])
+
+
+def run(args) -> int:
+    """``htp fly --lockstep``: fly, write the report, print the summary."""
+    from deploy.report import summary_line
+
+    cfg = LockstepConfig(sim_overrides=_parse_sets(getattr(args, "sim_set", [])))
+    try:
+        report = run_lockstep(args.scenario, args.mode, args.pilot, args.total_time, args.seed, cfg)
+    except ValueError as exc:
+        raise SystemExit(f"htp fly --lockstep: {exc}") from None
+    path = write_report(report, args.report)
+    try:
+        from deploy.fly import print_summary
+
+        print_summary(report, path)
+    except ImportError:
+        print(summary_line(report))
+        print(f"report: {path}")
+    return 0 if report.get("finished") else 3

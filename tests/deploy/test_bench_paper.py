@@ -1,0 +1,73 @@
+"""htp bench paper: rows with the contract keys, a table and the figures."""
+import json
+
+import pytest
+
+from deploy import bench_paper
+
+ROW_KEYS = {"mode", "total_time_s", "mean_speed_mps", "runs", "success_rate", "all_gates_rate", "opt_ms_mean",
+            "opt_ms_median", "iterations_mean"}
+
+
+def _check_bench(out, modes, runs, totals):
+    data = json.loads((out / "bench.json").read_text())
+    rows = data["rows"]
+    assert {(r["mode"], r["total_time_s"]) for r in rows} == {(m, t) for m in modes for t in totals}
+    for r in rows:
+        assert ROW_KEYS <= set(r)
+        assert r["runs"] == runs and r["failed_runs"] == 0
+        assert 0.0 <= r["success_rate"] <= 1.0 and 0.0 <= r["all_gates_rate"] <= 1.0
+        assert r["mean_speed_mps"] > 0
+    assert not data["errors"]
+    for name in data["figures"]:
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert {"fig3a_top_view.png", "fig4_per_segment.png"} <= set(data["figures"])
+    table = (out / "bench.md").read_text()
+    assert table.count("\n| htp |") + table.count("\n| non_hg |") == len(rows)
+    return data
+
+
+@pytest.mark.timeout(900)
+def test_small_bench_on_the_short_course(tmp_path):
+    bench_paper.bench("short_course_changed", totals=[10.0], runs=1, out=tmp_path, simplified_reps=3,
+                      progress=False)
+    data = _check_bench(tmp_path, ("htp", "non_hg"), 1, [10.0])
+    s = data["simplified"]
+    assert s["htp"]["opt_ms_median"] > 0 and s["non_hg"]["opt_ms_median"] > 0
+    htp = next(r for r in data["rows"] if r["mode"] == "htp")
+    assert htp["replans"] > 0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+def test_quick_bench_cli(tmp_path):
+    """``htp bench paper --quick``: soccer field at T = 35 s, two runs per mode, figures."""
+    from services.cli import main
+
+    assert main(["bench", "paper", "--quick", "--out", str(tmp_path)]) == 0
+    data = _check_bench(tmp_path, ("htp", "non_hg"), 2, [35.0])
+    assert "fig6_gate8.png" in data["figures"]
+
+
+def test_aggregate_and_ratios_follow_the_reports():
+    def rep(collided, gates, opts, iters):
+        return {"collided": collided, "gates_passed": gates, "gates_total": 10, "finished": True, "collisions": int(collided),
+                "mean_speed_mps": 4.3, "latency_ms": {},
+                "replan_log": [{"status": "ok", "opt_ms": o, "iterations": i} for o, i in zip(opts, iters)]
+                + [{"status": "busy", "opt_ms": 0.0, "iterations": 0}]}
+
+    S = bench_paper.RunSpec
+    results = [(S("htp", 35.0, 0), rep(False, 10, [1.0, 2.0], [10, 20]), None),
+               (S("htp", 35.0, 1), rep(True, 9, [3.0], [30]), None),
+               (S("non_hg", 35.0, 0), rep(True, 7, [4.0, 6.0], [40, 60]), None),
+               (S("non_hg", 35.0, 1), None, "boom")]
+    rows = bench_paper.aggregate(results)
+    htp = next(r for r in rows if r["mode"] == "htp")
+    non = next(r for r in rows if r["mode"] == "non_hg")
+    assert htp["runs"] == 2 and htp["success_rate"] == 0.5 and htp["all_gates_rate"] == 0.5
+    assert htp["opt_ms_mean"] == pytest.approx(2.0) and htp["opt_ms_median"] == pytest.approx(2.0)
+    assert htp["iterations_mean"] == pytest.approx(20.0) and htp["replans"] == 3
+    assert non["runs"] == 1 and non["failed_runs"] == 1 and non["success_rate"] == 0.0
+    ratio = bench_paper.ratios(rows)
+    assert ratio["opt_ms_median"] == pytest.approx(2.0 / 5.0)
+    assert ratio["iterations_mean"] == pytest.approx(20.0 / 50.0)

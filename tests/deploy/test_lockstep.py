@@ -1,0 +1,64 @@
+"""Lockstep flights: every core wired in one process (the integration test of the cores)."""
+import numpy as np
+import pytest
+
+from deploy.lockstep import LockstepConfig, run_lockstep
+
+pytestmark = pytest.mark.timeout(600)
+
+
+@pytest.fixture(scope="module")
+def htp_flight():
+    return run_lockstep("short_course_changed", "htp", "synthetic", seed=0)
+
+
+def test_htp_flight_of_the_changed_short_course_passes_every_gate_without_collision(htp_flight):
+    r = htp_flight
+    assert r["deployment"] == "lockstep" and r["mode"] == "htp" and r["pilot"] == "synthetic"
+    events = [(e["kind"], e["gate"]) for e in r["events"]]
+    assert r["collisions"] == 0 and not r["collided"], events
+    assert r["gates_passed"] == r["gates_total"] == 3, events
+    assert r["finished"], events
+    assert r["clicks"] > 0 and r["replans"] > 0
+    assert r["replans_by_reason"].get("guidance", 0) > 0
+    assert r["latency_ms"]["click_to_reply"]["p50"] is not None
+
+
+def test_a_new_trajectory_takes_effect_only_after_its_measured_optimization_time(htp_flight):
+    applied = [x for x in htp_flight["replan_log"] if x["status"] == "ok"]
+    assert applied
+    for x in applied:
+        assert x["applied_t"] == pytest.approx(x["t"] + x["opt_ms"] / 1e3, abs=1e-9)
+
+
+def test_clicks_are_cast_from_the_frames_they_were_made_on(htp_flight):
+    session = htp_flight["session"]
+    assert session["clicks"] and all(c["frame_seq"] is not None for c in session["clicks"])
+    # every accepted click produced exactly one guidance point
+    assert [g["click_seq"] for g in session["guidance"]] == [c["seq"] for c in session["clicks"]]
+
+
+def test_runs_are_reproducible_when_the_delay_is_fixed():
+    cfg = LockstepConfig(opt_delay="none", max_time_s=3.0)
+    a = run_lockstep("short_course_changed", "htp", "synthetic", seed=5, config=cfg)
+    b = run_lockstep("short_course_changed", "htp", "synthetic", seed=5, config=cfg)
+    assert a["click_log"] == b["click_log"] and a["events"] == b["events"]
+    np.testing.assert_array_equal(np.array(a["flown"]["p"]), np.array(b["flown"]["p"]))
+    assert a["clicks"] > 0
+
+
+def test_non_hg_has_no_person_in_the_loop():
+    r = run_lockstep("short_course_changed", "non_hg", "synthetic", seed=0,
+                     config=LockstepConfig(max_time_s=4.0))
+    assert r["pilot"] == "none" and r["clicks"] == 0
+    assert set(r["replans_by_reason"]) <= {"obstacle"}
+    assert r["latency_ms"]["click_to_reply"]["p50"] is None
+
+
+def test_bad_arguments_are_refused():
+    with pytest.raises(ValueError):
+        run_lockstep("short_course_changed", "autopilot")
+    with pytest.raises(ValueError):
+        run_lockstep("short_course_changed", "htp", "console")
+    with pytest.raises(ValueError):
+        LockstepConfig(opt_delay="sometimes")
