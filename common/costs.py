@@ -44,7 +44,7 @@ class CostWeights:
     can pull the trajectory off the reference, and feasibility is a stiff soft constraint.
     """
 
-    hg: float = 200.0        # 1/m^2: guidance (eq. 6) -- strong pull (paper VI-E)
+    hg: float = 2000.0       # 1/m^2: guidance (eq. 6) -- 100x the reference: strong pull (paper VI-E)
     col: float = 2000.0      # 1/m^2 (g in m, times arc length m): collision (eq. 7)
     ref_p: float = 20.0      # 1/m^2: end-point position on the reference (eq. 9)
     ref_v: float = 2.0       # s^2/m^2: end-point velocity on the reference (eq. 9)

@@ -107,10 +107,11 @@ class ReplanConfig:
     feasibility_fraction: float = 0.9  # L_fea acts beyond this fraction of the limits (paper V-C-4)
     algorithm: Algorithm = Algorithm.MMA
     samples_per_segment: int = 10    # collision / feasibility samples per knot interval (eq. 12)
-    box: float = 1.5                 # m, half-width of the feasible domain per control point
+    box: float = 0.75                # m, half-width of the feasible domain per control point (a
+    #                                  replan moves a point at most this far; retries widen it)
     min_free: int = 3                # free control points at least
     max_free: int = 8                # and at most (bounds the problem size)
-    rejoin_spacings: float = 1.0     # knot spacings of horizon beyond the target time
+    rejoin_spacings: float = 2.0     # knot spacings of horizon beyond the target time
     min_guidance_lead: float = 2.0   # knot spacings: earliest guidance time after t_s
     lookahead_s: float = 2.5         # s scanned ahead of t_s for collisions when choosing the horizon
     ftol_rel: float = 1e-4           # NLopt relative objective tolerance
@@ -121,6 +122,7 @@ class ReplanConfig:
     retry_box_factor: float = 1.5    # box multiplier per retry
     check_spacing: float = 0.05      # m, spacing of the post-check samples (the EDF grid)
     use_compiled: bool = True        # numba kernels for TiledEdf fields (same numbers as numpy)
+    detour_start: bool = True        # colliding span: start from a sideways-shifted guess (_detour_start)
 
     def __post_init__(self):
         object.__setattr__(self, "algorithm", Algorithm(self.algorithm))
@@ -216,7 +218,9 @@ _voxel = _njit(_voxel_py, inline=True)
 
 def _trilinear_py(p0, p1, p2, pool, slot_map, slot_lo, slot_default, origin, inv_res, tile, scale, out, k):
     """Distance at one point, gradient into out[k, :], exactly as TiledEdf.query (voxel
-    samples at voxel centres; interpolate along z, then y, then x)."""
+    samples at voxel centres; interpolate along z, then y, then x).  The 8 corners share
+    one tile unless the cell straddles a tile border (1 cell in T per axis): then each
+    corner finds its own slot."""
     c0 = (p0 - origin[0]) * inv_res - 0.5
     c1 = (p1 - origin[1]) * inv_res - 0.5
     c2 = (p2 - origin[2]) * inv_res - 0.5
@@ -229,14 +233,37 @@ def _trilinear_py(p0, p1, p2, pool, slot_map, slot_lo, slot_default, origin, inv
     i0 = int(b0)
     i1 = int(b1)
     i2 = int(b2)
-    v0 = _voxel(i0, i1, i2, pool, slot_map, slot_lo, slot_default, tile, scale)
-    v1 = _voxel(i0, i1, i2 + 1, pool, slot_map, slot_lo, slot_default, tile, scale)
-    v2 = _voxel(i0, i1 + 1, i2, pool, slot_map, slot_lo, slot_default, tile, scale)
-    v3 = _voxel(i0, i1 + 1, i2 + 1, pool, slot_map, slot_lo, slot_default, tile, scale)
-    v4 = _voxel(i0 + 1, i1, i2, pool, slot_map, slot_lo, slot_default, tile, scale)
-    v5 = _voxel(i0 + 1, i1, i2 + 1, pool, slot_map, slot_lo, slot_default, tile, scale)
-    v6 = _voxel(i0 + 1, i1 + 1, i2, pool, slot_map, slot_lo, slot_default, tile, scale)
-    v7 = _voxel(i0 + 1, i1 + 1, i2 + 1, pool, slot_map, slot_lo, slot_default, tile, scale)
+    tx = i0 // tile
+    ty = i1 // tile
+    tz = i2 // tile
+    l0 = i0 - tx * tile
+    l1 = i1 - ty * tile
+    l2 = i2 - tz * tile
+    if l0 < tile - 1 and l1 < tile - 1 and l2 < tile - 1:
+        cx = tx - slot_lo[0]
+        cy = ty - slot_lo[1]
+        cz = tz - slot_lo[2]
+        if 0 <= cx < slot_map.shape[0] and 0 <= cy < slot_map.shape[1] and 0 <= cz < slot_map.shape[2]:
+            slot = slot_map[cx, cy, cz]
+        else:
+            slot = slot_default
+        v0 = pool[slot, l0, l1, l2] * scale
+        v1 = pool[slot, l0, l1, l2 + 1] * scale
+        v2 = pool[slot, l0, l1 + 1, l2] * scale
+        v3 = pool[slot, l0, l1 + 1, l2 + 1] * scale
+        v4 = pool[slot, l0 + 1, l1, l2] * scale
+        v5 = pool[slot, l0 + 1, l1, l2 + 1] * scale
+        v6 = pool[slot, l0 + 1, l1 + 1, l2] * scale
+        v7 = pool[slot, l0 + 1, l1 + 1, l2 + 1] * scale
+    else:
+        v0 = _voxel(i0, i1, i2, pool, slot_map, slot_lo, slot_default, tile, scale)
+        v1 = _voxel(i0, i1, i2 + 1, pool, slot_map, slot_lo, slot_default, tile, scale)
+        v2 = _voxel(i0, i1 + 1, i2, pool, slot_map, slot_lo, slot_default, tile, scale)
+        v3 = _voxel(i0, i1 + 1, i2 + 1, pool, slot_map, slot_lo, slot_default, tile, scale)
+        v4 = _voxel(i0 + 1, i1, i2, pool, slot_map, slot_lo, slot_default, tile, scale)
+        v5 = _voxel(i0 + 1, i1, i2 + 1, pool, slot_map, slot_lo, slot_default, tile, scale)
+        v6 = _voxel(i0 + 1, i1 + 1, i2, pool, slot_map, slot_lo, slot_default, tile, scale)
+        v7 = _voxel(i0 + 1, i1 + 1, i2 + 1, pool, slot_map, slot_lo, slot_default, tile, scale)
     gx = 1.0 - fx
     gy = 1.0 - fy
     gz = 1.0 - fz
@@ -746,9 +773,67 @@ class _Objective:
         return costs
 
 
-def _solve(problem: _Problem, edf, config: ReplanConfig, weights: CostWeights, box: float):
+def _detour_start(problem: _Problem, field, config: ReplanConfig, box: float,
+                  side_hint: np.ndarray | None) -> np.ndarray:
+    """Initial free control points (F, 3) for a span that collides.
+
+    A distance-field gradient cannot say which way to leave an obstacle the path runs
+    straight into (at its axis the pushes cancel; an unsigned field even pulls samples
+    inside a solid towards its middle).  Planners give the optimizer a collision-free
+    initial path (the paper's baseline uses a search front-end); here: shift the colliding
+    stretch sideways or vertically by the smallest offset (0.25 m steps, up to ``box``)
+    at which the shifted samples clear ``epsilon + margin``.  The direction is the
+    human's side when a guidance point is given (``side_hint``: guidance minus the
+    colliding stretch's centre), otherwise the one that needs the smallest offset.
+    Returns ``x0`` unchanged when the span does not collide."""
+    m = problem.n_samples
+    x0 = problem.x0
+    pos = problem.basis[:m] @ x0 + problem.offset[:m]
+    d, _ = field(pos)
+    eps = config.epsilon + config.epsilon_margin
+    hit = d < eps
+    if not hit.any():
+        return x0
+    vel = problem.basis[m:2 * m] @ x0 + problem.offset[m:2 * m]
+    v = vel[hit].mean(axis=0)
+    v_h = np.array([v[0], v[1], 0.0])
+    if np.linalg.norm(v_h) < 1e-6:
+        v_h = np.array([1.0, 0.0, 0.0])
+    v_h /= np.linalg.norm(v_h)
+    lateral = np.array([-v_h[1], v_h[0], 0.0])
+    directions = [lateral, -lateral, np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, -1.0])]
+    centre = pos[hit].mean(axis=0)
+    if side_hint is not None:
+        toward = side_hint - centre
+        directions.sort(key=lambda u: -float(u @ toward))
+    steps = np.arange(0.25, box + 1e-9, 0.25)
+    probe = pos[hit]
+    best = None
+    for u in directions:
+        shifted = (probe[None, :, :] + steps[:, None, None] * u).reshape(-1, 3)
+        dd = field(shifted)[0].reshape(steps.size, -1).min(axis=1)
+        ok = np.flatnonzero(dd >= eps)
+        if ok.size:
+            cand = (float(steps[ok[0]]), u)
+            if side_hint is not None:
+                best = cand
+                break
+            if best is None or cand[0] < best[0]:
+                best = cand
+    if best is None:
+        return x0
+    magnitude, u = best
+    influence = problem.basis[:m][hit].max(axis=0)              # (F,) weight on the colliding samples
+    share = np.clip(2.0 * influence / max(float(influence.max()), 1e-12), 0.0, 1.0)
+    return x0 + np.minimum(1.3 * magnitude, box) * share[:, None] * u
+
+
+def _solve(problem: _Problem, edf, config: ReplanConfig, weights: CostWeights, box: float,
+           x_start: np.ndarray | None = None):
     obj = _Objective(problem, edf, config, weights)
     x0 = problem.x0.ravel()
+    start = x0.copy() if x_start is None else np.clip(np.asarray(x_start, dtype=float).ravel(), x0 - box, x0 + box)
+    obj.best_x = start.copy()
     opt = nlopt.opt(config.algorithm.nlopt_id, x0.size)
     opt.set_min_objective(obj)
     opt.set_lower_bounds(x0 - box)
@@ -757,7 +842,7 @@ def _solve(problem: _Problem, edf, config: ReplanConfig, weights: CostWeights, b
     opt.set_xtol_abs(config.xtol_abs)
     opt.set_maxeval(config.maxeval)
     try:
-        opt.optimize(x0.copy())
+        opt.optimize(start)
     except (nlopt.RoundoffLimited, RuntimeError, ValueError):
         pass  # the best point seen so far is used; the collision check decides
     costs = obj.terms(obj.best_x)
@@ -818,10 +903,12 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     plan = _plan_horizon(traj, edf, t_now, guidance, config)
     segment = (plan.a, plan.b)
     problem = _build_problem(traj, reference, plan, mode, guidance, config, weights)
+    hint = guidance if (mode is Mode.HTP and guidance is not None) else None
     for attempt in range(config.max_retries + 1):
         attempts = attempt + 1
         t0 = time.perf_counter()
-        x, costs, obj = _solve(problem, edf, config, weights, box)
+        x_start = _detour_start(problem, edf, config, box, hint) if config.detour_start else None
+        x, costs, obj = _solve(problem, edf, config, weights, box, x_start)
         solve_s += time.perf_counter() - t0
         iterations += obj.iterations
         evaluations += obj.evaluations

@@ -104,11 +104,11 @@ def test_check_obstacle_sees_only_the_sensing_range(scenario, pole_edf):
 
 
 def test_auto_replan_resolves_the_obstacle(scenario, pole_edf):
-    core = PlannerCore(scenario, PlannerConfig(sensing_range=6.0))
+    core = PlannerCore(scenario, PlannerConfig(sensing_range=8.0))
     core.set_edf(pole_edf)
     t_pole = pole_time(core, scenario)
     speed = np.linalg.norm(core.reference(t_pole, 1))
-    t_now = t_pole - 5.0 / speed  # pole 5 m ahead: inside the (widened) sensing range
+    t_now = t_pole - 7.0 / speed  # pole 7 m ahead: inside the (widened) sensing range
     put_vehicle_at(core, t_now)
     out = core.auto_replan(t_now)
     assert out is not None and out.ok and out.trigger == "obstacle"
@@ -159,11 +159,11 @@ def test_node_interface(scenario, pole_edf):
 
     from common.edf import TileUpdate, encode_tile
 
-    core = PlannerCore(scenario, PlannerConfig(sensing_range=6.0))
+    core = PlannerCore(scenario, PlannerConfig(sensing_range=8.0))
     assert core.warm_up() > 0 and core.version == 0
     t_pole = pole_time(core, scenario)
     speed = np.linalg.norm(core.reference(t_pole, 1))
-    t_now = t_pole - 5.0 / speed
+    t_now = t_pole - 7.0 / speed
     core.on_state(SimpleNamespace(t=t_now, p=core.reference(t_now), v=core.reference(t_now, 1)))
     for index in pole_edf.tile_indices:
         update = TileUpdate(index, 1, pole_edf.tile_distances(index))
