@@ -9,10 +9,12 @@ setup:
 demo: setup
 	.venv/bin/htp fly --scenario $(SCENARIO) --mode htp --pilot synthetic --report out/flight.json
 
-test: setup
+test:
+	HTP_BROWSER=1 ./deploy/setup.sh
 	.venv/bin/python -m pytest -q
 
-test-all: setup
+test-all:
+	HTP_BROWSER=1 ./deploy/setup.sh
 	.venv/bin/python -m pytest -q -m ''
 
 bench: setup

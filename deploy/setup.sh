@@ -9,8 +9,8 @@ for pkg in libusb-1.0-0 libgomp1; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need_apt+=("$pkg")
 done
 # chromium is what the operator console's browser tests drive (tests/services/operator/
-# test_console_browser.py); HTP_BROWSER=0 skips it on machines that never run the tests.
-if [ "${HTP_BROWSER:-1}" = 1 ]; then
+# test_console_browser.py); `make test` sets HTP_BROWSER=1, the demo does not need it.
+if [ "${HTP_BROWSER:-0}" = 1 ]; then
   dpkg -s chromium >/dev/null 2>&1 || need_apt+=(chromium)
 fi
 if [ ${#need_apt[@]} -gt 0 ]; then
