@@ -27,6 +27,9 @@ class SimConfig:
     fpv_format: str = "jpeg"           # "jpeg" or "png", encoding of published frames
     fpv_jpeg_quality: int = 85         # 1..95
     camera_offset: tuple = (0.0, 0.0, 0.0)   # m, both cameras' mount in the body frame (FLU)
+    wind: tuple = (0.0, 0.0, 0.0)      # m/s, steady wind (world frame); the controller does not know it
+    gust_std: float = 0.0              # m/s, std of the gusts about the steady wind, per axis (0 = none)
+    gust_tau: float = 2.0              # s, correlation time of the gusts (Ornstein-Uhlenbeck)
     rtf: float = 1.0                   # real-time factor of the node's clock (sim s per wall s)
     timeout_s: float | None = None     # s of sim time; None = 2 x mission total time + 10 s
     gate_miss_radius: float = 4.0      # m, a plane crossing this far outside the opening is no attempt
@@ -55,6 +58,11 @@ class SimConfig:
             raise ValueError(f"SimConfig.fpv_jpeg_quality must be an integer in 1..95, got {self.fpv_jpeg_quality!r}")
         if len(self.camera_offset) != 3 or not all(math.isfinite(float(x)) for x in self.camera_offset):
             raise ValueError(f"SimConfig.camera_offset must be 3 finite numbers, got {self.camera_offset!r}")
+        if len(self.wind) != 3 or not all(math.isfinite(float(x)) for x in self.wind):
+            raise ValueError(f"SimConfig.wind must be 3 finite numbers (m/s), got {self.wind!r}")
+        if not (isinstance(self.gust_std, (int, float)) and 0 <= self.gust_std < math.inf) \
+                or not (isinstance(self.gust_tau, (int, float)) and 0 < self.gust_tau < math.inf):
+            raise ValueError(f"SimConfig: gust_std must be >= 0 and gust_tau > 0, got {self.gust_std!r}, {self.gust_tau!r}")
         if self.timeout_s is not None and not (math.isfinite(self.timeout_s) and self.timeout_s > 0):
             raise ValueError(f"SimConfig.timeout_s must be a positive number or None, got {self.timeout_s!r}")
         if self.bounds_margin < 0 or not isinstance(self.nthreads, int) or self.nthreads < 0:

@@ -4,7 +4,8 @@ One object owns the sim clock, the world, the vehicle and its tracking controlle
 two cameras and the referee.  The node (services/sim/node.py) drives it from a wall
 clock scaled by ``rtf``; in-process runs (deploy/lockstep.py, tests) call ``step``
 directly.  Deterministic given (scenario, config, seed): the only randomness is the
-depth noise, drawn from a generator seeded by ``seed``.
+depth noise and the wind gusts, each drawn from its own generator seeded by ``seed`` (so
+turning gusts on does not change the depth noise).
 
 Time: physics runs in fixed steps of ``1 / config.physics_hz`` s; the sim time is the
 step count times the step (no drift).  ``step(dt)`` advances by the whole steps that fit
@@ -62,7 +63,10 @@ class SimCore:
         self.scenario = scenario
         self.config = config = config or SimConfig()
         self.seed = int(seed)
-        self.rng = np.random.default_rng(self.seed)
+        self.rng = np.random.default_rng(self.seed)                     # depth noise
+        self._gust_rng = np.random.default_rng([self.seed, 1])            # wind gusts
+        self._wind_steady = np.asarray(config.wind, dtype=float)
+        self._gust = np.zeros(3)
         self.params = vehicle or VehicleParams.from_overrides(scenario.vehicle)
         self.world = World(scenario, nthreads=config.nthreads)
         self.vehicle = Quadrotor(self.params, scenario.start_position, scenario.start_yaw)
@@ -103,14 +107,25 @@ class SimCore:
         for _ in range(n):
             self._physics_step()
 
+    @property
+    def wind(self) -> np.ndarray | None:
+        """The wind (3,) m/s now (None: still air, the default)."""
+        if self.config.gust_std > 0:
+            return self._wind_steady + self._gust
+        return self._wind_steady if np.any(self._wind_steady) else None
+
     def _physics_step(self) -> None:
         t = self.t
+        if self.config.gust_std > 0:
+            # Ornstein-Uhlenbeck gusts, exact discretization: stationary std gust_std
+            a = np.exp(-self.h / self.config.gust_tau)
+            self._gust = a * self._gust + self.config.gust_std * np.sqrt(1 - a * a) * self._gust_rng.normal(size=3)
         while self._pending and self._pending[0][0] <= t + 1e-9:
             self.controller.set_trajectory(self._pending.pop(0)[1])
             self.trajectories_applied += 1
         cmd = self.controller.update(self.vehicle.state(t))
         p_prev = self.vehicle.p
-        self.vehicle.step(cmd, self.h)
+        self.vehicle.step(cmd, self.h, self.wind)
         self._k += 1
         for ev in self.referee.update(self.t, p_prev, self.vehicle.p):
             self._events.append(ev)

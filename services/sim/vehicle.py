@@ -7,7 +7,7 @@ rad/s in the body frame, and the actual collective thrust ``thrust`` N along bod
 Model: the onboard rate loop turns a body-rate command into torque
 ``tau = J K_rate (w_cmd - w) + w x J w`` clipped to ``max_torque`` (so the inertia matters
 once the torque saturates); the collective thrust follows its command with a first-order
-lag ``thrust_tau``; aerodynamic drag is linear in the world-frame velocity.  Integrated by
+lag ``thrust_tau``; aerodynamic drag is linear in the airspeed (velocity minus wind).  Integrated by
 fixed steps ``h`` (the sim runs it at >= 200 Hz): exact exponential update for the thrust
 lag, semi-implicit Euler for rates and translation, the exponential map for attitude.
 """
@@ -37,7 +37,7 @@ class VehicleParams:
     max_yaw_rate: float = 3.0                # rad/s, yaw command limit
     max_torque: tuple = (0.6, 0.6, 0.15)     # N m, about body x, y, z
     rate_gain: float = 40.0                  # 1/s, onboard rate loop K_rate (time constant 25 ms)
-    drag: float = 0.15                       # N s/m, linear drag coefficient (world velocity)
+    drag: float = 0.15                       # N s/m, linear drag coefficient (on the airspeed)
     thrust_tau: float = 0.03                 # s, first-order thrust lag
     radius: float = 0.2                      # m, collision sphere
     max_speed: float = 10.0                  # m/s, planning limit (the planner's feasibility term)
@@ -125,8 +125,9 @@ class Quadrotor:
     def state(self, t: float) -> VehicleState:
         return VehicleState(float(t), self.p.copy(), self.v.copy(), self.a.copy(), self.q.copy(), self.w.copy())
 
-    def step(self, cmd: VehicleCommand, h: float) -> None:
-        """Advance the state by ``h`` s under command ``cmd`` (clipped to the limits)."""
+    def step(self, cmd: VehicleCommand, h: float, wind=None) -> None:
+        """Advance the state by ``h`` s under command ``cmd`` (clipped to the limits), in
+        ``wind`` (3,) m/s world frame (None: still air)."""
         # On Python floats: this runs 200+ times per simulated second and numpy's per-call
         # overhead on 3-vectors would cost more than the arithmetic.
         prm = self.params
@@ -150,7 +151,9 @@ class Quadrotor:
         body_z = (2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy))
         ta, dm = self.thrust / prm.mass, prm.drag / prm.mass
         v = self.v.tolist()
-        a = [body_z[0] * ta - dm * v[0], body_z[1] * ta - dm * v[1], body_z[2] * ta - dm * v[2] - GRAVITY]
+        wx, wy, wz = (0.0, 0.0, 0.0) if wind is None else (float(wind[0]), float(wind[1]), float(wind[2]))
+        a = [body_z[0] * ta - dm * (v[0] - wx), body_z[1] * ta - dm * (v[1] - wy),
+             body_z[2] * ta - dm * (v[2] - wz) - GRAVITY]
         v = [v[i] + h * a[i] for i in range(3)]
         p = self.p.tolist()
         self.a = np.array(a)

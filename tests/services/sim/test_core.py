@@ -148,3 +148,28 @@ def test_the_changed_course_makes_the_old_reference_fail():
         core.step(0.05)
     kinds = [e.kind for e in core.events()]
     assert EventKind.COLLISION in kinds or EventKind.GATE_MISSED in kinds
+
+
+def test_steady_wind_is_rejected_by_the_integral_and_gusts_are_seeded(short):
+    core = SimCore(short, SimConfig(wind=(3.0, -2.0, 0.0), fpv_width=32, fpv_height=24), seed=0)
+    devs = []
+    for _ in range(1500):
+        core.step(0.01)
+        devs.append(np.linalg.norm(core.state().p - short.start_position))
+    devs = np.array(devs)
+    assert devs.max() > 0.02                      # the wind does push
+    assert devs[-100:].max() < 0.3 * devs.max()   # and the integral action brings it back
+
+    def gusty(seed):
+        c = SimCore(short, SimConfig(gust_std=1.0, fpv_width=32, fpv_height=24), seed=seed)
+        ps = []
+        for _ in range(300):
+            c.step(0.01)
+            ps.append(c.state().p)
+        return np.array(ps)
+
+    a, b, c = gusty(1), gusty(1), gusty(2)
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    assert np.abs(a - short.start_position).max() > 0.005
+    with pytest.raises(ValueError, match="wind"):
+        SimConfig(wind=(1.0, 2.0))
