@@ -54,7 +54,8 @@ def _tracking_error(system, traj: UniformBSpline, t_from: float, t_to: float) ->
 
 
 def test_planner_killed_vehicle_keeps_last_trajectory_and_restarted_planner_completes(live_system):
-    system = live_system(scenario=SHORT)
+    # a slower mission (20 s): the restarted planner is back well before the end
+    system = live_system(scenario=SHORT, total_time=20.0)
     assert system.wait_sim_time(2.0, 60.0), system.logs()
     system.kill("planner")
     t_kill = system.observed.last_state().t
@@ -65,8 +66,13 @@ def test_planner_killed_vehicle_keeps_last_trajectory_and_restarted_planner_comp
     # the vehicle flies the last valid trajectory (PID tracking error stays small)
     assert _tracking_error(system, last.trajectory, t_kill + 0.2, t_kill + 1.5) < 0.5
     assert "collision" not in system.observed.kinds()
+    restarted_ns = time.time_ns()
     system.restart("planner")
     assert system.wait_until(lambda: "planner" in system.alive(), 60.0), system.logs("planner")
+    # the new planner takes part: it publishes trajectories (reference, then replans) again
+    assert system.wait_until(lambda: any(ns > restarted_ns for ns, _ in system.observed.trajectories), 30.0), \
+        system.logs("planner")
+    assert not system.ended(), "the flight ended before the planner was back: the test proves nothing"
     _assert_completed(system, _gates())
 
 
@@ -103,6 +109,25 @@ def test_trajectory_running_out_brakes_and_holds_without_collision(live_system):
     assert float(np.max(speeds)) < 0.2, f"still moving {speeds.max():.2f} m/s after the trajectory ran out"
     assert float(np.max(np.linalg.norm(p - p[0], axis=1))) < 0.1, "drifting instead of holding"
     assert "collision" not in events and "out_of_bounds" not in events, events
+
+
+@pytest.mark.xfail(reason="known gap (planner): after a restart the planner re-publishes the time-indexed "
+                          "reference from t = 0; once the vehicle has held position past that timeline, every "
+                          "replan is infeasible and the vehicle stays put until the mission timeout", strict=False)
+def test_planner_restarted_after_a_hold_resumes_the_mission(live_system):
+    system = live_system(scenario=SHORT)
+    assert system.wait_sim_time(1.0, 60.0), system.logs()
+    system.kill("planner")
+    state = system.observed.last_state()
+    short = _coasting_trajectory(state, horizon_s=1.0)
+    with system.observed.lock:
+        seq = max(m.seq for _, m in system.observed.trajectories) + 1000
+    system.bus.publisher(msgs.TrajectoryMsg, reliable_block=True).send(
+        msgs.TrajectoryMsg(t=float(state.t), seq=seq, trajectory=short))
+    assert system.wait_sim_time(short.t_end + 2.0, 30.0), system.logs("sim")
+    system.restart("planner")
+    assert system.wait_until(lambda: "planner" in system.alive(), 60.0), system.logs("planner")
+    _assert_completed(system, _gates())
 
 
 def test_mapper_killed_planner_keeps_tiles_and_restarted_mapper_republishes(live_system):
