@@ -82,7 +82,8 @@ def run(args, shutdown: Shutdown | None = None) -> int:
         size = load_scenario(args.scenario).world_size
         limits = msgs.Limits.for_world(size, margin=10.0)
         base = replace(base, world_min=(0.0, 0.0, 0.0), world_max=tuple(float(x) for x in size))
-    core = MapperCore(config_from_args(args, base))
+    # Wall-clock version base: a restarted mapper's tiles supersede those a running planner holds.
+    core = MapperCore(config_from_args(args, base), version_base=time.time_ns() // 1000)
     tc = transport_config_from_args(args)
     shutdown = shutdown or Shutdown()
     with Bus.open(tc, "mapper", limits=limits) as bus:
