@@ -12,19 +12,26 @@ Pure (no transport), deterministic given its inputs.  Per frame (:meth:`MapperCo
    the stage must fit a 30 ms budget.  ``downsample = "open3d"`` selects it anyway.
 3. **Clearing**: the occupied voxels near the camera are projected into the frame's
    range image and those seen through lose log-odds (see services/mapper/occupancy.py).
-4. **EDF**: only tiles within ``d_max`` of a voxel whose occupied *state* flipped are
-   recomputed (log-odds reinforcement of an already occupied voxel changes nothing).  The
-   dirty tiles are grouped into connected clusters; each cluster's box is grown by a halo
-   of ``ceil(d_max / resolution)`` voxels, cropped to the occupied voxels that matter, and
-   given to one exact EDT call (the ``edt`` package, or ``scipy.ndimage``); the result is
-   truncated at ``d_max``, so distances are exact across tile borders.  A tile whose
-   quantized distances did not change is not re-published.
+4. **EDF**: only voxels whose occupied *state* flipped cause work (log-odds reinforcement
+   of an already occupied voxel changes nothing).  They are grouped into connected
+   clusters (on 0.4 m blocks).  A cluster of voxels that became *free* gets its d_max
+   neighbourhood recomputed by one exact EDT over that box grown by a halo of
+   ``ceil(d_max / resolution)`` voxels (cropped to the occupied voxels that matter).  A
+   cluster of voxels that became *occupied* needs no halo: distances can only drop, so
+   the new field is ``min(old, distance to the new voxels)``, evaluated over the new
+   voxels' d_max neighbourhood -- by an EDT of that box, or, for a handful of voxels,
+   directly (a separable sum of squares per voxel), whichever is cheaper.  EDT engine:
+   the ``edt`` package (1.6-2x faster than ``scipy.ndimage.distance_transform_edt`` here,
+   BENCHMARKS.md), scipy as the fallback.  Everything is truncated at ``d_max``, so
+   distances are exact across tile borders and equal a from-scratch EDT of the current
+   occupancy (tested).  A tile whose quantized distances did not change is not
+   re-published.
 
 EDF values are distances between voxel centres (the occupied voxel's centre stands for
 the surface inside it), at most half a voxel diagonal (0.043 m at 0.05 m) from the true
 surface distance; a surface on a voxel boundary (the floor at z = 0, whose returns are
 clamped into the z = 0 voxel layer) reads half a voxel (0.025 m) too close, which errs on
-the safe side.  Measured on the soccer-field course: |error| p50 2.5 cm, > 95 % <= 5 cm.
+the safe side.  Measured on the soccer-field course: |error| p50 1.9-2.5 cm, 98-99.6 % <= 5 cm.
 
 Tile existence: a tile is created the first time it holds a distance below ``d_max``;
 tiles that were never near an obstacle do not exist (they read as free under the
