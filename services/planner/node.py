@@ -140,9 +140,12 @@ class PlannerNode:
         self.metrics.count("trajectories")
         return seq
 
-    def _apply_inputs(self) -> None:
+    def _apply_inputs(self, with_tiles: bool = True) -> None:
         with self.cv:
-            tiles, self.tiles = self.tiles, []
+            if with_tiles:
+                tiles, self.tiles = self.tiles, []
+            else:
+                tiles = []
             state = self.state
         if state is not None:
             self.core.set_state(state.t, state.p, state.v)
@@ -172,7 +175,9 @@ class PlannerNode:
                     self.cv.wait(timeout=self.args.check_period)
                 job = self.jobs.popleft() if self.jobs else None
             try:
-                self._apply_inputs()
+                # A waiting request goes first: the tiles of the last few ms wait for it
+                # (they are applied right after), the newest state does not.
+                self._apply_inputs(with_tiles=job is None or not self.have_map)
                 if not self.have_state.is_set() and time.monotonic() >= next_initial:
                     self.publish_trajectory(msgs.TrajectoryReason.INITIAL)
                     next_initial = time.monotonic() + 1.0
