@@ -10,7 +10,8 @@
 - replans on its own when the upcoming trajectory within the sensing range comes closer
   than epsilon to an obstacle of the current EDF (the core decides);
 - publishes every new trajectory on ``planner/trajectory`` and every replan (also failed
-  ones) on ``planner/log``.
+  ones) on ``planner/log``; a get on ``planner/current`` answers the last one (a sim that
+  restarts mid-flight asks for it).
 
 The optimizer runs only on the worker thread, never on a zenoh callback.  State and tile
 updates are handed to the worker through inboxes and applied between optimizations, so the
@@ -33,6 +34,9 @@ from common.scenario import load_scenario
 from common.transport import Bus, MetricsReporter, Shutdown, add_transport_arguments, transport_config_from_args
 
 log = logging.getLogger("htp.planner")
+
+# Extension key: a get answers the last published trajectory (a restarted sim asks for it).
+CURRENT_KEY = "planner/current"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -71,6 +75,7 @@ class PlannerNode:
         self.have_map = False
         self.traj_seq = 0
         self.log_seq = 0
+        self.current: msgs.TrajectoryMsg | None = None   # the last published trajectory
         self.last_tile_stamp = 0
         from common.edf import TiledEdf
 
@@ -120,6 +125,12 @@ class PlannerNode:
             self.metrics.count("requests_busy")
             self._reply_now(query, req, msgs.ReplanStatus.BUSY)
 
+    def on_current_query(self, query) -> None:
+        """``planner/current``: the last published trajectory (a sim that (re)starts asks)."""
+        cur = self.current
+        if cur is not None:
+            query.reply(self.bus.keys.key(CURRENT_KEY), msgs.encode(cur, stamp_ns=time.time_ns()))
+
     def _map_pending(self) -> bool:
         with self.cv:
             return bool(self.tiles)
@@ -135,8 +146,10 @@ class PlannerNode:
         seq = self.traj_seq
         self.traj_seq += 1
         t = 0.0 if self.state is None else self.state.t
-        self.pub_traj.send(msgs.TrajectoryMsg(t=t, seq=seq, trajectory=self.core.trajectory, reason=reason,
-                                              replan_seq=replan_seq, trigger_stamp_ns=trigger_ns))
+        msg = msgs.TrajectoryMsg(t=t, seq=seq, trajectory=self.core.trajectory, reason=reason,
+                                 replan_seq=replan_seq, trigger_stamp_ns=trigger_ns)
+        self.current = msg
+        self.pub_traj.send(msg)
         self.metrics.count("trajectories")
         return seq
 
@@ -297,6 +310,7 @@ def run(args, core_factory=make_core, shutdown: Shutdown | None = None) -> int:
         bus.subscribe(msgs.EdfTile, node.on_tile)
         bus.subscribe(msgs.Guidance, node.on_guidance)
         bus.queryable(bus.keys.replan, node.on_query, label="planner/replan")
+        bus.queryable(bus.keys.key(CURRENT_KEY), node.on_current_query, label=CURRENT_KEY)
 
         def on_snapshot_reply(reply, recv_ns):
             if reply.ok is None:

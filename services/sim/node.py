@@ -86,6 +86,18 @@ class _Inbox:
         return msg
 
 
+def _take_current(reply, inbox: "_Inbox", limits) -> None:
+    if reply.ok is None:
+        return
+    try:
+        msg = msgs.decode(msgs.TrajectoryMsg, reply.ok.payload.to_bytes(), limits)
+    except msgs.DecodeError as exc:
+        log.warning("bad planner/current reply: %s", exc)
+        return
+    # not a new replan: its trigger latency was measured when it was first applied
+    inbox.put(dataclasses.replace(msg, trigger_stamp_ns=None), "", 0)
+
+
 def to_depth_msg(frame) -> msgs.DepthCloud:
     cam = frame.camera
     return msgs.DepthCloud(t=float(frame.t), seq=int(frame.seq), pose=msgs.PoseMsg.of(frame.pose),
@@ -136,9 +148,14 @@ def run(args, shutdown: Shutdown | None = None) -> int:
             missing = wait_for_services(bus.session, tc.ns, waits, timeout=120.0, stop=shutdown)
             if missing:
                 log.error("services %s never came up; starting anyway", sorted(missing))
+        next_ask = time.monotonic() + 1.0
         while not inbox.arrived.wait(0.1):
             if shutdown.requested:
                 return 0
+            if time.monotonic() >= next_ask:   # joined late (or restarted): ask for the current one
+                next_ask = time.monotonic() + 1.0
+                bus.get_async(bus.keys.key("planner/current"), lambda reply, ns: _take_current(reply, inbox, limits),
+                              timeout=1.0, label="planner/current")
         log.info("first trajectory received; clock starts")
         try:
             _loop(core, config, args, bus, metrics, inbox, shutdown, pub_state, pub_depth, pub_fpv, pub_event)

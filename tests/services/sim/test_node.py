@@ -92,3 +92,21 @@ def test_sim_flies_the_reference_and_publishes_every_stream(sim):
     assert applied and applied[0][0] == 0
     lat = [x for mm in got["metrics"] for x in mm.latency_ms.get("replan_to_applied", [])]
     assert lat and all(x >= 0 for x in lat)
+
+
+def test_a_sim_that_joins_late_asks_the_planner_for_the_current_trajectory(sim):
+    client, th = sim
+    scenario = load_scenario(SCENARIO)
+    current = m.TrajectoryMsg(t=0.0, seq=4, trajectory=build_reference(scenario), reason=m.TrajectoryReason.GUIDANCE,
+                              trigger_stamp_ns=1)
+    asked = []
+
+    def serve(query):
+        asked.append(time.monotonic())
+        query.reply(client.keys.key("planner/current"), m.encode(current))
+
+    states = []
+    client.subscribe(m.State, lambda msg, k, ns: states.append(msg.t))
+    client.queryable(client.keys.key("planner/current"), serve)
+    th.join(90)      # no trajectory is ever published: the sim flies the one it asked for
+    assert not th.is_alive() and asked and states
