@@ -56,7 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", metavar="PATH", help="write the summary as JSON here")
     parser.add_argument("--scenario", default="soccer_field_changed", help="course (default: soccer_field_changed)")
     parser.add_argument("--total-time", type=float, default=None, help="mission time T, s (default: the scenario's)")
-    parser.add_argument("--repeats", type=int, default=7, help="timed runs per case and mode (default 7)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed runs per case and mode (default 5)")
     parser.add_argument("--algorithm", choices=[a.value for a in Algorithm], default="mma")
     parser.add_argument("--refinement", type=int, default=PlannerConfig().knot_refinement,
                         help="planner knot refinement of the reference grid (default: PlannerConfig's)")
@@ -142,10 +142,12 @@ def make_cases(scenario, reference, config: ReplanConfig):
 def _run_case(case: Case, reference, fields, mode: str, config: ReplanConfig, repeats: int):
     start = reference if case.start is None else case.start
     guidance = case.guidance
-    times, solve = [], []
+    times, solve, cpu = [], [], []
     res = None
     for _ in range(repeats):
+        c0 = time.thread_time()
         res = replan(start, reference, fields[case.field_key], case.t_now, mode, guidance, config)
+        cpu.append((time.thread_time() - c0) * 1e3)
         times.append(res.opt_ms)
         solve.append(res.solve_ms)
     hg_dist = None
@@ -154,14 +156,16 @@ def _run_case(case: Case, reference, fields, mode: str, config: ReplanConfig, re
     return {"case": case.name, "kind": case.kind, "mode": mode, "status": res.status.value,
             "iterations": res.iterations, "evaluations": res.evaluations, "attempts": res.attempts,
             "opt_ms_median": float(np.median(times)), "opt_ms_min": float(np.min(times)),
-            "solve_ms_median": float(np.median(solve)), "free_points": res.segment[1] - res.segment[0] + 1,
+            "solve_ms_median": float(np.median(solve)), "cpu_ms_median": float(np.median(cpu)), "cpu": cpu, "free_points": res.segment[1] - res.segment[0] + 1,
             "clearance_m": res.min_clearance, "guidance_miss_m": hg_dist, "times": times}
 
 
 def _summary(rows, mode: str, kinds=None) -> dict:
     sel = [r for r in rows if r["mode"] == mode and (kinds is None or r["kind"] in kinds)]
     all_times = np.concatenate([r["times"] for r in sel]) if sel else np.array([np.nan])
+    all_cpu = np.concatenate([r["cpu"] for r in sel]) if sel else np.array([np.nan])
     return {"opt_ms_median": float(np.median(all_times)), "opt_ms_p95": float(np.percentile(all_times, 95)),
+            "cpu_ms_median": float(np.median(all_cpu)), "cpu_ms_p95": float(np.percentile(all_cpu, 95)),
             "iterations_mean": float(np.mean([r["iterations"] for r in sel])) if sel else float("nan"),
             "evaluations_mean": float(np.mean([r["evaluations"] for r in sel])) if sel else float("nan"),
             "ok_rate": float(np.mean([r["status"] == "ok" for r in sel])) if sel else float("nan"),
@@ -191,6 +195,7 @@ def run(args) -> int:
     g_htp, g_non = _summary(rows, "htp", guided), _summary(rows, "non_hg", guided)
     summary["guided"] = {"htp": g_htp, "non_hg": g_non,
                          "time_ratio": g_htp["opt_ms_median"] / g_non["opt_ms_median"],
+                         "cpu_time_ratio": g_htp["cpu_ms_median"] / g_non["cpu_ms_median"],
                          "iteration_ratio": g_htp["iterations_mean"] / g_non["iterations_mean"],
                          "evaluation_ratio": g_htp["evaluations_mean"] / g_non["evaluations_mean"]}
     summary["all_time_ratio"] = summary["htp"]["opt_ms_median"] / summary["non_hg"]["opt_ms_median"]
@@ -204,7 +209,7 @@ def run(args) -> int:
                           "cpus": os.cpu_count(), "python": platform.python_version(),
                           "loadavg": os.getloadavg() if hasattr(os, "getloadavg") else None}
     summary["date"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-    summary["rows"] = [{k: v for k, v in r.items() if k != "times"} for r in rows]
+    summary["rows"] = [{k: v for k, v in r.items() if k not in ("times", "cpu")} for r in rows]
     _print(rows, summary)
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
@@ -216,21 +221,27 @@ def _print(rows, summary) -> None:
     print(f"htp bench planner  {summary['setup']['scenario']}  T={summary['setup']['total_time_s']:g}s  "
           f"{summary['setup']['algorithm']}  dt={summary['setup']['dt_s']:.3f}s  repeats={summary['setup']['repeats']}")
     head = f"{'case':30s} {'mode':7s} {'status':10s} {'it':>4s} {'ev':>4s} {'free':>4s} {'ms med':>8s} " \
-           f"{'ms min':>8s} {'clear m':>8s} {'hg miss':>8s}"
+           f"{'ms min':>8s} {'cpu ms':>8s} {'clear m':>8s} {'hg miss':>8s}"
     print(head)
     print("-" * len(head))
     for r in rows:
         miss = "" if r["guidance_miss_m"] is None or r["mode"] == "non_hg" else f"{r['guidance_miss_m']:.2f}"
         print(f"{r['case']:30s} {r['mode']:7s} {r['status']:10s} {r['iterations']:4d} {r['evaluations']:4d} "
-              f"{r['free_points']:4d} {r['opt_ms_median']:8.2f} {r['opt_ms_min']:8.2f} {r['clearance_m']:8.3f} {miss:>8s}")
+              f"{r['free_points']:4d} {r['opt_ms_median']:8.2f} {r['opt_ms_min']:8.2f} {r['cpu_ms_median']:8.2f} "
+              f"{r['clearance_m']:8.3f} {miss:>8s}")
     print()
-    print(f"{'':22s} {'ms median':>10s} {'ms p95':>8s} {'it mean':>8s} {'ev mean':>8s} {'ok':>5s}")
+    print(f"{'':22s} {'ms median':>10s} {'ms p95':>8s} {'cpu med':>8s} {'cpu p95':>8s} {'it mean':>8s} "
+          f"{'ev mean':>8s} {'ok':>5s}")
     for label, s in (("htp (all)", summary["htp"]), ("non_hg (all)", summary["non_hg"]),
                      ("htp (guided)", summary["guided"]["htp"]), ("non_hg (guided)", summary["guided"]["non_hg"])):
-        print(f"{label:22s} {s['opt_ms_median']:10.2f} {s['opt_ms_p95']:8.2f} {s['iterations_mean']:8.1f} "
-              f"{s['evaluations_mean']:8.1f} {s['ok_rate']:5.2f}")
+        print(f"{label:22s} {s['opt_ms_median']:10.2f} {s['opt_ms_p95']:8.2f} {s['cpu_ms_median']:8.2f} "
+              f"{s['cpu_ms_p95']:8.2f} {s['iterations_mean']:8.1f} {s['evaluations_mean']:8.1f} {s['ok_rate']:5.2f}")
     g = summary["guided"]
-    print(f"guided htp/non_hg: time ratio {g['time_ratio']:.2f} (target <= 0.45), iteration ratio "
+    load = summary["machine"]["loadavg"]
+    if load:
+        print(f"load average during the run: {load[0]:.1f} on {summary['machine']['cpus']} CPUs "
+              "(wall times include waiting for a CPU; 'cpu' columns are this thread's CPU time)")
+    print(f"guided htp/non_hg: time ratio {g['time_ratio']:.2f} (cpu {g['cpu_time_ratio']:.2f}; target <= 0.45), iteration ratio "
           f"{g['iteration_ratio']:.2f} (target <= 0.5), evaluation ratio {g['evaluation_ratio']:.2f}")
     print(f"all cases htp/non_hg: time ratio {summary['all_time_ratio']:.2f}, iteration ratio "
           f"{summary['all_iteration_ratio']:.2f}")

@@ -116,6 +116,8 @@ class ReplanConfig:
     lookahead_s: float = 2.5         # s scanned ahead of t_s for collisions when choosing the horizon
     ftol_rel: float = 1e-4           # NLopt relative objective tolerance
     xtol_abs: float = 1e-3           # m, NLopt control-point step tolerance
+    gtol: float = 0.0                # cost/m: stop when the bound-projected gradient's largest
+    #                                  component is below this (0 = off; same for both modes)
     maxeval: int = 400               # NLopt evaluation cap per attempt
     max_retries: int = 3             # extra attempts after a failed collision check
     retry_col_factor: float = 4.0    # collision weight multiplier per retry
@@ -834,16 +836,30 @@ def _solve(problem: _Problem, edf, config: ReplanConfig, weights: CostWeights, b
     x0 = problem.x0.ravel()
     start = x0.copy() if x_start is None else np.clip(np.asarray(x_start, dtype=float).ravel(), x0 - box, x0 + box)
     obj.best_x = start.copy()
+    lb, ub = x0 - box, x0 + box
+    gtol = config.gtol
+
+    def objective(x, grad):
+        f = obj(x, grad)
+        if gtol > 0 and grad.size and f <= obj.best_f:
+            # KKT test: the gradient with the components that push against an active bound
+            # removed.  A strong pull that drives points onto the box edge satisfies it at
+            # once (paper VI-E); an interior optimum only when the gradient itself is small.
+            pg = np.where(((x <= lb + 1e-9) & (grad > 0)) | ((x >= ub - 1e-9) & (grad < 0)), 0.0, grad)
+            if np.max(np.abs(pg)) < gtol:
+                raise nlopt.ForcedStop
+        return f
+
     opt = nlopt.opt(config.algorithm.nlopt_id, x0.size)
-    opt.set_min_objective(obj)
-    opt.set_lower_bounds(x0 - box)
-    opt.set_upper_bounds(x0 + box)
+    opt.set_min_objective(objective)
+    opt.set_lower_bounds(lb)
+    opt.set_upper_bounds(ub)
     opt.set_ftol_rel(config.ftol_rel)
     opt.set_xtol_abs(config.xtol_abs)
     opt.set_maxeval(config.maxeval)
     try:
         opt.optimize(start)
-    except (nlopt.RoundoffLimited, RuntimeError, ValueError):
+    except (nlopt.ForcedStop, nlopt.RoundoffLimited, RuntimeError, ValueError):
         pass  # the best point seen so far is used; the collision check decides
     costs = obj.terms(obj.best_x)
     return obj.best_x.reshape(-1, 3), costs, obj
