@@ -173,7 +173,13 @@ def _loop(core, config, args, bus, metrics, inbox, shutdown, pub_state, pub_dept
     while not shutdown.requested:
         msg = inbox.take()
         if msg is not None:
-            core.set_trajectory(msg.trajectory)
+            try:
+                core.set_trajectory(msg.trajectory)
+            except ValueError as exc:   # a trajectory the vehicle cannot take is refused, not fatal
+                metrics.count("rejected/trajectory")
+                log.warning("trajectory %d refused: %s", msg.seq, exc)
+                msg = None
+        if msg is not None:
             metrics.applied(msg.seq, core.t)
             metrics.count("trajectories_applied")
             if msg.trigger_stamp_ns:
