@@ -73,6 +73,9 @@ def test_planner_killed_vehicle_keeps_last_trajectory_and_restarted_planner_comp
     assert system.wait_until(lambda: any(ns > restarted_ns for ns, _ in system.observed.trajectories), 30.0), \
         system.logs("planner")
     assert not system.ended(), "the flight ended before the planner was back: the test proves nothing"
+    # ... after taking the map snapshot from the mapper (one per planner start)
+    assert system.wait_until(lambda: system.observed.counters("mapper").get("snapshots_served", 0) >= 2, 10.0), \
+        system.observed.counters("mapper")
     _assert_completed(system, _gates())
 
 
@@ -141,6 +144,10 @@ def test_mapper_killed_planner_keeps_tiles_and_restarted_mapper_republishes(live
     assert system.group.alive("planner") and system.group.alive("sim")
     system.restart("mapper")
     assert system.wait_until(lambda: "mapper" in system.alive(), 60.0), system.logs("mapper")
+    # while the mapper was away the planner kept its tiles: its replans still had a map
+    with system.observed.lock:
+        during = [pl.status for pl in system.observed.planner_logs if pl.t >= t_kill]
+    assert "no_map" not in during and "ok" in during, during
     assert system.wait_until(lambda: any(ns > killed_ns for ns, _ in system.observed.tiles), 30.0), \
         system.logs("mapper")
     _assert_completed(system, _gates())
