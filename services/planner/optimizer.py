@@ -116,6 +116,8 @@ class ReplanConfig:
     lookahead_s: float = 2.5         # s scanned ahead of t_s for collisions when choosing the horizon
     ftol_rel: float = 1e-4           # NLopt relative objective tolerance
     xtol_abs: float = 1e-3           # m, NLopt control-point step tolerance
+    hg_at_end: bool = False          # L_hg at the horizon's end t_e (paper V-B) instead of at the
+    #                                  guidance's arrival time with the horizon reaching past it
     gtol: float = 0.0                # cost/m: stop when the bound-projected gradient's largest
     #                                  component is below this (0 = off; same for both modes)
     maxeval: int = 400               # NLopt evaluation cap per attempt
@@ -554,23 +556,26 @@ def _plan_horizon(traj: UniformBSpline, field, t_now: float, guidance: np.ndarra
                          f"({traj.t_end:.6g} s) to free {config.min_free} control points")
     t_s = traj.t0 + s * traj.dt
     eps_cost = config.epsilon + config.epsilon_margin
-    targets = [t_s + config.min_guidance_lead * traj.dt]
+    targets = [t_s + (config.min_guidance_lead + config.rejoin_spacings) * traj.dt]
     distance = None if guidance is None else float(np.linalg.norm(guidance - traj(t_now)))
     t_hg, t_col = _scan_ahead(traj, field, t_now, t_s, t_s + max(config.lookahead_s, (config.max_free + 3) * traj.dt),
                               config.lookahead_s, eps_cost, distance)
     if t_hg is not None:
         t_hg = min(max(t_hg, t_s + config.min_guidance_lead * traj.dt), traj.t_end)
-        targets.append(t_hg)
+        # paper V-B: the guidance acts on the end point of the replanned segment
+        targets.append(t_hg if config.hg_at_end else t_hg + config.rejoin_spacings * traj.dt)
     if t_col is not None:
-        targets.append(t_col)
-    t_target = max(targets) + config.rejoin_spacings * traj.dt
+        targets.append(t_col + config.rejoin_spacings * traj.dt)
+    t_target = max(targets)
     # Greville time of control point i is t0 + (i - (k-1)/2) dt: the first one at or after t_target
     b = int(math.ceil((t_target - traj.t0) / traj.dt + (k - 1) / 2.0 - 1e-9))
     b = min(max(b, a + config.min_free - 1), a + config.max_free - 1, n - 1)
     greville_b = traj.t0 + (b - (k - 1) / 2.0) * traj.dt
+    t_e = float(min(max(greville_b, t_s), traj.t_end))
     if t_hg is not None:
         t_hg = min(t_hg, greville_b)
-    t_e = float(min(max(greville_b, t_s), traj.t_end))
+        if config.hg_at_end:
+            t_e = t_hg
     seg_b = min(b, traj.n_segments - 1)
     return _Plan(s, a, b, t_s, t_hg, t_e, (t_s, traj.t0 + (seg_b + 1) * traj.dt))
 
