@@ -310,6 +310,17 @@ class Shutdown:
         self._previous.clear()
 
 
+def tune_for_latency(switch_interval_s: float = 0.001) -> None:
+    """Shorten the interpreter's thread switch interval (default 5 ms) in a node process.
+
+    A zenoh callback thread that must hand a message over waits for the GIL while another
+    thread computes; with the default interval that wait alone can be 5 ms per hand-over
+    (measured on the replan path: click -> reply).  1 ms costs a little throughput only."""
+    import sys
+
+    sys.setswitchinterval(switch_interval_s)
+
+
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port that was free a moment ago on ``host`` (for tests and ``htp fly``)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

@@ -19,7 +19,8 @@ import threading
 import time
 
 from common import messages as msgs
-from common.transport import Bus, MetricsReporter, Shutdown, add_transport_arguments, transport_config_from_args
+from common.transport import (Bus, MetricsReporter, Shutdown, add_transport_arguments, transport_config_from_args,
+                              tune_for_latency)
 
 log = logging.getLogger("htp.mapper")
 
@@ -85,6 +86,7 @@ def run(args, shutdown: Shutdown | None = None) -> int:
     # Wall-clock version base: a restarted mapper's tiles supersede those a running planner holds.
     core = MapperCore(config_from_args(args, base), version_base=time.time_ns() // 1000)
     tc = transport_config_from_args(args)
+    tune_for_latency()
     shutdown = shutdown or Shutdown()
     with Bus.open(tc, "mapper", limits=limits) as bus:
         metrics = MetricsReporter(bus)
@@ -111,6 +113,8 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                 msg = inbox.get(timeout=0.2)
                 if msg is None:
                     continue
+                t_start_ns = time.time_ns()
+                metrics.latency("depth_wait", (t_start_ns - msg.stamp_ns) / 1e6)
                 try:
                     updates = core.integrate(_CloudFrame(msg))
                 except ValueError as exc:  # a cloud the core refuses is dropped, not fatal
@@ -119,6 +123,7 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                     continue
                 metrics.t = msg.t
                 metrics.count("clouds_integrated")
+                metrics.latency("depth_integrate", (time.time_ns() - t_start_ns) / 1e6)
                 for update in updates:
                     tile = msgs.EdfTile.of(update, core.layout, core.d_max, t=msg.t, seq=tile_seq,
                                            depth_seq=msg.seq, depth_stamp_ns=msg.stamp_ns)

@@ -24,7 +24,8 @@ import time
 from pathlib import Path
 
 from common import messages as msgs
-from common.transport import Bus, MetricsReporter, Shutdown, add_transport_arguments, transport_config_from_args
+from common.transport import (Bus, MetricsReporter, Shutdown, add_transport_arguments, transport_config_from_args,
+                              tune_for_latency)
 
 log = logging.getLogger("htp.operator")
 
@@ -105,6 +106,7 @@ def run(args, shutdown: Shutdown | None = None) -> int:
     core = OperatorCore(OperatorConfig(mode=args.mode))
     core_lock = threading.Lock()
     tc = transport_config_from_args(args)
+    tune_for_latency()
     shutdown = shutdown or Shutdown()
     with Bus.open(tc, "operator", limits=limits) as bus:
         metrics = MetricsReporter(bus)

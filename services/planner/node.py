@@ -31,7 +31,8 @@ import numpy as np
 
 from common import messages as msgs
 from common.scenario import load_scenario
-from common.transport import Bus, MetricsReporter, Shutdown, add_transport_arguments, transport_config_from_args
+from common.transport import (Bus, MetricsReporter, Shutdown, add_transport_arguments, transport_config_from_args,
+                              tune_for_latency)
 
 log = logging.getLogger("htp.planner")
 
@@ -301,6 +302,7 @@ def run(args, core_factory=make_core, shutdown: Shutdown | None = None) -> int:
         except Exception as exc:  # only a first-call delay is at stake
             log.warning("warm-up failed: %s", exc)
     tc = transport_config_from_args(args)
+    tune_for_latency()
     shutdown = shutdown or Shutdown()
     limits = msgs.Limits.for_world(scenario.world_size, margin=1.0)
     with Bus.open(tc, "planner", limits=limits) as bus:

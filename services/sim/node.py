@@ -22,7 +22,7 @@ import time
 from common import messages as msgs
 from common.scenario import load_scenario
 from common.transport import (Bus, MetricsReporter, Shutdown, add_transport_arguments, transport_config_from_args,
-                              wait_for_services)
+                              tune_for_latency, wait_for_services)
 
 log = logging.getLogger("htp.sim")
 
@@ -128,6 +128,7 @@ def run(args, shutdown: Shutdown | None = None) -> int:
     config = _sim_config(args.set)
     core = SimCore(scenario, config, seed=args.seed)
     tc = transport_config_from_args(args)
+    tune_for_latency()
     shutdown = shutdown or Shutdown()
     limits = msgs.Limits.for_world(scenario.world_size, margin=10.0)
     with Bus.open(tc, "sim", limits=limits) as bus:
