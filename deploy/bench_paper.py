@@ -249,36 +249,42 @@ def ratios(rows: list[dict]) -> dict:
 # ----------------------------------------------------------------------------------------
 def simplified_case(scenario_name: str = SCENARIO, total_time_s: float = QUICK_TIME, reps: int = 30,
                     offset_m: float = 1.0) -> dict:
-    """One replan of a segment displaced ``offset_m`` sideways from the reference, in an
-    empty map: HTP gets a click back on the reference (the guidance point is the
-    reference ``speed * t_pred`` ahead), Non-HG gets none.  Repeated ``reps`` times at
-    ``reps`` instants spread along the course; returns per-mode opt_ms and iterations
-    (median, mean) and the HTP / Non-HG ratios."""
+    """The paper's simplified case (VI-E): guidance with no obstacle.
+
+    The vehicle is on a trajectory a previous guided replan bent ``offset_m`` sideways
+    (the control points acting 0.5..2.5 s ahead of ``t_now``, e.g. towards a moved gate);
+    the map is empty.  HTP gets the next click, which continues the detour (the guidance
+    point 1 s ahead on the reference, 1.5 x ``offset_m`` to the same side); Non-HG, from
+    the same trajectory, has only the reference to return to.  Both solve the planner's
+    own problem (``PlannerCore``'s reference and replan config).  Repeated at ``reps``
+    instants spread along the course after one warm-up replan; returns per-mode opt_ms
+    and iterations (median, mean) and the HTP / Non-HG ratios."""
     from common.bspline import UniformBSpline
     from common.edf import TiledEdf
-    from common.reference import build_reference
     from common.scenario import load_scenario
-    from services.planner.optimizer import ReplanConfig, replan
+    from services.planner.core import PlannerCore
+    from services.planner.optimizer import replan
+
+    from deploy.lockstep import warm_up
 
     scenario = load_scenario(scenario_name).with_total_time(total_time_s)
-    reference = build_reference(scenario)
-    config = ReplanConfig()
+    core = PlannerCore(scenario)
+    reference, config = core.reference, core.config.replan
+    warm_up(reference)
     edf = TiledEdf(d_max=1.0)          # nothing observed: free everywhere
     t_lo, t_hi = reference.t0 + 3.0, reference.t_end - 4.0
     out = {"scenario": scenario.name, "total_time_s": total_time_s, "offset_m": offset_m, "reps": reps}
     per_mode = {m: {"opt_ms": [], "iterations": [], "status": []} for m in MODES}
+    greville = reference.greville()
     for k in range(reps):
         t_now = t_lo + (t_hi - t_lo) * (k + 0.5) / reps
-        # Displace the control points acting 1..2 s ahead sideways: a local detour.
         v = reference(t_now, 1)
         side = np.array([-v[1], v[0], 0.0]) / max(np.linalg.norm(v[:2]), 1e-9)
         ctrl = np.array(reference.ctrl, dtype=float)
-        i0 = reference.segment_of(t_now + 1.0)
-        ctrl[i0: i0 + 6] += offset_m * side
+        bump = (greville >= t_now + 0.5) & (greville <= t_now + 2.5)
+        ctrl[bump] += offset_m * side
         traj = UniformBSpline(reference.t0, reference.dt, ctrl, degree=reference.degree)
-        speed = float(np.linalg.norm(v))
-        t_g = min(t_now + 1.0, reference.t_end)
-        guidance = reference(t_g) if speed > 0 else reference(t_now)
+        guidance = reference(min(t_now + 1.0, reference.t_end)) + 1.5 * offset_m * side
         for mode in MODES:
             res = replan(traj, reference, edf, t_now, mode, guidance if mode == "htp" else None, config)
             per_mode[mode]["opt_ms"].append(float(res.opt_ms))
@@ -323,7 +329,8 @@ def markdown_table(rows: list[dict], simplified: dict | None, ratio: dict, meta:
               f"{PAPER['htp']['iterations_mean'] / PAPER['non_hg']['iterations_mean']:.2f})."]
     if simplified:
         s = simplified
-        lines += ["", f"Simplified case (VI-E: one replan, segment displaced {s['offset_m']:g} m, no obstacle, "
+        lines += ["", f"Simplified case (VI-E: one replan with no obstacle, trajectory bent {s['offset_m']:g} m, "
+                  f"HTP's click continues the bend, "
                   f"{s['reps']} reps): HTP {s['htp']['opt_ms_median']:.2f} ms / {s['htp']['iterations_median']:.0f} it "
                   f"(median), Non-HG {s['non_hg']['opt_ms_median']:.2f} ms / {s['non_hg']['iterations_median']:.0f} it; "
                   f"ratio {s['ratio_opt_ms_median']:.2f} (paper: 26.30 vs 91.94 ms, ratio 0.29)."]

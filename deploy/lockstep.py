@@ -291,8 +291,12 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
             operator.on_reply(reply, received_ns=req.click_stamp_ns + int(latency_ms * 1e6), t=t + delay)
             flight.latency("click_to_reply", latency_ms)
 
+    spent = dict.fromkeys(("sim", "depth_render", "mapper", "fpv_render", "pilot_operator", "planner"), 0.0)
+
     while not sim.done and sim.t < t_stop:
+        w_step = time.perf_counter()
         sim.step(dt)
+        spent["sim"] += time.perf_counter() - w_step
         t = sim.t
         state = sim.state()
         flight.sample(t, state.p, state.v)
@@ -315,13 +319,16 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
             break
 
         if sim.depth_due():
+            w_r = time.perf_counter()
             frame = sim.depth_frame()
             w0 = time.perf_counter()
+            spent["depth_render"] += w0 - w_r
             updates = mapper.integrate(frame)
             w1 = time.perf_counter()
             for u in updates:
                 planner.tile(u)
             w2 = time.perf_counter()
+            spent["mapper"] += w2 - w0
             if updates:
                 flight.latency("depth_to_tile", (w1 - w0) * 1e3)
                 flight.latency("tile_to_planner", (w2 - w1) * 1e3)
@@ -329,9 +336,13 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
             flight.count("depth_frames")
 
         clicks = []
+        w_p = time.perf_counter()
         if person is not None:
             if sim.fpv_due():
                 fpv = sim.fpv_frame()
+                w_f = time.perf_counter()
+                spent["fpv_render"] += w_f - w_p
+                w_p = w_f
                 operator.on_fpv(fpv)
                 clicks = person.observe(fpv, t)
                 flight.count("fpv_frames")
@@ -352,6 +363,8 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
                 operator.on_reply(msgs.ReplanReply(seq=queued.request.seq, status=msgs.ReplanStatus.BUSY),
                                   received_ns=queued.request.click_stamp_ns, t=t)
             queued = _Job(outcome.request, t)
+        w_pl = time.perf_counter()
+        spent["pilot_operator"] += w_pl - w_p
 
         if t >= busy_until:
             if queued is not None:
@@ -363,6 +376,7 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
                 outcome, used = planner.auto(t)
                 if outcome is not None:
                     record(t, "obstacle", outcome, used, None, None)
+        spent["planner"] += time.perf_counter() - w_pl
         if progress is not None and t >= next_progress:
             progress(t)
             next_progress = t + 1.0
@@ -372,6 +386,7 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
     wall = time.perf_counter() - wall0
     extras = {"end": end_kind, "wall_time_s": wall, "rtf_achieved": sim.t / wall if wall > 0 else None,
               "opt_delay": config.opt_delay, "sim_time_s": sim.t, "warm_up_ms": warm_ms,
+              "wall_s_by_part": {k: round(v, 3) for k, v in spent.items()},
               "session": operator.session()}
     return build_report(flight, scenario=sc.name, mode=mode, pilot=pilot_name, seed=seed, deployment="lockstep",
                         total_time_s=sc.total_time_s, mean_speed_mps=reference_speed, gates_total=len(sc.gates),

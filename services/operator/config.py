@@ -23,9 +23,8 @@ class GuidanceConfig:
     t_pred: float = 1.0          # s, prediction time: depth = speed * t_pred
     min_depth: float = 2.5       # m, depth floor (a hovering drone still gets a usable point)
     max_depth: float = 20.0      # m, depth cap (keeps the point inside the local horizon)
-    compensate_age: bool = False  # add the frame's age at click time to t_pred (see guidance.py):
-    #                              the point stays t_pred ahead of the drone, not of the old frame
-    #                              (off by default: DESIGN.md cuts the ray at speed x t_pred)
+    from_current_position: bool = True  # cut the frame's ray speed x t_pred from where the camera is
+    #                              when the click lands (see guidance.py), not from the old frame's pose
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.t_pred) and self.t_pred > 0):

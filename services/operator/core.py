@@ -6,9 +6,9 @@ clicks and replan replies; it answers with typed messages (``common.messages``) 
 A click refers to the frame it was made on (``frame_seq``): the core keeps the camera
 and pose of the last ``frame_ring`` frames, so a click that arrives a reaction delay
 late is still cast from the pose the person saw.  The guidance depth uses the latest
-known speed (paper, section V-B: depth = speed x t_pred), plus the distance flown since the
-frame (speed x the frame's age when the click lands), so the point is t_pred ahead of
-the drone, not of the pose the person saw.
+known speed (paper, section V-B: depth = speed x t_pred), measured from where the drone
+is when the click lands, so the point is t_pred ahead of the drone, not of the pose the
+person saw.
 """
 from __future__ import annotations
 
@@ -104,6 +104,7 @@ class OperatorCore:
         self.config = config
         self._frames: OrderedDict[int, FrameMeta] = OrderedDict()
         self.speed: float | None = None        # m/s, latest known
+        self.position: np.ndarray | None = None  # m, latest known vehicle position (3,)
         self.state_t: float | None = None      # s, sim time of that state
         self._guidance_seq = 0
         self._request_seq = 0
@@ -125,11 +126,16 @@ class OperatorCore:
         return meta
 
     def on_state(self, state) -> None:
-        """Latest vehicle state (``t`` s, ``v`` (3,) m/s): only the speed is kept."""
+        """Latest vehicle state (``t`` s, ``p`` (3,) m, ``v`` (3,) m/s): speed and position.
+        The cameras sit at the body origin (the sim's default mount), so the body position
+        stands for the camera's."""
         v = np.asarray(state.v, dtype=float).reshape(3)
+        p = getattr(state, "p", None)
+        p = np.full(3, np.nan) if p is None else np.asarray(p, dtype=float).reshape(3)
         if np.all(np.isfinite(v)):
             self.speed = float(np.linalg.norm(v))
             self.state_t = float(state.t)
+        self.position = p if np.all(np.isfinite(p)) else None
 
     def frame(self, seq: int | None) -> FrameMeta | None:
         """The remembered frame ``seq`` (None: the latest), or None."""
@@ -158,9 +164,9 @@ class OperatorCore:
             return self._reject(msg, status, f"click {msg.seq} on frame {msg.frame_seq}: {status.value}")
         g = self.config.guidance
         try:
-            age = max(0.0, msg.t - meta.t) if g.compensate_age else 0.0
+            now = self.position if g.from_current_position else None
             point = click_to_guidance(msg.u, msg.v, meta.camera, {"p": meta.p, "q": meta.q},
-                                      self.speed or 0.0, g.t_pred, g.min_depth, g.max_depth, age_s=age)
+                                      self.speed or 0.0, g.t_pred, g.min_depth, g.max_depth, now_position=now)
         except ValueError as exc:
             return self._reject(msg, ClickStatus.INVALID, f"click {msg.seq}: {exc}")
         guidance = Guidance(t=msg.t, seq=self._guidance_seq, p=point, click_seq=msg.seq, stamp_ns=stamp_ns)

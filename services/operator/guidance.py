@@ -63,29 +63,38 @@ def guidance_depth(speed: float, t_pred: float = 1.0, min_depth: float = 2.5,
 
 
 def click_to_guidance(u: float, v: float, camera, pose, speed: float, t_pred: float = 1.0,
-                      min_depth: float = 2.5, max_depth: float = math.inf, age_s: float = 0.0) -> np.ndarray:
+                      min_depth: float = 2.5, max_depth: float = math.inf, now_position=None) -> np.ndarray:
     """The guidance point (3,) in the world frame, m, for a click on one FPV frame.
 
     u, v: click in [0, 1]^2, origin top-left (pixel x = u * width, y = v * height).
     camera: a ``PinholeCamera`` (its ``click_ray(u, v)`` gives the unit camera-frame ray).
     pose: the camera pose of the frame the click was made on (camera frame -> world).
-    speed: the drone's speed, m/s, >= 0.  The point lies on the ray at distance
-    ``clip(speed * (t_pred + age_s), min_depth, max_depth)`` m from the camera centre.
-    age_s: how old the frame was when the click landed (s, >= 0).  The drone has flown
-    ``speed * age_s`` since the frame, so the point stays ``t_pred`` ahead of where the
-    drone is when the click lands (0: the paper's plain ``speed * t_pred``).
+    speed: the drone's speed, m/s, >= 0.  The ray is cut at distance
+    ``R = clip(speed * t_pred, min_depth, max_depth)`` m from the camera.
+    now_position: where the camera is when the click lands, (3,) m (None: the frame's
+    camera).  The frame is a reaction delay old and the drone has flown on, so the cut is
+    made R from where the camera is now -- the point stays t_pred ahead of the drone, not
+    of the pose the person saw -- on the ray from the frame's pose (the direction the
+    person meant).  When the ray never comes within R of the current position (the drone
+    flew off sideways by more than R), the cut is R from the frame's camera.
     Raises ValueError on non-finite or out-of-range input.
     """
     u = _finite_number("u", u)
     v = _finite_number("v", v)
     if not (0.0 <= u <= 1.0 and 0.0 <= v <= 1.0):
         raise ValueError(f"click (u, v) must lie in [0, 1]^2, got ({u}, {v})")
-    age_s = _finite_number("age_s", age_s)
-    if age_s < 0:
-        raise ValueError(f"age_s must be >= 0 s, got {age_s!r}")
-    depth = guidance_depth(speed, t_pred + age_s, min_depth, max_depth)
+    depth = guidance_depth(speed, t_pred, min_depth, max_depth)
     p, q = pose_arrays(pose)
     ray_cam = np.asarray(camera.click_ray(u, v), dtype=float).reshape(3)
     ray_cam = ray_cam / np.linalg.norm(ray_cam)
     ray_world = quat_to_rot(q) @ ray_cam
-    return p + depth * ray_world
+    if now_position is None:
+        return p + depth * ray_world
+    c = np.asarray(now_position, dtype=float).reshape(3)
+    if not np.all(np.isfinite(c)):
+        raise ValueError(f"now_position must be finite, got {c.tolist()}")
+    # |p + s d - c| = depth, the forward root: s = -b + sqrt(b^2 - (|p - c|^2 - depth^2))
+    b = float(ray_world @ (p - c))
+    disc = b * b - (float((p - c) @ (p - c)) - depth * depth)
+    s_cut = -b + math.sqrt(disc) if disc >= 0 else depth
+    return p + max(s_cut, 0.0) * ray_world

@@ -77,6 +77,7 @@ class AimPoint:
     x: float
     y: float
     intent: ClickIntent
+    side: int = 0        # AVOID: -1 left of the obstacle in the image, +1 right of it
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,12 +123,14 @@ def _blocking(blobs: list[_Blob], row: float, col: float, config: PilotConfig) -
 
 
 def _beside(blob: _Blob, row: float, col: float, prefer: tuple[float, float] | None,
-            config: PilotConfig) -> AimPoint | None:
+            config: PilotConfig, side: int | None = None) -> AimPoint | None:
     """A click in free space beside an obstacle: from the point of the obstacle's image
     axis nearest the aim (``row``, ``col`` px), sideways (perpendicular to that axis, so
     horizontally in the world for a pole, whatever the camera's roll) by half its
     thickness plus ``obstacle_gap_widths`` thicknesses.  The side of ``prefer`` (x, y px)
-    when given, else the side with more room in the image; None if both fall outside."""
+    when given, else the side with more room in the image; ``side`` (-1 left, +1 right in
+    the image), when given, wins over both: a person who chose a side keeps it.  None if
+    both fall outside."""
     h, w = blob.mask.shape
     ys, xs = np.nonzero(blob.mask)
     pts = np.stack([xs, ys], axis=1).astype(float)
@@ -144,23 +147,28 @@ def _beside(blob: _Blob, row: float, col: float, prefer: tuple[float, float] | N
     across = (pts[near] - foot) @ normal if near.any() else np.array([0.0])
     sides = [foot + normal * (across.max() + reach - 0.5 * blob.thickness),
              foot + normal * (across.min() - reach + 0.5 * blob.thickness)]
-    if prefer is not None:
+    if side:
+        order = sorted(sides, key=lambda p: -side * (p[0] - foot[0]))
+    elif prefer is not None:
         sign = (np.asarray(prefer, dtype=float) - foot) @ normal
         order = sides if sign >= 0 else sides[::-1]
     else:
         def room(p):
             return min(p[0], w - 1 - p[0], p[1], h - 1 - p[1])
         order = sorted(sides, key=room, reverse=True)
+    def aim(p):
+        return AimPoint(float(p[0]), float(p[1]), ClickIntent.AVOID, 1 if p[0] >= foot[0] else -1)
+
     for p in order:
         if 0.0 <= p[0] <= w - 1 and 0.0 <= p[1] <= h - 1:
-            return AimPoint(float(p[0]), float(p[1]), ClickIntent.AVOID)
+            return aim(p)
     # Neither full gap fits in the view: as far out as the image allows, if that still
     # clears the obstacle by a quarter of its thickness.
     for p in order:
         q = np.clip(p, [0.0, 0.0], [w - 1.0, h - 1.0])
         ys_, xs_ = np.nonzero(blob.mask)
         if np.sqrt(np.min((xs_ - q[0]) ** 2 + (ys_ - q[1]) ** 2)) >= 0.25 * blob.thickness:
-            return AimPoint(float(q[0]), float(q[1]), ClickIntent.AVOID)
+            return aim(q)
     return None
 
 
@@ -181,7 +189,7 @@ def _cut_gate_centre(r0: int, r1: int, c0: int, c1: int, h: int, w: int) -> tupl
 
 
 def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
-             last_gate_x: float | None = None) -> AimPoint | None:
+             last_gate_x: float | None = None, avoid_side: int | None = None) -> AimPoint | None:
     """Where a person aims for gate ``gate`` on a frame of object ids (H, W) int.
 
     The opening is the hole inside the bounding box of the gate's pixels: the region the
@@ -192,7 +200,8 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
     obstacle stands in the way: the click goes to free space beside it.  A gate cut by
     the image border is aimed at its estimated centre, clipped to the image.  A gate not
     seen gives a click only when a near obstacle fills the way ahead (beside it, on the
-    side the gate was last seen).  None: nothing worth a click.
+    side the gate was last seen).  ``avoid_side`` (-1 / +1: left / right in the image)
+    keeps the side chosen for an earlier avoiding click.  None: nothing worth a click.
     """
     ids = np.asarray(ids)
     if ids.ndim != 2:
@@ -210,7 +219,7 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
             return None
         blob = max(centre_band, key=lambda b: b.thickness)
         prefer = None if last_gate_x is None else (last_gate_x, 0.5 * (h - 1))
-        return _beside(blob, 0.5 * (h - 1), 0.5 * (w - 1), prefer, config)
+        return _beside(blob, 0.5 * (h - 1), 0.5 * (w - 1), prefer, config, avoid_side)
 
     rows, cols = np.nonzero(gate_mask)
     r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
@@ -231,7 +240,7 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
             x, y = bbox_centre
         blob = _blocking(blobs, y, x, config)
         if blob is not None:
-            return _beside(blob, y, x, (x, y), config)
+            return _beside(blob, y, x, (x, y), config, avoid_side)
         return AimPoint(x, y, ClickIntent.GATE)
 
     orow, ocol = np.nonzero(opening)
@@ -250,7 +259,7 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
         # A near obstacle stands in the way of every open part of the gate: go beside it.
         cy, cx = centre[1] + r0, centre[0] + c0
         blob = _blocking(blobs, cy, cx, config)
-        beside = None if blob is None else _beside(blob, cy, cx, (cx, cy), config)
+        beside = None if blob is None else _beside(blob, cy, cx, (cx, cy), config, avoid_side)
         if beside is not None:
             return beside
         k = int(np.argmax(np.where(ok, gap_ratio, -np.inf)))          # the least bad open pixel
@@ -289,6 +298,7 @@ class SyntheticPilot:
         self._pending: list[Click] = []
         self._seq = 0
         self._last_gate_x: float | None = None   # px, where the next gate was last seen
+        self._avoid_side: int | None = None      # the side chosen around an obstacle for this gate
 
     # -- what the pilot learns ---------------------------------------------------------
     def on_event(self, event) -> None:
@@ -306,6 +316,7 @@ class SyntheticPilot:
         if gate > self.next_gate:
             self.next_gate = gate
             self._last_gate_x = None
+            self._avoid_side = None
             if self.config.drop_stale_clicks:
                 before = len(self._pending)
                 self._pending = [c for c in self._pending if c.gate is None or c.gate >= gate]
@@ -320,7 +331,7 @@ class SyntheticPilot:
         (default: the frame's time); maybe decide a click; return the clicks due by ``t``."""
         t = float(frame.t if t is None else t)
         if not self.finished and t >= self._next_decision:
-            aim = gate_aim(frame.object_ids, self.next_gate, self.config, self._last_gate_x)
+            aim = gate_aim(frame.object_ids, self.next_gate, self.config, self._last_gate_x, self._avoid_side)
             if aim is not None:
                 self._decide(frame, aim)
                 self._next_decision = t + 1.0 / self._rng.uniform(*self.config.click_rate_hz)
@@ -330,6 +341,8 @@ class SyntheticPilot:
         h, w = np.shape(frame.object_ids)
         if aim.intent is ClickIntent.GATE:
             self._last_gate_x = aim.x
+        elif aim.side:
+            self._avoid_side = aim.side
         delay = self._rng.uniform(*self.config.reaction_delay_s)
         noise = self._rng.normal(0.0, self.config.pixel_noise_px, size=2)
         # Pixel centres: pixel x = u * W, so pixel column c has its centre at u = (c + 0.5) / W.

@@ -29,6 +29,7 @@ class Frame:
 class State:
     t: float
     v: np.ndarray
+    p: np.ndarray = None
 
 
 def cam_pose(x, yaw):
@@ -36,27 +37,29 @@ def cam_pose(x, yaw):
 
 
 def test_click_uses_the_pose_of_its_own_frame_and_the_latest_speed():
-    core = OperatorCore(OperatorConfig(guidance=GuidanceConfig(compensate_age=True)))
+    core = OperatorCore()
     core.on_fpv(Frame(0.0, 0, CAM, cam_pose(0.0, 0.0)))
     core.on_fpv(Frame(0.1, 1, CAM, cam_pose(0.5, 0.3)))
-    core.on_state(State(0.1, np.array([3.0, 4.0, 0.0])))
+    now = np.array([1.2, 2.1, 1.5])
+    core.on_state(State(0.1, np.array([3.0, 4.0, 0.0]), now))
     out = core.click(Click(t=0.5, u=0.3, v=0.6, frame_seq=0, seq=0))
     assert out.status is ClickStatus.OK
-    # cast from frame 0's pose; 0.5 s after that frame, so 5 m/s x (1 s + 0.5 s) deep
-    expected = click_to_guidance(0.3, 0.6, CAM, cam_pose(0.0, 0.0), 5.0, t_pred=1.0, min_depth=2.5, age_s=0.5)
-    assert np.linalg.norm(expected - cam_pose(0.0, 0.0).p) == pytest.approx(7.5)
+    # cast from frame 0's pose, 5 m/s x 1 s from where the drone is now
+    expected = click_to_guidance(0.3, 0.6, CAM, cam_pose(0.0, 0.0), 5.0, t_pred=1.0, min_depth=2.5, now_position=now)
+    assert np.linalg.norm(expected - now) == pytest.approx(5.0)
     np.testing.assert_allclose(out.guidance.p, expected)
     np.testing.assert_allclose(out.request.guidance, expected)
     assert out.request.click_seq == 0 and out.guidance.click_seq == 0
     # frame_seq None = the latest frame
     latest = core.click(Click(t=0.6, u=0.3, v=0.6, frame_seq=None, seq=1))
-    np.testing.assert_allclose(latest.guidance.p, click_to_guidance(0.3, 0.6, CAM, cam_pose(0.5, 0.3), 5.0, age_s=0.5))
-    plain = OperatorCore()                       # the contract: speed x t_pred from the frame's camera
+    np.testing.assert_allclose(latest.guidance.p, click_to_guidance(0.3, 0.6, CAM, cam_pose(0.5, 0.3), 5.0,
+                                                                    now_position=now))
+    assert latest.request.seq == out.request.seq + 1
+    plain = OperatorCore(OperatorConfig(guidance=GuidanceConfig(from_current_position=False)))
     plain.on_fpv(Frame(0.0, 0, CAM, cam_pose(0.0, 0.0)))
-    plain.on_state(State(0.1, np.array([3.0, 4.0, 0.0])))
+    plain.on_state(State(0.1, np.array([3.0, 4.0, 0.0]), now))
     out = plain.click(Click(t=0.5, u=0.3, v=0.6, frame_seq=0, seq=0))
     assert np.linalg.norm(out.guidance.p - cam_pose(0.0, 0.0).p) == pytest.approx(5.0)
-    assert latest.request.seq == out.request.seq + 1
 
 
 def test_forgotten_or_missing_frames_are_rejected_not_guessed():

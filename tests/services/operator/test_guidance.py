@@ -65,11 +65,20 @@ def test_bad_pose_is_rejected():
         click_to_guidance(0.5, 0.5, CAM, {"p": [0, math.nan, 0], "q": [1, 0, 0, 0]}, 5.0)
 
 
-def test_frame_age_pushes_the_point_out_by_the_distance_flown_since():
-    pose = Pose(np.array([1.0, 2.0, 1.5]), quat_from_rotvec([0.1, -0.2, 0.7]))
-    fresh = click_to_guidance(0.4, 0.55, CAM, pose, 4.0, t_pred=1.0, min_depth=0.0)
-    aged = click_to_guidance(0.4, 0.55, CAM, pose, 4.0, t_pred=1.0, min_depth=0.0, age_s=0.5)
-    ray = (fresh - pose.p) / np.linalg.norm(fresh - pose.p)
-    np.testing.assert_allclose(aged, pose.p + 6.0 * ray, atol=1e-9)
-    with pytest.raises(ValueError):
-        click_to_guidance(0.4, 0.55, CAM, pose, 4.0, age_s=-0.1)
+def test_the_cut_is_made_speed_times_t_pred_from_where_the_camera_is_now():
+    rng = np.random.default_rng(3)
+    for _ in range(30):
+        pose = random_pose(rng)
+        u, v = rng.uniform(0.1, 0.9, 2)
+        speed = rng.uniform(2, 8)
+        fresh = click_to_guidance(u, v, CAM, pose, speed, min_depth=0.0)
+        ray = (fresh - pose.p) / np.linalg.norm(fresh - pose.p)
+        now = pose.p + rng.uniform(0.5, 0.8) * speed * ray + rng.normal(0, 0.2, 3)   # flown on since
+        p = click_to_guidance(u, v, CAM, pose, speed, min_depth=0.0, now_position=now)
+        assert np.linalg.norm(p - now) == pytest.approx(speed)          # t_pred = 1 s ahead of now
+        np.testing.assert_allclose(np.cross(p - pose.p, ray), 0.0, atol=1e-9)   # on the frame's ray
+        assert (p - pose.p) @ ray > np.linalg.norm(fresh - pose.p)       # and farther out along it
+    # unmoved: the plain cut
+    pose = random_pose(rng)
+    np.testing.assert_allclose(click_to_guidance(0.3, 0.7, CAM, pose, 5.0, now_position=pose.p),
+                               click_to_guidance(0.3, 0.7, CAM, pose, 5.0), atol=1e-9)

@@ -191,3 +191,13 @@ def test_beside_a_rolled_pole_means_across_its_axis():
     across = np.array([np.cos(tilt), -np.sin(tilt)])
     assert abs(offset @ across) >= 8 + PilotConfig().obstacle_gap_widths * 16 - 2   # past the edge by the gap
     assert ids[int(aim.y), int(aim.x)] == 1
+
+
+def test_a_chosen_side_around_an_obstacle_is_kept():
+    ids = np.ones((H, W), np.int32)
+    ids[:, 70:86] = 200                 # a pole ahead, the gate hidden behind it
+    first = gate_aim(ids, 0)
+    for side in (-1, 1):
+        aim = gate_aim(ids, 0, avoid_side=side)
+        assert aim.side == side and (aim.x < 70 if side < 0 else aim.x >= 86)
+    assert first.side in (-1, 1)
