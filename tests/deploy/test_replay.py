@@ -1,6 +1,6 @@
 """`htp replay --offline` on the shipped sessions: every recorded request is re-run against a
 local PlannerCore rebuilt from the recording; the re-run is deterministic and mostly
-reproduces the recorded replies (same status, trajectories within centimetres)."""
+reproduces the recorded replies (same status, nearby trajectories)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -51,8 +51,10 @@ def test_offline_rerun_is_deterministic_and_reproduces_the_recording():
     assert [r.replayed_segment for r in first] == [r.replayed_segment for r in second]
     same = [r for r in first if r.same_status]
     assert len(same) >= 0.75 * len(first)
+    # The planner is tuned while sessions stay: a loose bound catches a broken rebuild of the
+    # inputs (wrong start time, map, trajectory: metres), not a retuned optimizer (centimetres).
     devs = [r.max_deviation_m for r in same if r.max_deviation_m is not None]
-    assert devs and np.median(devs) < 0.1
+    assert devs and np.median(devs) < 0.5
 
 
 def test_trajectory_deviation_is_a_distance():
