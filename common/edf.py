@@ -425,45 +425,69 @@ class TiledEdf:
         resolution: float = 0.05,
         d_max: float = 1.0,
         tile_size: int = 32,
-        origin: Sequence[float] = (0.0, 0.0, 0.0),
+        origin: Sequence[float] | None = None,
     ) -> "TiledEdf":
-        """Ground-truth field of open3d meshes (``open3d.t.geometry.TriangleMesh`` or legacy
-        ``open3d.geometry.TriangleMesh``) over the world box ``bounds`` = (lo (3,), hi (3,)) m.
+        """Ground-truth field of open3d meshes (``open3d.t.geometry.TriangleMesh``, legacy
+        ``open3d.geometry.TriangleMesh``, or objects with a ``.mesh`` such as
+        ``services.sim.world.WorldObject``) over the world box ``bounds`` = (lo (3,), hi (3,)) m.
 
-        Every tile overlapping ``bounds`` whose centre is within ``d_max`` + half its
-        diagonal of a surface gets exact distances (``RaycastingScene.compute_distance``,
-        unsigned, at voxel centres, truncated at d_max); the others are entirely d_max and
-        are stored as the shared free tile.  Cost: ~T^3 distance queries per near tile.
+        Exact unsigned distances at voxel centres (``RaycastingScene.compute_distance``),
+        truncated at d_max.  Cost is kept to the near field: the distance at the centre of
+        every block of 8^3 voxels decides whether the block can hold a distance below d_max
+        (centre distance <= d_max + half the block diagonal); only those blocks' voxels are
+        queried (one call, open3d's threads), the rest are d_max.  Tiles overlapping
+        ``bounds`` grown by one voxel (so queries right up to the bounds interpolate exact
+        samples) with no near block are stored as the shared all-free tile.  ``origin``
+        (layout origin, m) defaults to one voxel below ``bounds``' lower corner, so that
+        margin costs no extra tile layer.
         """
         import open3d as o3d
 
         scene = o3d.t.geometry.RaycastingScene()
         n_meshes = 0
         for mesh in meshes:
+            mesh = getattr(mesh, "mesh", mesh)
             if isinstance(mesh, o3d.geometry.TriangleMesh):
                 mesh = o3d.t.geometry.TriangleMesh.from_legacy(mesh)
             scene.add_triangles(mesh)
             n_meshes += 1
-        layout = TileLayout(resolution, tile_size, tuple(origin))
-        edf = cls(layout, d_max)
         lo, hi = (np.asarray(b, dtype=np.float64) for b in bounds)
         if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
             raise ValueError(f"from_meshes: bounds must be (lo (3,), hi (3,)) with hi > lo, got {bounds!r}")
-        tiles = layout.tiles_overlapping(lo, hi - 1e-9)
+        layout = TileLayout(resolution, tile_size, tuple(lo - resolution) if origin is None else tuple(origin))
+        edf = cls(layout, d_max)
+        # One voxel of margin, so that queries up to the bounds interpolate between exact samples.
+        tiles = layout.tiles_overlapping(lo - 0.5 * resolution, hi + 0.5 * resolution)
+        t = layout.tile_size
+        free = np.full((t, t, t), d_max, np.float32)
         if n_meshes == 0:
             for tile in tiles:
-                edf.set_tile(tuple(tile), np.full((tile_size,) * 3, d_max, np.float32), 0)
+                edf.set_tile(tuple(tile), free, 0)
             return edf
-        centers = layout.origin_array + (tiles + 0.5) * layout.tile_extent
-        coarse = scene.compute_distance(o3d.core.Tensor(centers.astype(np.float32))).numpy()
-        near = coarse <= d_max + 0.5 * np.sqrt(3.0) * layout.tile_extent
-        for tile, is_near in zip(tiles, near):
-            if is_near:
-                pts = layout.tile_voxel_centers(tile).reshape(-1, 3).astype(np.float32)
-                d = scene.compute_distance(o3d.core.Tensor(pts)).numpy().reshape((tile_size,) * 3)
-            else:
-                d = np.full((tile_size,) * 3, d_max, np.float32)
-            edf.set_tile(tuple(tile), np.minimum(d, d_max), 0)
+
+        def distance(points: np.ndarray) -> np.ndarray:
+            return scene.compute_distance(o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))).numpy()
+
+        b = 8 if t % 8 == 0 else t  # block edge, voxels
+        nb = t // b
+        r = np.arange(nb)
+        block_local = np.stack(np.meshgrid(r, r, r, indexing="ij"), axis=-1).reshape(-1, 3)  # (nb^3, 3)
+        block_first = (tiles[:, None, :] * t + block_local[None] * b).reshape(-1, 3)  # first voxel of each block
+        block_centre = layout.origin_array + (block_first + 0.5 * b) * layout.resolution
+        block_lo = layout.origin_array + block_first * layout.resolution
+        overlaps = np.all((block_lo < hi + resolution) & (block_lo + b * layout.resolution > lo - resolution), axis=1)
+        near = np.zeros(len(block_first), dtype=bool)
+        near[overlaps] = distance(block_centre[overlaps]) <= d_max + 0.5 * np.sqrt(3.0) * b * layout.resolution
+        rb = np.arange(b)
+        in_block = np.stack(np.meshgrid(rb, rb, rb, indexing="ij"), axis=-1).reshape(-1, 3)  # (b^3, 3)
+        voxels = (block_first[near][:, None, :] + in_block[None]).reshape(-1, 3)
+        dist = np.minimum(distance(layout.voxel_center(voxels)), d_max).reshape(-1, b, b, b)
+        grids = np.full((len(tiles), nb, nb, nb, b, b, b), d_max, np.float32)
+        grids.reshape(-1, b, b, b)[near] = dist
+        # (tile, bx, by, bz, x, y, z) -> (tile, bx, x, by, y, bz, z) -> (tile, T, T, T)
+        grids = grids.transpose(0, 1, 4, 2, 5, 3, 6).reshape(len(tiles), t, t, t)
+        for tile, grid in zip(tiles, grids):
+            edf.set_tile(tuple(tile), grid, 0)
         return edf
 
     # ----------------------------------------------------------------- tile cache

@@ -144,16 +144,19 @@ class MapperCore:
     def __init__(self, config: MapperConfig | None = None, version_base: int = 0):
         self.config = config or MapperConfig()
         c = self.config
-        self.layout = TileLayout(c.resolution, c.tile_size, (0.0, 0.0, 0.0))
-        self.d_max = float(c.d_max)
-        self.version_base = int(version_base)
+        # Layout origin one voxel below the mapped box's corner: the voxel layer under the
+        # floor (and beside the box's low walls) then lies in the first tiles, so queries
+        # right down to z = 0 interpolate between computed samples at no extra tile.
         self._world_lo = np.asarray(c.world_min, dtype=np.float64)
         self._world_hi = np.asarray(c.world_max, dtype=np.float64)
-        vox_lo = np.floor(self._world_lo / c.resolution + 1e-9).astype(np.int64)
-        vox_hi = np.ceil(self._world_hi / c.resolution - 1e-9).astype(np.int64)
+        self.layout = TileLayout(c.resolution, c.tile_size, tuple(self._world_lo - c.resolution))
+        self.d_max = float(c.d_max)
+        self.version_base = int(version_base)
+        vox_lo = np.full(3, 1, dtype=np.int64)  # the box's first voxel
+        vox_hi = 1 + np.ceil((self._world_hi - self._world_lo) / c.resolution - 1e-9).astype(np.int64)
         self.grid = OccupancyGrid(self.layout, c.occupancy, vox_lo, vox_hi)
-        self._tile_lo = vox_lo // c.tile_size  # tiles overlapping the mapped box
-        self._tile_hi = (vox_hi - 1) // c.tile_size + 1
+        self._tile_lo = (vox_lo - 1) // c.tile_size  # tiles overlapping the box grown by a voxel
+        self._tile_hi = vox_hi // c.tile_size + 1
         self._halo = int(math.ceil(c.d_max / c.resolution - 1e-9))  # voxels
         self._edf: dict[tuple[int, int, int], tuple[int, np.ndarray | None]] = {}  # tile -> (version, codes|None=free)
         self._frames = 0

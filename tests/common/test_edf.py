@@ -228,13 +228,14 @@ def test_from_meshes_matches_raycasting_distance():
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(box)
     rng = np.random.default_rng(5)
-    pts = rng.uniform([0.1, 0.1, 0.1], [3.1, 3.1, 2.3], (4000, 3)).astype(np.float32)
+    pts = rng.uniform([0.0, 0.0, 0.0], [3.2, 3.2, 2.4], (4000, 3)).astype(np.float32)  # right up to the bounds
     truth = np.minimum(scene.compute_distance(o3d.core.Tensor(pts)).numpy(), d_max)
     dist = edf.distance(pts)
     # Trilinear interpolation of a 1-Lipschitz function errs by at most half a cell diagonal.
     assert np.max(np.abs(dist - truth)) <= np.sqrt(3) / 2 * RES
     assert np.mean(np.abs(dist - truth) < 0.01) > 0.9
-    assert edf.n_tiles == 4 * 4 * 3  # every tile overlapping the bounds (0.8 m tiles)
+    assert edf.n_tiles == 5 * 5 * 4  # tiles over the bounds grown by a voxel (0.8 m tiles, origin one voxel below)
+    assert edf.memory_bytes < 60 * 16**3 * 2  # far tiles share the constant free tile
 
 
 def test_slot_map_reads_default_outside_and_keeps_slots_when_growing():

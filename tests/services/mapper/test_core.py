@@ -81,6 +81,11 @@ def test_fly_by_matches_ground_truth_near_observed_surfaces(course, mapped):
     est, _ = client.query(pts[near_seen])
     err = np.abs(est - dist[near_seen])
     assert np.mean(err <= 0.05) >= 0.95, f"only {np.mean(err <= 0.05):.3f} within 0.05 m (p95 {np.percentile(err, 95):.3f} m)"
+    # Right at the observed floor (0 <= z <= 2.5 cm, below the lowest voxel centres) the field
+    # still reads the floor: the voxel layer under it is computed too.
+    floor = hits[np.abs(hits[:, 2]) < 1e-3][::50].astype(np.float64)
+    floor[:, 2] = rng.uniform(0.0, 0.025, len(floor))
+    assert len(floor) > 50 and np.all(client.query(floor)[0] <= 0.05)
 
 
 def test_tile_borders_and_incremental_updates_are_exact(mapped):
@@ -105,12 +110,14 @@ def test_tile_borders_and_incremental_updates_are_exact(mapped):
         ref = dense[a[0] : a[0] + t, a[1] : a[1] + t, a[2] : a[2] + t]
         assert np.max(np.abs(u.distances - ref)) <= tol, f"tile {u.index} differs from the global EDT"
     # Queries straddling tile borders agree with a single dense grid of the same values.
-    whole = TiledEdf.from_dense(dense, origin=tuple(lo * core.config.resolution), resolution=core.config.resolution,
+    whole = TiledEdf.from_dense(dense, origin=tuple(core.layout.voxel_center(lo) - core.config.resolution / 2),
+                                resolution=core.config.resolution,
                                 d_max=core.d_max, tile_size=max(dense.shape))
     rng = np.random.default_rng(1)
-    border = (tiles[rng.integers(0, len(tiles), 2000)] * t + rng.integers(0, 2, (2000, 3)) * t) * core.config.resolution
+    corner = tiles[rng.integers(0, len(tiles), 2000)] * t + rng.integers(0, 2, (2000, 3)) * t
+    border = core.layout.voxel_center(corner) - core.config.resolution / 2  # tile corners, m
     pts = border + rng.uniform(-0.06, 0.06, border.shape)
-    lo_m, hi_m = (lo + 1) * core.config.resolution, (hi - 1) * core.config.resolution
+    lo_m, hi_m = core.layout.voxel_center(lo + 1), core.layout.voxel_center(hi - 2)
     pts = pts[np.all((pts > lo_m) & (pts < hi_m), axis=1)]
     d_tiled, g_tiled = client.query(pts)
     d_dense, g_dense = whole.query(pts)
@@ -202,7 +209,8 @@ def test_moved_gate_old_cells_clear_within_a_few_frames():
     lay = core.layout
     old_cells = core.grid.occupied_in_box(lay.voxel_index(old.center - 1.5), lay.voxel_index(old.center + 1.5) + 1)
     floor_lo, floor_hi = lay.voxel_index(pose.p - RANGE), lay.voxel_index(pose.p + RANGE) + 1
-    floor_lo[2], floor_hi[2] = 0, 1
+    floor_lo[2] = lay.voxel_index(np.array([0.0, 0.0, 0.01]))[2]  # the floor voxel layer
+    floor_hi[2] = floor_lo[2] + 1
     floor_cells = core.grid.occupied_in_box(floor_lo, floor_hi)
     assert len(old_cells) > 200 and len(floor_cells) > 200
     world_after = World(after)
@@ -319,7 +327,8 @@ def test_points_outside_the_world_box_are_ignored():
     pts = np.array([[1.5, 1.0, -1.0], [1.0, 1.0, -1e-7], [-0.5, 1.0, 1.0]])
     core.integrate(Frame(pts, pose))
     occ = core.grid.occupied_in_box(np.array([-100, -100, -100]), np.array([300, 300, 300]))
-    assert occ.tolist() == [[20, 20, 0]]  # only the floor return just below z = 0, clamped onto the floor
+    # only the floor return just below z = 0, clamped into the floor voxel layer
+    assert occ.tolist() == core.layout.voxel_index(np.array([[1.0, 1.0, 0.01]])).tolist()
 
 
 def test_edt_methods_agree_with_brute_force():
