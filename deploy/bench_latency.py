@@ -32,10 +32,86 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="first seed; run i uses seed + i")
     parser.add_argument("--quick", action="store_true", help="short_course_changed at its own mission time")
     parser.add_argument("--out", type=Path, default=Path("out/bench-latency"), help="reports and logs here")
+    parser.add_argument("--transport", action="store_true",
+                        help="only the bus: get round trips through a router to a worker-thread queryable")
+
+
+def transport_round_trips(n: int = 500) -> dict[str, np.ndarray]:
+    """Round-trip times (ms) of gets through a router between two client sessions: a
+    queryable replying on the zenoh thread, and one handing the query to a worker thread
+    that replies (the planner's pattern); blocking and callback gets."""
+    import threading
+    import time
+
+    from common.transport import Bus, TransportConfig, loopback_endpoint, open_session
+
+    ep = loopback_endpoint()
+    router = open_session(TransportConfig(mode="router", listen=(ep,)))
+    a = Bus.open(TransportConfig(mode="client", connect=(ep,), ns="bench"), "server")
+    b = Bus.open(TransportConfig(mode="client", connect=(ep,), ns="bench"), "client")
+    cv, jobs = threading.Condition(), []
+
+    def worker():
+        while True:
+            with cv:
+                while not jobs:
+                    cv.wait()
+                q = jobs.pop()
+            if q is None:
+                return
+            q.reply(a.keys.key("worker"), b"reply")
+            q.drop()
+
+    th = threading.Thread(target=worker, daemon=True)
+    th.start()
+
+    def to_worker(q):
+        with cv:
+            jobs.append(q)
+            cv.notify()
+
+    a.queryable(a.keys.key("direct"), lambda q: q.reply(a.keys.key("direct"), b"reply"))
+    a.queryable(a.keys.key("worker"), to_worker)
+    time.sleep(0.5)
+    out = {}
+    try:
+        for name in ("direct", "worker"):
+            ts = []
+            for _ in range(n):
+                t0 = time.perf_counter()
+                b.get(b.keys.key(name), b"request", timeout=2.0)
+                ts.append((time.perf_counter() - t0) * 1e3)
+            out[f"get -> {name} queryable"] = np.array(ts[20:])
+        ts, done = [], threading.Event()
+        for _ in range(n):
+            done.clear()
+            t0 = time.perf_counter()
+            got = []
+            b.get_async(b.keys.key("worker"), lambda r, ns: (got.append(time.perf_counter()), done.set()),
+                        payload=b"request")
+            done.wait(2.0)
+            if got:
+                ts.append((got[0] - t0) * 1e3)
+        out["callback get -> worker queryable"] = np.array(ts[20:])
+    finally:
+        with cv:
+            jobs.append(None)
+            cv.notify()
+        b.close()
+        a.close()
+        router.close()
+    return out
 
 
 def run(args) -> int:
     from deploy import fly
+
+    if args.transport:
+        rows = transport_round_trips()
+        print(f"{'round trip, ms':<36}{'n':>6}{'median':>9}{'p95':>9}{'p99':>9}")
+        for name, a in rows.items():
+            print(f"{name:<36}{a.size:>6}{np.median(a):>9.2f}{np.percentile(a, 95):>9.2f}{np.percentile(a, 99):>9.2f}")
+        return 0
 
     scenario, total = args.scenario, args.total_time
     if args.quick:
