@@ -206,8 +206,12 @@ def _loop(core, config, args, bus, metrics, inbox, shutdown, pub_state, pub_dept
             event_seq += 1
             log.info("event t=%.2f %s gate=%s %s", ev.t, getattr(ev.kind, "value", ev.kind), ev.gate, ev.detail)
         if args.rtf > 0:
-            lag = (state.t - t0) / args.rtf - (time.monotonic() - wall0)
-            if lag > 0:
-                time.sleep(lag)
-            elif lag < -1.0:
+            ahead = (state.t - t0) / args.rtf - (time.monotonic() - wall0)
+            if ahead > 0:
+                time.sleep(ahead)
+            elif ahead < -0.05:
+                # Behind the wall clock (CPU contention): re-anchor instead of sprinting to
+                # catch up, so the sim never runs faster than rtf and the planner and
+                # operator never get less wall time per sim second than in real time.
+                wall0 += -ahead
                 metrics.count("late_steps")
