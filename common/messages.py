@@ -227,11 +227,6 @@ def _seq(d: dict, where: str, required: bool = True) -> int:
     return _as_int(_get(d, "seq", where, _MISSING if required else 0), f"{where}.seq")
 
 
-def _optional(d: dict, key: str):
-    v = d.get(key)
-    return None if v is None else v
-
-
 def _vlist(a) -> list[float]:
     return [float(x) for x in np.asarray(a, dtype=float).ravel()]
 

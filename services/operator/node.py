@@ -20,7 +20,6 @@ import json
 import logging
 import queue
 import threading
-import time
 from pathlib import Path
 
 from common import messages as msgs
