@@ -185,6 +185,17 @@ def service_specs(*, scenario: str, mode: str, pilot: str, seed: int, total_time
     return specs
 
 
+def _console_url(group: ProcessGroup, port: int, wait_s: float = 5.0) -> str:
+    """The console URL the operator printed in its log (the port may have been chosen freely)."""
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline:
+        for line in reversed(group.tail("operator", 200).splitlines()):
+            if "htp operator console:" in line:
+                return line.split("htp operator console:", 1)[1].strip()
+        time.sleep(0.1)
+    return f"http://127.0.0.1:{port}/"
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="services/sim/scenarios/soccer_field_changed.toml")
     parser.add_argument("--mode", choices=("htp", "non_hg"), default="htp")
@@ -223,7 +234,7 @@ def run(args) -> int:
         else:
             print("htp up: all services alive", flush=True)
         if args.pilot == "console":
-            print(f"htp up: console at http://127.0.0.1:{args.console_port}/", flush=True)
+            print(f"htp up: console at {_console_url(group, args.console_port)}", flush=True)
         print("htp up: Ctrl-C stops everything", flush=True)
         while not shutdown.wait(0.5):
             gone = group.poll()
