@@ -211,6 +211,10 @@ def fly_processes(args) -> dict | None:
                 print(f"--- {name} ---\n{group.tail(name)}")
             return None
         log.info("all services alive after %.1f s; flying", time.monotonic() - started)
+        if args.pilot == "console":
+            from deploy.up import _console_url
+
+            print(f"htp fly: console at {_console_url(group, args.console_port)}", flush=True)
         deadline = time.monotonic() + timeout
         crashed = None
         while not collector.ended.wait(0.2):
