@@ -50,7 +50,9 @@ class MapperConfig:
     clear_margin: float = 0.1  # m, a voxel must lie this far in front of the measured range to be seen free
     clear_block_px: int = 2  # px, range-image block edge for projective clearing (covers subsampled clouds)
     clear_bin_rad: float = 0.012  # rad, angular bins when a frame has no camera intrinsics (>= 2 pixel pitches, no holes)
-    clear_no_return: bool = True  # pixels without a return are free up to the range (sim drops far returns)
+    # Pixels without a return are free up to the range (the sim drops far returns).  Assumes the cloud
+    # holds every pixel's return; a cloud subsampled with stride k needs clear_block_px >= k, or False.
+    clear_no_return: bool = True
     edt_method: str = "auto"  # "edt" (PyPI edt), "scipy" (ndimage), "auto" = edt if installed
     downsample: str = "numpy"  # hit voxelization: "numpy" (sort-unique) or "open3d" (tensor voxel_down_sample)
 
