@@ -672,6 +672,9 @@ class MetricsReporter:
             counters[f"rejected/{label}"] = n
         for label, n in bus_stats["handler_errors"].items():
             counters[f"handler_errors/{label}"] = n
+        # ... and what it published, per stream, so a recording can be checked for losses
+        for label, n in bus_stats["published"].items():
+            counters[f"published/{label}"] = n
         msg = msgs.Metrics(t=max(0.0, float(self.t)), seq=seq, service=self.bus.service, latency_ms=lat,
                            counters=counters, applied=tuple(applied))
         try:

@@ -48,10 +48,19 @@ class StreamGaps:
     reordered: int
     restarts: int
     missing_ranges: tuple[tuple[int, int], ...]
+    published: int | None = None   # what the publishers say they sent (their metrics), if known
+
+    @property
+    def lost(self) -> int | None:
+        """Published but never recorded (None when the publishers' count is unknown)."""
+        return None if self.published is None else self.published - (self.received - self.duplicates)
 
     @property
     def lossless(self) -> bool:
-        return self.missing == 0
+        """Nothing lost: by the publishers' own count when known, else by the seq holes.
+        (A sender may number its messages with gaps — the operator's clicks carry the
+        pilot's click counter — so holes alone are not proof of a loss.)"""
+        return self.lost == 0 if self.lost is not None else self.missing == 0
 
 
 class _Run:
@@ -120,22 +129,64 @@ def audit(samples: Iterable[tuple[str, bytes]], max_ranges: int = 8) -> dict[str
     return result
 
 
-def audit_session(path) -> dict[str, StreamGaps]:
-    """:func:`audit` over an MCAP session file written by ``htp record``."""
+def published_counts(metrics: Iterable[msgs.Metrics]) -> dict[str, int]:
+    """Per stream, what its publishers say they sent: the ``published/<stream>`` counters
+    of each service's newest metrics message, summed over services.  The metrics streams
+    themselves are left out (a metrics message cannot count itself)."""
+    newest: dict[str, msgs.Metrics] = {}
+    for m in metrics:
+        if m.service not in newest or m.seq >= newest[m.service].seq:
+            newest[m.service] = m
+    out: dict[str, int] = {}
+    for m in newest.values():
+        for name, n in m.counters.items():
+            if name.startswith("published/") and name != "published/metrics":
+                stream = stream_of(name[len("published/"):])
+                out[stream] = out.get(stream, 0) + int(n)
+    return out
+
+
+def audit_session(path, with_publishers: bool = True) -> dict[str, StreamGaps]:
+    """:func:`audit` over an MCAP session file written by ``htp record``; with
+    ``with_publishers``, each stream's ``published`` comes from the recorded metrics — exact
+    when the recording started before the publishers and ended after their final metrics."""
+    from dataclasses import replace
+
     from common.recording import read_session
 
+    samples, metrics = [], []
     # Arrival order at the recorder = log time order (read_session's order).
-    return audit((m.suffix(), m.payload) for m in read_session(path))
+    for rec in read_session(path):
+        suffix = rec.suffix()
+        samples.append((suffix, rec.payload))
+        if with_publishers and suffix.startswith("metrics/"):
+            try:
+                metrics.append(msgs.decode(msgs.Metrics, rec.payload))
+            except msgs.DecodeError:
+                pass
+    result = audit(samples)
+    if with_publishers:
+        for stream, n in published_counts(metrics).items():
+            if stream in result:
+                result[stream] = replace(result[stream], published=n)
+            else:
+                result[stream] = StreamGaps(stream, 0, 0, 0, 0, 0, (), published=n)
+    return result
 
 
 def table(gaps: dict[str, StreamGaps]) -> str:
-    rows = [f"{'stream':24s} {'received':>9s} {'missing':>8s} {'dup':>5s} {'reord':>6s} {'restarts':>8s}  ranges"]
+    """The audit as a text table: per stream, received, published (publishers' count),
+    lost (published - received), seq holes, duplicates, reordered, restarts, hole ranges."""
+    rows = [f"{'stream':22s} {'received':>8s} {'published':>9s} {'lost':>5s} {'holes':>6s} {'dup':>4s} "
+            f"{'reord':>5s} {'restarts':>8s}  hole ranges"]
     for g in gaps.values():
         ranges = ", ".join(f"{a}-{b}" if a != b else f"{a}" for a, b in g.missing_ranges)
-        rows.append(f"{g.stream:24s} {g.received:9d} {g.missing:8d} {g.duplicates:5d} {g.reordered:6d} "
-                    f"{g.restarts:8d}  {ranges}")
-    total = sum(g.missing for g in gaps.values())
-    rows.append(f"total missing: {total}")
+        pub = "-" if g.published is None else str(g.published)
+        lost = "-" if g.lost is None else str(g.lost)
+        rows.append(f"{g.stream:22s} {g.received:8d} {pub:>9s} {lost:>5s} {g.missing:6d} {g.duplicates:4d} "
+                    f"{g.reordered:5d} {g.restarts:8d}  {ranges}")
+    lost_total = sum(g.lost if g.lost is not None else g.missing for g in gaps.values())
+    rows.append(f"total lost: {lost_total} (by the publishers' counts where known, else by seq holes)")
     return "\n".join(rows)
 
 

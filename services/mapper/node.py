@@ -72,6 +72,8 @@ class _CloudFrame:
 def run(args, shutdown: Shutdown | None = None) -> int:
     from dataclasses import replace
 
+    import zenoh
+
     from services.mapper.config import MapperConfig, config_from_args
     from services.mapper.core import MapperCore
 
@@ -133,7 +135,8 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                     key = bus.keys.key(tile.key_suffix)
                     with tiles_lock:
                         tiles[key] = payload
-                    bus.session.put(key, payload)
+                    # BLOCK: a dropped tile would leave the planner's map (and recordings) stale
+                    bus.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
                     bus.stats.add("published", "map/edf")
                 if updates:
                     # one sample per cloud: until its last changed tile was out

@@ -54,7 +54,8 @@ class LiveSystem:
 
     def __init__(self, tmp_path: Path, scenario: str = "short_course.toml", *, pilot: str = "synthetic",
                  mode: str = "htp", rtf: float = 1.0, total_time: float | None = None, max_restarts: int = 0,
-                 seed: int = 0, sim_extra: list[str] = (), planner_extra: list[str] = (), secure: bool = False):
+                 seed: int = 0, sim_extra: list[str] = (), planner_extra: list[str] = (), secure: bool = False,
+                 record: Path | None = None):
         from deploy.up import ProcessGroup, service_specs
 
         self.tmp_path = Path(tmp_path)
@@ -77,6 +78,14 @@ class LiveSystem:
                               sim_extra=list(sim_extra), planner_extra=list(planner_extra),
                               zenoh_config_dir=self.certs_dir)
         self.specs = {s.name: s for s in specs}
+        self.record_path = record
+        if record is not None:
+            # `htp record` as its own process, started before the services (so it hears
+            # everything they publish) and stopped after them (their final metrics)
+            from deploy.up import ServiceSpec
+
+            self.specs["record"] = ServiceSpec("record", ["record", "--out", str(record), "--connect", self.endpoint,
+                                                          "--ns", self.ns, "--zenoh-mode", "client"], max_restarts)
         self.observed = Observed()
         self.bus: Bus | None = None
 
@@ -100,6 +109,10 @@ class LiveSystem:
         self.bus.subscribe(msgs.Metrics, keep(lambda m, _: o.metrics.setdefault(m.service, []).append(m)))
         self.bus.subscribe(msgs.Click, keep(lambda m, ns: o.clicks.append((ns, m))))
         self.bus.subscribe(msgs.EdfTile, keep(lambda m, ns: o.tiles.append((ns, m.seq))))
+        if "record" in self.specs:
+            self.group.start(self.specs["record"])
+            missing = wait_for_services(self.bus.session, self.ns, ["record"], timeout)
+            assert not missing, self.logs("record")
         for name in ("mapper", "planner", "operator", "sim"):
             self.group.start(self.specs[name])
         missing = wait_for_services(self.bus.session, self.ns, ["mapper", "planner", "operator", "sim"], timeout)
@@ -110,6 +123,13 @@ class LiveSystem:
         """How a test process joins this system (with ``identity``'s bundle when secured)."""
         cfg = None if self.certs_dir is None else self.certs_dir / identity / "zenoh.json5"
         return TransportConfig(mode="client", connect=(self.endpoint,), ns=self.ns, config_file=cfg)
+
+    def stop_services(self) -> None:
+        """Stop the services (each flushes its final metrics), then the recorder, if any."""
+        self.group.stop(["operator", "planner", "mapper", "sim"])
+        if "record" in self.specs:
+            time.sleep(0.5)
+            self.group.stop(["record"])
 
     def close(self) -> None:
         try:

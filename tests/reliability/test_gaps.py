@@ -71,4 +71,28 @@ def test_audit_of_a_recorded_session_file(tmp_path):
     result = gaps.audit_session(path)
     assert result["sim/state"].missing == 3 and result["sim/event"].missing == 0
     assert gaps.main([str(path)]) == 1
-    assert "total missing: 3" in gaps.table(result)
+    assert "total lost: 3" in gaps.table(result)
+
+
+def test_publishers_counts_tell_losses_from_sender_numbering(tmp_path):
+    from common.recording import SessionWriter
+
+    path = tmp_path / "p.mcap"
+    clicks = [0, 1, 3, 4, 7]          # the pilot numbered 8 clicks but published only these 5
+    with SessionWriter(path, {"ns": "g1"}) as w:
+        for s in clicks:
+            w.write("htp/g1/operator/click", _payload(s), log_time_ns=10 + s)
+        for i in range(20):
+            if i != 5:                # one tile lost on the way
+                w.write(f"htp/g1/map/edf/{i}/0/0", _payload(i), log_time_ns=100 + i)
+        w.write("htp/g1/metrics/operator", m.encode(m.Metrics(t=1.0, seq=0, service="operator",
+                counters={"published/operator/click": 5, "published/metrics": 0})), log_time_ns=500)
+        w.write("htp/g1/metrics/mapper", m.encode(m.Metrics(t=1.0, seq=3, service="mapper",
+                counters={"published/map/edf": 20})), log_time_ns=501)
+        w.write("htp/g1/metrics/mapper", m.encode(m.Metrics(t=0.5, seq=2, service="mapper",
+                counters={"published/map/edf": 9})), log_time_ns=502)   # older, arrived late
+    result = gaps.audit_session(path)
+    click, tile = result["operator/click"], result["map/edf"]
+    assert click.missing == 3 and click.lost == 0 and click.lossless
+    assert tile.published == 20 and tile.lost == 1 and not tile.lossless
+    assert result["metrics/operator"].published is None
