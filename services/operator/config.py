@@ -51,7 +51,7 @@ class PilotConfig:
     clearance_frac: float = 0.3      # of the opening's apparent size: wanted gap to its bars
     near_obstacle_frac: float = 0.04     # of the image width: an obstacle this thick looks near
     obstacle_in_way_frac: float = 0.08   # of the image width: this thick and ahead, it blocks a hidden gate
-    obstacle_gap_widths: float = 2.0     # gap kept from a near obstacle, in its apparent thicknesses
+    obstacle_gap_widths: float = 1.0     # gap kept from a near obstacle, in its apparent thicknesses
     center_band_frac: float = 0.25   # of the image width: half-width of the "way ahead" band
     drop_stale_clicks: bool = True   # a click still pending for a gate just passed is withdrawn
     #                                  (the person sees the gate is behind; they do not click through it)

@@ -159,16 +159,24 @@ def _beside(blob: _Blob, row: float, col: float, prefer: tuple[float, float] | N
     def aim(p):
         return AimPoint(float(p[0]), float(p[1]), ClickIntent.AVOID, 1 if p[0] >= foot[0] else -1)
 
-    for p in order:
-        if 0.0 <= p[0] <= w - 1 and 0.0 <= p[1] <= h - 1:
-            return aim(p)
-    # Neither full gap fits in the view: as far out as the image allows, if that still
-    # clears the obstacle by a quarter of its thickness.
-    for p in order:
+    def clipped(p):
+        """p moved into the image -- if it lies only a little outside (less than half the
+        gap) and still clears the obstacle by a quarter thickness; else None (a click in
+        a corner of the view, beside an obstacle the drone is flying past, means nothing)."""
         q = np.clip(p, [0.0, 0.0], [w - 1.0, h - 1.0])
-        ys_, xs_ = np.nonzero(blob.mask)
-        if np.sqrt(np.min((xs_ - q[0]) ** 2 + (ys_ - q[1]) ** 2)) >= 0.25 * blob.thickness:
-            return aim(q)
+        if np.linalg.norm(q - p) > 0.5 * config.obstacle_gap_widths * blob.thickness:
+            return None
+        if np.sqrt(np.min((pts[:, 0] - q[0]) ** 2 + (pts[:, 1] - q[1]) ** 2)) >= 0.25 * blob.thickness:
+            return q
+        return None
+
+    # A kept side is tried as far out as the view allows before the other side; otherwise
+    # either full gap first, then as far out as the image allows.
+    tries = [order[0], clipped(order[0]), order[1], clipped(order[1])] if side else \
+        [order[0], order[1], clipped(order[0]), clipped(order[1])]
+    for p in tries:
+        if p is not None and 0.0 <= p[0] <= w - 1 and 0.0 <= p[1] <= h - 1:
+            return aim(p)
     return None
 
 
