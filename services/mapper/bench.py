@@ -266,7 +266,7 @@ def _print_table(r: dict) -> None:
     for label, st in (("wall", r["stream"]), ("CPU", r["stream_cpu"])):
         rows += [
             (f"20 Hz stream ({label} times) latency p50 / p95", f"{st['latency_p50']:.1f} / {st['latency_p95']:.1f} ms"),
-            (f"  backlog: max queue, trend, busy", f"{st['queue_max']} frames, {st['latency_trend_ms']:+.1f} ms, "
+            ("  backlog: max queue, trend, busy", f"{st['queue_max']} frames, {st['latency_trend_ms']:+.1f} ms, "
                                                f"{100 * st['busy_fraction']:.0f} % of the frame period"),
         ]
     rows += [

@@ -3,7 +3,6 @@ import numpy as np
 import pytest
 
 from common.edf import (
-    QUANT_MAX,
     TiledEdf,
     TileSlotMap,
     TileLayout,

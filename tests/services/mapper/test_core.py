@@ -1,7 +1,6 @@
 """MapperCore against ground truth: fly-by accuracy, exact tile borders, clearing of a moved
 gate, validation, snapshot and versions."""
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
