@@ -11,7 +11,7 @@ DIR/
 
 Each ``DIR/<identity>/`` folder is self-contained: copy it to the host that runs that
 service and start the service with ``--zenoh-config DIR/<identity>/zenoh.json5``
-(services also need ``--zenoh-mode client``; see SECURITY.md).
+(see SECURITY.md).
 
 Security model (details in SECURITY.md):
 
@@ -439,5 +439,5 @@ def run(args: argparse.Namespace) -> int:
     for b in bundles.values():
         print(f"{b.identity:9s} CN={b.common_name:24s} config {b.config}")
     print(f"start the router with --zenoh-config {bundles['router'].config}; each service with "
-          f"--zenoh-config DIR/<identity>/zenoh.json5 --zenoh-mode client")
+          f"--zenoh-config DIR/<identity>/zenoh.json5 (no --listen)")
     return 0

@@ -280,8 +280,10 @@ def test_services_join_through_common_transport_with_their_bundle(deployment):
 
     def tc(identity):
         args = argparse.Namespace(connect=None, listen=None, ns=NS, zenoh_config=out / identity / "zenoh.json5",
-                                  zenoh_mode="client")
-        return transport_config_from_args(args)
+                                  zenoh_mode="auto")
+        tc = transport_config_from_args(args)
+        assert tc.mode == "client"  # the bundle's mode: every message passes the router
+        return tc
 
     got: list[msgs.Guidance] = []
     with Bus.open(tc("planner"), "planner") as planner, Bus.open(tc("operator"), "operator") as operator, \
