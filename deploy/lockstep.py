@@ -242,8 +242,15 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
         from services.planner.config import PlannerConfig
         from services.planner.core import PlannerCore
 
+        pcfg = PlannerConfig(mode=mode)
+        if config.opt_delay != "measured":
+            # Reproducible runs: the planner's start-time margin must not follow measured
+            # optimizer times either (PlannerConfig wants latency_safety > 0: a negligible one).
+            fixed = 0.0 if config.opt_delay == "none" else float(config.opt_delay)
+            pcfg = replace(pcfg, latency_safety=1e-9, min_latency_s=max(pcfg.min_latency_s, fixed))
+
         def planner_factory(s):
-            return PlannerCore(s, PlannerConfig(mode=mode))
+            return PlannerCore(s, pcfg)
     planner = _PlannerPort(planner_factory(sc), mapper, mode, config.guidance_ttl_s)
     operator = OperatorCore(OperatorConfig(mode=mode))
     person, pilot_name = make_pilot(pilot if mode == "htp" else None, seed, len(sc.gates))
