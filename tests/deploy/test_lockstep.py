@@ -13,7 +13,7 @@ def htp_flight():
 
 
 @pytest.mark.xfail(strict=False, reason=(
-    "integration of all cores: at 01:10 UTC HTP flights of short_course_changed pass all gates without "
+    "integration of all cores: on 2026-12-12 HTP flights of short_course_changed pass all gates without "
     "collision in about 1 of 5 seeds -- grazing contacts (clearance 0.18-0.20 m < vehicle radius 0.2 m; "
     "planner epsilon 0.25 m leaves 5 cm for tracking and EDF error), obstacle replans 'infeasible' "
     "within 0.5 s of the pole, gate 2 (5 m after the pole) missed after the swerve; see the report"))
