@@ -91,6 +91,8 @@ class _ConsoleClick:
 
 
 def run(args, shutdown: Shutdown | None = None) -> int:
+    import zenoh
+
     from services.operator.config import OperatorConfig
     from services.operator.core import ClickStatus, OperatorCore
 
@@ -176,7 +178,8 @@ def run(args, shutdown: Shutdown | None = None) -> int:
             if feed is not None:
                 feed.on_reply(record)
             metrics.count(f"replies_{record.status}")
-            bus.session.put(bus.keys.operator_reply, payload)
+            # BLOCK like every recorded stream (a lost reply is a replan `htp replay --offline` cannot check)
+            bus.session.put(bus.keys.operator_reply, payload, congestion_control=zenoh.CongestionControl.BLOCK)
             bus.stats.add("published", "operator/reply")
 
         def send_click(click) -> None:
