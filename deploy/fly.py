@@ -230,7 +230,15 @@ def fly_processes(args) -> dict | None:
         if not collector.ended.is_set():
             log.warning("flight did not end (%s)", "interrupted" if shutdown.requested else
                         crashed and f"{crashed} exited" or f"wall timeout {timeout:.0f} s")
-        time.sleep(0.3)   # the last events, logs and metrics in flight
+        # The sim ends by itself after a terminal event (--exit-on-finish, with a linger for
+        # its last metrics); wait for that, then stop the others (they publish their final
+        # metrics on the way out).
+        sim_proc = group.procs["sim"].popen
+        try:
+            sim_proc.wait(timeout=10.0 if collector.ended.is_set() else 0.1)
+        except Exception:
+            pass
+        time.sleep(0.2)
         codes = group.stop(["operator", "planner", "mapper", "sim"])
         time.sleep(0.3)   # final metrics published at shutdown
         bus.close()
