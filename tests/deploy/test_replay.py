@@ -65,3 +65,27 @@ def test_trajectory_deviation_is_a_distance():
     b = UniformBSpline(0.0, 0.5, ctrl + [0.0, 0.3, 0.0])
     assert trajectory_deviation(a, a) == 0.0
     assert trajectory_deviation(a, b) == pytest.approx(0.3)
+
+
+def test_closed_loop_replay_flies_the_recorded_scenario_with_its_clicks(monkeypatch, tmp_path):
+    import argparse
+
+    from deploy import fly, replay
+
+    seen = {}
+
+    def fake_fly(args):
+        seen.update(vars(args))
+        return {"finished": True, "scenario": "x", "mode": args.mode, "pilot": args.pilot, "deployment": "processes",
+                "gates_passed": 3, "gates_total": 3, "collisions": 0, "replans": 0,
+                "opt_ms": {"median": None}, "iterations": {"median": None}, "latency_ms": {}}
+
+    monkeypatch.setattr(fly, "fly_processes", fake_fly)
+    p = argparse.ArgumentParser()
+    replay.add_arguments(p)
+    path = SESSIONS[0]
+    assert replay.run(p.parse_args([str(path), "--report", str(tmp_path / "r.json")])) == 0
+    meta = read_metadata(path)
+    assert seen["pilot"] == f"replay:{path}" and seen["scenario"] == meta["scenario"]
+    assert seen["mode"] == meta["mode"] and seen["seed"] == int(meta["seed"])
+    assert seen["total_time"] == float(meta["total_time_s"]) and not seen["lockstep"]
