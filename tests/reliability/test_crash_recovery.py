@@ -39,7 +39,9 @@ def _gates(name: str = SHORT) -> int:
 def _assert_completed(system, n_gates: int) -> None:
     assert system.wait_until(system.ended, 120.0), system.logs()
     kinds = system.observed.kinds()
-    assert "collision" not in kinds, kinds
+    with system.observed.lock:
+        told = [(round(e.t, 2), e.kind.value, e.gate, e.detail) for e in system.observed.events]
+    assert "collision" not in kinds, told
     assert "finished" in kinds, kinds
     assert kinds.count("gate_passed") == n_gates, kinds
 
