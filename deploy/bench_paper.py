@@ -90,6 +90,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     parser.add_argument("--simplified-reps", type=int, default=30,
                         help="repetitions of the simplified case (section VI-E) per mode")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the runs whose report is already in OUT/reports, fly only the missing ones")
+    parser.add_argument("--from-reports", action="store_true",
+                        help="fly nothing: rebuild bench.json, the table and the figures from OUT/reports")
 
 
 # ----------------------------------------------------------------------------------------
@@ -123,14 +127,20 @@ def _run_one_star(args):
         return spec, None, f"{type(exc).__name__}: {exc}"
 
 
-def run_all(specs: list[RunSpec], scenario: str, report_dir: Path, jobs: int = 1, progress: bool = True):
-    """Fly every spec (in ``jobs`` worker processes when > 1) with a tqdm progress bar.
+def run_all(specs: list[RunSpec], scenario: str, report_dir: Path, jobs: int = 1, progress: bool = True,
+            resume: bool = False):
+    """Fly every spec (in ``jobs`` worker processes when > 1) with a tqdm progress bar;
+    ``resume``: reuse the reports already in ``report_dir``.
     Returns [(spec, report | None, error | None)] in spec order."""
     from tqdm import tqdm
 
     report_dir.mkdir(parents=True, exist_ok=True)
-    tasks = [(s, scenario, report_dir) for s in specs]
     results = {}
+    if resume:
+        for spec, rep, err in load_reports(specs, report_dir):
+            if rep is not None:
+                results[spec] = (spec, rep, None)
+    tasks = [(s, scenario, report_dir) for s in specs if s not in results]
     bar = tqdm(total=len(tasks), desc="bench paper", unit="run", disable=not progress, dynamic_ncols=True)
     if jobs > 1 and not any(s.processes for s in specs):
         import multiprocessing as mp
@@ -396,7 +406,7 @@ def make_figures(out: Path, scenario_name: str, results, totals) -> list[Path]:
     pr = ref(tr)
     fig, ax = plt.subplots(figsize=(9, 7))
     _draw_course(ax, scenario, prior)
-    ax.plot(pr[:, 0], pr[:, 1], color="tab:red", lw=1.5, label="reference (prior map)")
+    ax.plot(pr[:, 0], pr[:, 1], color="tab:red", lw=1.2, ls="--", zorder=5, label="reference (prior map)")
     for mode in MODES:
         rep = _pick(reports, mode, show_t)
         if rep and rep.get("flown"):
@@ -448,7 +458,7 @@ def make_figures(out: Path, scenario_name: str, results, totals) -> list[Path]:
                     label=f"{mode}: mean {np.mean(all_it):.1f} iterations")
     axes[0].set_ylabel("optimization time (ms)")
     axes[1].set_ylabel("iterations")
-    axes[1].set_xlabel("first optimized control point (segment)")
+    axes[1].set_xlabel("first optimized control point (the planner's knot grid)")
     for a in axes:
         a.legend(fontsize=8)
         a.grid(alpha=0.3)
@@ -515,23 +525,49 @@ def _near_gate(rep, t, centre, radius=4.0) -> bool:
 # ----------------------------------------------------------------------------------------
 # The command
 # ----------------------------------------------------------------------------------------
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def load_reports(specs: list[RunSpec], report_dir: Path):
+    """The results of earlier runs, read back from their flight reports."""
+    results = []
+    for spec in specs:
+        path = report_dir / f"{spec.name}.json"
+        if path.exists():
+            results.append((spec, json.loads(path.read_text()), None))
+        else:
+            results.append((spec, None, f"no report {path}"))
+    return results
+
+
 def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MODES, out: Path = Path("out/bench_paper"),
           processes: bool = False, seed: int = 0, jobs: int = 1, figures: bool = True, simplified_reps: int = 30,
-          command: str = "htp bench paper", progress: bool = True) -> dict:
-    """Run the bench; write bench.json, bench.md, reports/ and the figures into ``out``."""
+          command: str = "htp bench paper", progress: bool = True, from_reports: bool = False,
+          resume: bool = False) -> dict:
+    """Run the bench; write bench.json, bench.md, reports/ and the figures into ``out``.
+    ``from_reports``: fly nothing, rebuild everything from ``out/reports``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     specs = [RunSpec(m, float(t), seed + k, processes) for t in totals for m in modes for k in range(runs)]
     t_start = time.perf_counter()
-    results = run_all(specs, scenario, out / "reports", jobs=jobs, progress=progress)
+    if from_reports:
+        results = load_reports(specs, out / "reports")
+    else:
+        results = run_all(specs, scenario, out / "reports", jobs=jobs, progress=progress, resume=resume)
     rows = aggregate(results)
     ratio = ratios(rows)
     simplified = simplified_case(scenario, reps=simplified_reps) if simplified_reps > 0 else None
     meta = {"command": command, "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-            "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.processor() or platform.node()}, "
-                       f"Python {platform.python_version()}",
+            "machine": f"{_cpu_model()}, {os.cpu_count()} CPUs, {platform.machine()}, Python {platform.python_version()}",
             "scenario": scenario, "deployment": "processes" if processes else "lockstep", "jobs": jobs,
-            "wall_s": round(time.perf_counter() - t_start, 1)}
+            "wall_s": round(time.perf_counter() - t_start, 1), "from_reports": from_reports}
     result = {"rows": rows, "ratios": ratio, "simplified": simplified, "meta": meta,
               "errors": [{"run": s.name, "error": e} for s, _, e in results if e],
               "runs": [{"run": s.name, "mode": s.mode, "total_time_s": s.total_time_s, "seed": s.seed,
@@ -552,8 +588,8 @@ def run(args) -> int:
         raise SystemExit("--runs must be >= 1")
     argv = " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("htp") else "bench paper"
     result = bench(args.scenario, totals, runs, tuple(args.modes), args.out, args.processes, args.seed, args.jobs,
-                   not args.no_figures, 0 if args.quick and args.simplified_reps == 30 else args.simplified_reps,
-                   command=f"htp {argv}")
+                   not args.no_figures, 5 if args.quick and args.simplified_reps == 30 else args.simplified_reps,
+                   command=f"htp {argv}", from_reports=args.from_reports, resume=args.resume)
     print((args.out / "bench.md").read_text(), end="")
     print(f"written: {args.out / 'bench.json'}, {args.out / 'bench.md'}"
           + (f", figures {', '.join(result.get('figures', []))}" if result.get("figures") else ""))

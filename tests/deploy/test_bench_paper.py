@@ -36,6 +36,10 @@ def test_small_bench_on_the_short_course(tmp_path):
     assert s["htp"]["opt_ms_median"] > 0 and s["non_hg"]["opt_ms_median"] > 0
     htp = next(r for r in data["rows"] if r["mode"] == "htp")
     assert htp["replans"] > 0
+    # the table and figures can be rebuilt from the written reports alone
+    again = bench_paper.bench("short_course_changed", totals=[10.0], runs=1, out=tmp_path, simplified_reps=0,
+                              progress=False, from_reports=True)
+    assert again["rows"] == data["rows"]
 
 
 @pytest.mark.slow
