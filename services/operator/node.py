@@ -22,6 +22,8 @@ import queue
 import threading
 from pathlib import Path
 
+import numpy as np
+
 from common import messages as msgs
 from common.transport import (Bus, MetricsReporter, Shutdown, add_transport_arguments, transport_config_from_args,
                               tune_for_latency)
@@ -34,6 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", choices=("htp", "non_hg"), default="htp", help="replan mode asked of the planner")
     parser.add_argument("--pilot", default="synthetic", help="synthetic | replay:PATH | console | none")
     parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic pilot")
+    parser.add_argument("--pilot-in-process", dest="pilot_process", action="store_false",
+                        help="run the synthetic pilot inside the operator process (default: its own process)")
     parser.add_argument("--console", action="store_true",
                         help="serve the browser console with any pilot (always on with --pilot console)")
     parser.add_argument("--console-bind", default="127.0.0.1", help="console HTTP bind address")
@@ -44,6 +48,105 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="in non_hg mode still send each click as a replan request (without guidance)")
     parser.add_argument("--session-out", type=Path, default=None, help="write the session log (JSON) here at exit")
     add_transport_arguments(parser)
+
+
+class PilotProcess:
+    """A pilot that runs in a child process, with the same ``observe`` / ``poll`` /
+    ``on_event`` interface as the pilots of services/operator/pilot.py.
+
+    Why: the synthetic pilot's look at a frame (labelling the object-id image) takes tens
+    of ms, up to a few hundred, holding the interpreter lock; in the operator process it
+    would hold up the zenoh callbacks -- replan replies would be taken late and every
+    click -> reply latency would include the model's thinking.  A person is not part of
+    the operator service either.  The child looks at the newest frame only (a frame that
+    arrives while it is still looking at the previous one is skipped) and sends back the
+    clicks it decides, with their due sim times; :meth:`poll` hands them out when due.
+    The child is started with the ``spawn`` method before any zenoh session is opened.
+    """
+
+    def __init__(self, spec: str, seed: int, n_gates: int | None):
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_pilot_child, args=(child, spec, seed, n_gates), name="htp-pilot",
+                                 daemon=True)
+        self._proc.start()
+        child.close()
+        self._looking = False
+        self._due: list = []
+        self.skipped_frames = 0
+
+    def _drain(self) -> None:
+        while self._conn.poll():
+            kind, payload = self._conn.recv()
+            if kind == "clicks":
+                self._due.extend(payload)
+                self._due.sort(key=lambda c: c.t)
+                self._looking = False
+            elif kind == "error":
+                log.error("the pilot process failed: %s", payload)
+                self._looking = False
+
+    def observe(self, frame, t: float | None = None) -> list:
+        self._drain()
+        if self._looking:
+            self.skipped_frames += 1
+        else:
+            from types import SimpleNamespace
+
+            lite = SimpleNamespace(t=float(frame.t), seq=int(frame.seq), width=int(frame.width),
+                                   height=int(frame.height), object_ids=np.asarray(frame.object_ids))
+            self._conn.send(("frame", (lite, None if t is None else float(t))))
+            self._looking = True
+        return self.poll(frame.t if t is None else t)
+
+    def poll(self, t: float) -> list:
+        self._drain()
+        due = [c for c in self._due if c.t <= t]
+        self._due = [c for c in self._due if c.t > t]
+        return due
+
+    def on_event(self, event) -> None:
+        from types import SimpleNamespace
+
+        self._conn.send(("event", SimpleNamespace(t=float(event.t), kind=getattr(event.kind, "value", event.kind),
+                                                  gate=event.gate, detail=str(getattr(event, "detail", "")))))
+
+    def close(self) -> None:
+        try:
+            self._conn.send(("stop", None))
+        except (OSError, ValueError):
+            pass
+        self._proc.join(2.0)
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(2.0)
+
+
+def _pilot_child(conn, spec: str, seed: int, n_gates: int | None) -> None:
+    """The pilot process: looks at the frames it is sent, answers with the clicks it decides."""
+    import signal as _signal
+
+    _signal.signal(_signal.SIGINT, _signal.SIG_IGN)   # the operator stops it
+    pilot = make_pilot(spec, seed, n_gates)
+    while True:
+        try:
+            kind, payload = conn.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            if kind == "stop":
+                return
+            if kind == "event":
+                pilot.on_event(payload)
+            elif kind == "frame":
+                frame, t = payload
+                pilot.observe(frame, t)
+                # everything it decided, due now or later; the operator hands them out on time
+                conn.send(("clicks", pilot.poll(float("inf"))))
+        except Exception as exc:  # the pilot's failure must not take the operator down
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
 
 
 def make_pilot(spec: str, seed: int, n_gates: int | None):
@@ -103,7 +206,10 @@ def run(args, shutdown: Shutdown | None = None) -> int:
 
         scenario = load_scenario(args.scenario)
         limits = msgs.Limits.for_world(scenario.world_size, margin=10.0)
-    pilot = make_pilot(args.pilot, args.seed, None if scenario is None else len(scenario.gates))
+    n_gates = None if scenario is None else len(scenario.gates)
+    # The synthetic pilot thinks in its own process (see PilotProcess); replay is cheap.
+    pilot = (PilotProcess(args.pilot, args.seed, n_gates) if args.pilot == "synthetic" and args.pilot_process
+             else make_pilot(args.pilot, args.seed, n_gates))
     core = OperatorCore(OperatorConfig(mode=args.mode))
     core_lock = threading.Lock()
     tc = transport_config_from_args(args)
@@ -238,6 +344,9 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                 if feed is not None:
                     feed.tick()
         finally:
+            if isinstance(pilot, PilotProcess):
+                metrics.count("pilot_frames_skipped", pilot.skipped_frames)
+                pilot.close()
             metrics.flush()
             if console is not None:
                 console.stop()

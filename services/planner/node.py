@@ -109,6 +109,7 @@ class PlannerNode:
             self.bus.reply_decode_error(query, err, "planner/replan")
             return
         self.metrics.count("requests")
+        self.metrics.latency("request_to_planner", (recv_ns - req.stamp_ns) / 1e6)
         if not self.have_state.is_set():
             self._reply_now(query, req, msgs.ReplanStatus.NO_STATE)
             return
@@ -215,6 +216,8 @@ class PlannerNode:
 
     def _serve(self, job: _Job) -> None:
         req = job.request
+        t_serve_ns = time.time_ns()
+        self.metrics.latency("planner_queue", (t_serve_ns - job.received_ns) / 1e6)
         try:
             outcome = self.core.handle_replan(req.mode.value, req.guidance, req.t, trigger="request")
         except ValueError as exc:   # a request the core refuses (time outside the trajectory, ...)
@@ -233,6 +236,7 @@ class PlannerNode:
                                  t_start=_finite_or_none(getattr(result, "t_start", None)))
         job.query.reply(self.bus.keys.replan, msgs.encode(reply))
         job.query.drop()
+        self.metrics.latency("planner_serve", (time.time_ns() - t_serve_ns) / 1e6)
 
     def _record(self, result, reason: str, request_seq, trigger_ns, guidance) -> int | None:
         """Publish the new trajectory (if any) and the replan's log entry."""
