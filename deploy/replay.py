@@ -160,9 +160,22 @@ def offline_comparisons(path: Path, core_factory) -> list[Comparison]:
     return out
 
 
+def offline_core(scenario, mode: str = "htp"):
+    """A PlannerCore for re-running recorded requests: warmed up, and with no start-time
+    margin of its own (the recorded start time is passed in), so the re-run does not depend
+    on how fast this machine optimizes."""
+    from dataclasses import replace
+
+    from services.planner.config import PlannerConfig
+    from services.planner.core import PlannerCore
+
+    core = PlannerCore(scenario, replace(PlannerConfig(), mode=mode, min_latency_s=0.0, latency_safety=1e-9))
+    core.warm_up()
+    return core
+
+
 def run_offline(args, meta: dict) -> int:
     from common.scenario import load_scenario
-    from services.planner.node import make_core
 
     scenario = load_scenario(_scenario_of(args, meta))
     total = args.total_time if args.total_time is not None else (
@@ -170,10 +183,7 @@ def run_offline(args, meta: dict) -> int:
     if total is not None:
         scenario = scenario.with_total_time(total)
     def factory():
-        core = make_core(scenario, args)
-        if hasattr(core, "warm_up"):
-            core.warm_up()
-        return core
+        return offline_core(scenario, args.mode or meta.get("mode", "htp"))
 
     rows = offline_comparisons(args.path, factory)
     bad = [r for r in rows if not r.same_status or (r.max_deviation_m is not None and r.max_deviation_m > args.tolerance)]

@@ -18,18 +18,11 @@ pytestmark = [pytest.mark.timeout(240), pytest.mark.skipif(not SESSIONS, reason=
 
 
 def _factory(path):
-    from services.planner.config import PlannerConfig
-    from services.planner.core import PlannerCore
+    from deploy.replay import offline_core
 
     meta = read_metadata(path)
     scenario = load_scenario(meta["scenario"]).with_total_time(float(meta["total_time_s"]))
-
-    def make():
-        core = PlannerCore(scenario, PlannerConfig())
-        core.warm_up()
-        return core
-
-    return make
+    return lambda: offline_core(scenario, meta["mode"])
 
 
 @pytest.mark.parametrize("path", SESSIONS, ids=lambda p: p.stem)
