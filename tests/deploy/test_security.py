@@ -41,6 +41,11 @@ def _open(config: dict) -> zenoh.Session:
     return zenoh.open(zenoh.Config.from_json5(json.dumps(config)))
 
 
+def _put(session: zenoh.Session, key: str, payload: bytes) -> None:
+    # BLOCK: nothing is dropped on the way, so a message that does not arrive was denied
+    session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
 class Inbox:
     """Thread-safe list of payloads received by a subscriber callback."""
 
@@ -119,7 +124,7 @@ def test_operator_guidance_and_replan_reach_the_planner(sessions):
     planner.declare_queryable(f"{ROOT}/planner/replan", lambda q: q.reply(q.key_expr, b"planned"))
     operator = sessions("operator")
     _settle()
-    operator.put(f"{ROOT}/operator/guidance", b"guidance-from-operator")
+    _put(operator, f"{ROOT}/operator/guidance", b"guidance-from-operator")
     assert inbox.wait_for(b"guidance-from-operator")
     replies = list(operator.get(f"{ROOT}/planner/replan", timeout=5.0))
     assert [r.ok.payload.to_bytes() for r in replies if r.ok is not None] == [b"planned"]
@@ -138,10 +143,10 @@ def test_peer_with_certificate_of_another_ca_delivers_nothing(deployment, sessio
     intruder = sessions("intruder", _foreign_config(deployment, tmp_path, "peer"))
     _settle()
     assert list(intruder.info.routers_zid()) == [] and list(intruder.info.peers_zid()) == []
-    intruder.put(f"{ROOT}/operator/guidance", b"guidance-from-intruder")
+    _put(intruder, f"{ROOT}/operator/guidance", b"guidance-from-intruder")
     operator = sessions("operator")
     _settle()
-    operator.put(f"{ROOT}/operator/guidance", b"guidance-from-operator")
+    _put(operator, f"{ROOT}/operator/guidance", b"guidance-from-operator")
     assert inbox.wait_for(b"guidance-from-operator")
     time.sleep(0.3)
     assert b"guidance-from-intruder" not in inbox.items
@@ -173,10 +178,10 @@ def test_wrong_identity_guidance_never_reaches_the_planner(sessions):
     sim = sessions("sim")
     operator = sessions("operator")
     _settle()
-    sim.put(f"{ROOT}/operator/guidance", b"guidance-from-sim")
-    sim.put(f"{ROOT}/operator/click", b"click-from-sim")
-    operator.put(f"{ROOT}/operator/guidance", b"guidance-from-operator")
-    operator.put(f"{ROOT}/operator/click", b"click-from-operator")
+    _put(sim, f"{ROOT}/operator/guidance", b"guidance-from-sim")
+    _put(sim, f"{ROOT}/operator/click", b"click-from-sim")
+    _put(operator, f"{ROOT}/operator/guidance", b"guidance-from-operator")
+    _put(operator, f"{ROOT}/operator/click", b"click-from-operator")
     assert guidance.wait_for(b"guidance-from-operator") and clicks.wait_for(b"click-from-operator")
     time.sleep(0.3)
     assert guidance.items == [b"guidance-from-operator"]
@@ -208,9 +213,9 @@ def test_only_the_planner_may_publish_trajectories(sessions):
     sim.declare_subscriber(f"{ROOT}/planner/trajectory", inbox)
     operator, mapper, planner = sessions("operator"), sessions("mapper"), sessions("planner")
     _settle()
-    operator.put(f"{ROOT}/planner/trajectory", b"trajectory-from-operator")
-    mapper.put(f"{ROOT}/planner/trajectory", b"trajectory-from-mapper")
-    planner.put(f"{ROOT}/planner/trajectory", b"trajectory-from-planner")
+    _put(operator, f"{ROOT}/planner/trajectory", b"trajectory-from-operator")
+    _put(mapper, f"{ROOT}/planner/trajectory", b"trajectory-from-mapper")
+    _put(planner, f"{ROOT}/planner/trajectory", b"trajectory-from-planner")
     assert inbox.wait_for(b"trajectory-from-planner")
     time.sleep(0.3)
     assert inbox.items == [b"trajectory-from-planner"]
@@ -243,8 +248,8 @@ def test_operator_of_another_namespace_cannot_steer_this_one(deployment, session
     operator = sessions("operator")
     _settle()
     assert list(stranger.info.routers_zid()) != []
-    stranger.put(f"{ROOT}/operator/guidance", b"guidance-from-other-ns")
-    operator.put(f"{ROOT}/operator/guidance", b"guidance-from-operator")
+    _put(stranger, f"{ROOT}/operator/guidance", b"guidance-from-other-ns")
+    _put(operator, f"{ROOT}/operator/guidance", b"guidance-from-operator")
     assert inbox.wait_for(b"guidance-from-operator")
     time.sleep(0.3)
     assert inbox.items == [b"guidance-from-operator"]
@@ -330,8 +335,8 @@ def test_htp_router_command_serves_the_secured_config(tmp_path):
         operator, sim = _open(_config(bundles["operator"].config)), _open(_config(bundles["sim"].config))
         sessions += [operator, sim]
         _settle()
-        sim.put(f"{ROOT}/operator/guidance", b"guidance-from-sim")
-        operator.put(f"{ROOT}/operator/guidance", b"guidance-from-operator")
+        _put(sim, f"{ROOT}/operator/guidance", b"guidance-from-sim")
+        _put(operator, f"{ROOT}/operator/guidance", b"guidance-from-operator")
         assert inbox.wait_for(b"guidance-from-operator")
         time.sleep(0.3)
         assert inbox.items == [b"guidance-from-operator"]

@@ -102,8 +102,10 @@ def test_rejections_are_reported_in_the_metrics_status():
         watcher.subscribe(m.Metrics, lambda msg, key, recv_ns: reports.append(msg))
         time.sleep(0.3)
         factory = fuzz.PayloadFactory(seed=5)
-        for _ in range(50):
-            attacker.put(victim.keys.click, factory.draw(m.Click).data)
+        import zenoh
+
+        for _ in range(50):  # BLOCK: none dropped on the way, for an exact count
+            attacker.put(victim.keys.click, factory.draw(m.Click).data, congestion_control=zenoh.CongestionControl.BLOCK)
         deadline = time.monotonic() + 5.0
         while victim.stats.snapshot()["decode_errors"].get("Click", 0) < 50 and time.monotonic() < deadline:
             time.sleep(0.02)
