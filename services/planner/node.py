@@ -6,7 +6,8 @@
   ``operator/guidance``;
 - serves ``planner/replan``: a request is validated on the zenoh thread (malformed ->
   ``reply_err {"error", "message"}``; no state / no map -> an immediate reply with that
-  status), then queued for the worker; when the bounded queue is full the reply is ``busy``;
+  status), then queued for the worker; when the bounded queue is full, the oldest waiting
+  request is answered ``busy`` and the new one queued (the newest guidance wins);
 - replans on its own when the upcoming trajectory within the sensing range comes closer
   than epsilon to an obstacle of the current EDF (the core decides);
 - publishes every new trajectory on ``planner/trajectory`` and every replan (also failed
@@ -45,7 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--total-time", type=float, default=None, help="mission total time, s (default: scenario)")
     parser.add_argument("--mode", choices=("htp", "non_hg"), default="htp",
                         help="mode of the planner's own (obstacle) replans")
-    parser.add_argument("--queue", type=int, default=2, help="replan requests waiting at most; beyond: busy")
+    parser.add_argument("--queue", type=int, default=1,
+                        help="replan requests waiting at most (default 1); when full, the oldest is answered busy")
     parser.add_argument("--check-period", type=float, default=0.05,
                         help="wall s between the planner's own obstacle checks")
     parser.add_argument("--no-warm-up", dest="warm_up", action="store_false",
@@ -117,15 +119,14 @@ class PlannerNode:
             self._reply_now(query, req, msgs.ReplanStatus.NO_MAP)
             return
         with self.cv:
-            if len(self.jobs) >= self.args.queue:
-                full = True
-            else:
-                full = False
-                self.jobs.append(_Job(req, query, recv_ns))
-                self.cv.notify()
-        if full:
+            # Newest guidance wins: when the queue is full, the oldest waiting request is
+            # answered busy and the new one takes its place (as in the lockstep runner).
+            dropped = self.jobs.popleft() if len(self.jobs) >= self.args.queue else None
+            self.jobs.append(_Job(req, query, recv_ns))
+            self.cv.notify()
+        if dropped is not None:
             self.metrics.count("requests_busy")
-            self._reply_now(query, req, msgs.ReplanStatus.BUSY)
+            self._reply_now(dropped.query, dropped.request, msgs.ReplanStatus.BUSY)
 
     def on_current_query(self, query) -> None:
         """``planner/current``: the last published trajectory (a sim that (re)starts asks)."""

@@ -170,7 +170,7 @@ def test_no_state_then_no_map_then_ok(planner):
     assert core.replans == [("htp", [10.0, 3.0, 1.5], None)]
 
 
-def test_busy_when_the_queue_is_full_and_optimization_never_on_a_zenoh_thread(planner):
+def test_busy_for_the_displaced_request_when_the_queue_is_full_and_optimization_never_on_a_zenoh_thread(planner):
     core, client = planner(delay=0.6, queue=1)
     _feed(client, core)
     results = {}
@@ -184,9 +184,9 @@ def test_busy_when_the_queue_is_full_and_optimization_never_on_a_zenoh_thread(pl
         time.sleep(0.1)
     for th in threads:
         th.join(20)
-    statuses = sorted(r.status.value for kind, r in results.values())
-    # one running, one waiting in the queue of 1, the rest turned away at once
-    assert statuses.count("ok") == 2 and statuses.count("busy") == 2, statuses
+    status = {seq: r.status.value for seq, (kind, r) in results.items()}
+    # 0 runs; each newer request displaces the one waiting in the queue of 1: the newest wins
+    assert status == {0: "ok", 1: "busy", 2: "busy", 3: "ok"}, status
     assert core.threads == {"planner-main"}
 
 
