@@ -108,16 +108,21 @@ def _wait(pred, timeout=10.0):
 def test_synthetic_clicks_become_guidance_queries_and_recorded_replies(operator, tmp_path):
     client = operator("synthetic")
     rec = Recorder(client)
-    _fly(client, 4.0, garbage=True)
-    assert _wait(lambda: len(rec.got["reply"]) >= 3 and len(rec.got["reply"]) == len(rec.got["request"]))
-    time.sleep(1.2)  # one metrics period
+    _fly(client, 5.0, garbage=True)
+    assert _wait(lambda: len(rec.got["reply"]) >= 3 and len(rec.got["reply"]) == len(rec.got["request"]), 20)
+
+    def latencies():
+        with rec.lock:
+            return [x for mm in rec.got["metrics"] for x in mm.latency_ms.get("click_to_reply", [])]
+
+    assert _wait(lambda: len(latencies()) >= len(rec.got["reply"]), 10)   # metrics flush every second
     g = rec.got
     assert len(g["click"]) >= 3 and all(c.source is m.ClickSource.SYNTHETIC for c in g["click"])
     # Every click that made guidance was asked of the planner, with the same seq chain.
     assert [q.click_seq for q in rec.queries] == [x.click_seq for x in g["guidance"]]
     assert [q.seq for q in rec.queries] == [r.seq for r in g["request"]] == sorted(r.seq for r in g["reply"])
     assert all(q.guidance is not None and np.all(np.isfinite(q.guidance)) for q in rec.queries)
-    lat = [x for mm in g["metrics"] for x in mm.latency_ms.get("click_to_reply", [])]
+    lat = latencies()
     assert len(lat) == len(g["reply"]) and all(x > 0 for x in lat)
 
 
