@@ -123,6 +123,16 @@ def _feed(client, core):
     assert core.states and core.tiles
 
 
+def _ask_until(client, seq, done, timeout=10.0):
+    """Ask (same seq) until ``done(reply)``: the node takes a published input a moment later."""
+    deadline = time.monotonic() + timeout
+    while True:
+        kind, reply = _ask(client, _req(seq))
+        if done(reply) or time.monotonic() > deadline:
+            return reply
+        time.sleep(0.05)
+
+
 def _req(seq, guidance=(10.0, 3.0, 1.5), mode="htp"):
     return m.encode(m.ReplanRequest(seq=seq, mode=mode, guidance=None if guidance is None else np.array(guidance)))
 
@@ -160,12 +170,10 @@ def test_no_state_then_no_map_then_ok(planner):
     pub_s = client.publisher(m.State, reliable_block=True)
     pub_s.wait_for_subscribers()
     pub_s.send(_state())
-    time.sleep(0.3)
-    kind, reply = _ask(client, _req(2))
+    reply = _ask_until(client, 2, lambda r: r.status is not m.ReplanStatus.NO_STATE)
     assert reply.status is m.ReplanStatus.NO_MAP
     client.put(client.keys.edf_tile(0, 0, 0), _tile())
-    time.sleep(0.3)
-    kind, reply = _ask(client, _req(3))
+    reply = _ask_until(client, 3, lambda r: r.status is not m.ReplanStatus.NO_MAP)
     assert reply.status is m.ReplanStatus.OK
     assert core.replans == [("htp", [10.0, 3.0, 1.5], None)]
 
