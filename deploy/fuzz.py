@@ -339,8 +339,7 @@ def run_fuzz(session, ns: str, count: int, seed: int = 0, rate_hz: float = 2000.
     return result
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m deploy.fuzz", description=__doc__.split("\n\n")[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="router endpoint (default tcp/127.0.0.1:7447)")
     p.add_argument("--config", default=None, help="zenoh JSON5 config (e.g. a bundle from `htp certs`)")
@@ -348,7 +347,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--count", type=int, default=10_000)
     p.add_argument("--rate", type=float, default=2000.0, help="messages per second at most")
     p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m deploy.fuzz", description=__doc__.split("\n\n")[0])
+    add_arguments(p)
+    return run(p.parse_args(argv))
+
+
+def run(args) -> int:
     import json
 
     import zenoh

@@ -190,10 +190,17 @@ def table(gaps: dict[str, StreamGaps]) -> str:
     return "\n".join(rows)
 
 
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("session", help="MCAP file written by htp record")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m deploy.gaps", description=__doc__.split("\n\n")[0])
-    p.add_argument("session", help="MCAP file written by htp record")
-    args = p.parse_args(argv)
+    add_arguments(p)
+    return run(p.parse_args(argv))
+
+
+def run(args) -> int:
     gaps = audit_session(args.session)
     print(table(gaps))
     return 0 if all(g.lossless for g in gaps.values()) else 1
