@@ -34,6 +34,7 @@ class ScriptedCore:
         self.edf = None
         self.obstacle = False
         self.replans = []
+        self.started = threading.Event()
 
     @property
     def tiles(self):
@@ -53,6 +54,7 @@ class ScriptedCore:
 
     def handle_replan(self, mode, guidance=None, t_request=None, trigger="request"):
         self.threads.add(threading.current_thread().name)
+        self.started.set()
         time.sleep(self.delay)
         self.replans.append((mode, None if guidance is None else np.asarray(guidance).tolist(), t_request))
         self.trajectory = UniformBSpline(self.trajectory.t0, self.trajectory.dt, self.trajectory.ctrl + 0.01)
@@ -179,7 +181,7 @@ def test_no_state_then_no_map_then_ok(planner):
 
 
 def test_busy_for_the_displaced_request_when_the_queue_is_full_and_optimization_never_on_a_zenoh_thread(planner):
-    core, client = planner(delay=0.6, queue=1)
+    core, client = planner(delay=1.0, queue=1)
     _feed(client, core)
     results = {}
 
@@ -187,7 +189,9 @@ def test_busy_for_the_displaced_request_when_the_queue_is_full_and_optimization_
         results[seq] = _ask(client, _req(seq))
 
     threads = [threading.Thread(target=ask, args=(i,)) for i in range(4)]
-    for i, th in enumerate(threads):
+    threads[0].start()
+    assert core.started.wait(10)          # request 0 is being optimized ...
+    for th in threads[1:]:                # ... while 1, 2 and 3 arrive one after the other
         th.start()
         time.sleep(0.1)
     for th in threads:
