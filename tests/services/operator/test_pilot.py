@@ -201,3 +201,17 @@ def test_a_chosen_side_around_an_obstacle_is_kept():
         aim = gate_aim(ids, 0, avoid_side=side)
         assert aim.side == side and (aim.x < 70 if side < 0 else aim.x >= 86)
     assert first.side in (-1, 1)
+
+
+def test_replay_reads_recorded_mcap_sessions():
+    from pathlib import Path
+
+    sessions = sorted((Path(__file__).resolve().parents[2] / "data").glob("*.mcap"))
+    assert sessions, "tests/data holds recorded sessions"
+    for path in sessions:
+        pilot = ReplayPilot(path)
+        n = len(pilot)
+        assert n > 0
+        got = pilot.poll(1e9)
+        assert len(got) == n and all(c.source == "replay" for c in got)
+        assert [c.t for c in got] == sorted(c.t for c in got)
