@@ -17,11 +17,15 @@ class PlannerConfig:
     insertion).  With the start state fixed C4 (5 control points), a change takes about
     2-3 knot spacings to build up; at the reference's 0.6 s spacing that is longer than
     the 1 s guidance horizon (t_pred), at half of it guidance is followed (see
-    BENCHMARKS.md, "Planner")."""
+    BENCHMARKS.md, "Planner").  Flights (BENCHMARKS.md, "Flights") need a quarter: a
+    pole on the reference is sensed 2.5 m (0.4-0.6 s) ahead and the click beside it lands
+    about 0.7 s before it; at a x2 grid (0.36 s on short_course) the rigid start leaves
+    too little of that to swerve within the 10 m/s^2 limit, at x4 (0.18 s) it suffices.
+    ``replan.max_free`` is raised with it so the horizon keeps its length in seconds."""
 
-    replan: ReplanConfig = field(default_factory=ReplanConfig)
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
-    knot_refinement: int = 2          # working grid = reference grid / this
+    replan: ReplanConfig = field(default_factory=lambda: ReplanConfig(max_free=14))
+    knot_refinement: int = 4          # working grid = reference grid / this
     mode: Mode = Mode.HTP             # default mode for automatic (obstacle-triggered) replans
     sensing_range: float = 2.5        # m of upcoming path checked for obstacles (paper VI-A)
     check_spacing: float = 0.05       # m between samples of that check (the EDF grid)

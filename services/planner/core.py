@@ -11,8 +11,12 @@ replans when :meth:`check_obstacle` sees the upcoming path too close to an obsta
 Statuses (DESIGN.md, replan reply): ``no_state`` before the first state, ``no_map``
 without a field (or one holding no tile), ``busy`` while another replan runs (the core
 is thread-safe: one replan at a time, the others are answered at once), ``infeasible``
-when the optimizer found no collision-free span (the trajectory is then unchanged),
-``ok`` with the new trajectory.
+when the optimizer found no collision-free span, ``ok`` with the new trajectory.  An
+``infeasible`` outcome may still carry a trajectory: the optimizer's best-effort
+fallback, clearer than the current one (``fallback``, said in ``message``); it becomes
+the current trajectory (``applies``) -- the vehicle must never be left on a trajectory
+known to collide when a clearer one exists.  Without a fallback the trajectory is
+unchanged.
 
 Start time: a replan asked for "now" (``t_request`` None or in the past) starts at the
 latest state's time plus the expected latency -- ``min_latency_s`` plus
@@ -51,7 +55,9 @@ class ReplanOutcome:
     """What a replan produced, shaped like the replan reply (DESIGN.md).  ``trajectory`` is
     the new whole trajectory when ``status`` is OK, else None; ``version`` counts accepted
     trajectories; ``t_start`` s is when the change begins; ``message`` explains a non-ok
-    status; ``result`` is the optimizer's full result (None when it did not run)."""
+    status; ``result`` is the optimizer's full result (None when it did not run).  An
+    ``infeasible`` outcome with a best-effort fallback carries that trajectory
+    (``fallback`` "best_effort"; ``applies`` is then True)."""
 
     status: ReplanStatus
     trajectory: UniformBSpline | None = None
@@ -66,10 +72,16 @@ class ReplanOutcome:
     trigger: str = "request"
     message: str = ""
     result: ReplanResult | None = None
+    fallback: str = "none"
 
     @property
     def ok(self) -> bool:
         return self.status is ReplanStatus.OK
+
+    @property
+    def applies(self) -> bool:
+        """Whether ``trajectory`` is the new current trajectory (ok, or a fallback)."""
+        return self.trajectory is not None
 
 
 def _has_map(edf) -> bool:
@@ -201,13 +213,15 @@ class PlannerCore:
         self._n_opt += 1
         # running mean of the optimization time, s (sets the start-time margin)
         self._mean_opt_s += (result.opt_ms / 1e3 - self._mean_opt_s) / min(self._n_opt, 20)
-        if result.ok:
+        applies = result.applies
+        if applies:
             with self._data_lock:
                 self._trajectory = result.trajectory
                 self._version += 1
-        out = ReplanOutcome(result.status, result.trajectory if result.ok else None, result.segment,
+        out = ReplanOutcome(result.status, result.trajectory if applies else None, result.segment,
                             result.iterations, result.evaluations, result.opt_ms, dict(result.costs),
-                            result.t_start, self._version, mode, trigger, result.message, result)
+                            result.t_start, self._version, mode, trigger, result.message, result,
+                            fallback=result.fallback.value)
         self.history.append(out)
         return out
 

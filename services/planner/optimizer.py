@@ -94,6 +94,17 @@ class ReplanStatus(str, enum.Enum):
     BUSY = "busy"                # (planner core) a replan is already running
 
 
+class Fallback(str, enum.Enum):
+    """What an ``infeasible`` replan hands back instead of nothing.  A planner must never
+    leave the vehicle on a trajectory it knows collides when it has a clearer one: when no
+    attempt passes the check, the attempt with the largest clearance is returned if it
+    clears the obstacle strictly better than the current trajectory does
+    (``best_effort``); otherwise the current trajectory stays (``none``)."""
+
+    NONE = "none"                # nothing better than the current trajectory: it stays
+    BEST_EFFORT = "best_effort"  # below epsilon, but strictly clearer than the current trajectory
+
+
 @dataclass(frozen=True)
 class ReplanConfig:
     """Parameters of the local replan.  Defaults: paper values where it gives them."""
@@ -127,6 +138,9 @@ class ReplanConfig:
     check_spacing: float = 0.05      # m, spacing of the post-check samples (the EDF grid)
     use_compiled: bool = True        # numba kernels for TiledEdf fields (same numbers as numpy)
     detour_start: bool = True        # colliding span: start from a sideways-shifted guess (_detour_start)
+    fallback: bool = True            # infeasible: return the clearest attempt if it beats the current
+    #                                  trajectory's clearance by fallback_gain (ReplanResult.fallback)
+    fallback_gain: float = 0.01      # m, least clearance gain of a best-effort fallback
 
     def __post_init__(self):
         object.__setattr__(self, "algorithm", Algorithm(self.algorithm))
@@ -149,7 +163,10 @@ class ReplanResult:
     """Result of :func:`replan`.  ``trajectory``: the new one (the input unchanged unless
     ``status`` is OK); ``segment``: (first, last) free control point index; ``costs``: the
     terms at the solution (keys hg, col, ref, smooth, fea, total) with the weights of the
-    last attempt; ``min_clearance``: smallest EDF distance on the checked span, m."""
+    last attempt; ``min_clearance``: smallest EDF distance on the checked span, m (of the
+    returned trajectory); ``fallback``: for an ``infeasible`` status, whether
+    ``trajectory`` is a best-effort replacement the caller should fly (it is clearer than
+    the input, ``prior_clearance`` m on the same span) or the unchanged input."""
 
     status: ReplanStatus
     trajectory: UniformBSpline
@@ -165,10 +182,17 @@ class ReplanResult:
     t_guidance: float | None
     t_end: float
     message: str = ""
+    fallback: Fallback = Fallback.NONE
+    prior_clearance: float = math.nan
 
     @property
     def ok(self) -> bool:
         return self.status is ReplanStatus.OK
+
+    @property
+    def applies(self) -> bool:
+        """Whether ``trajectory`` replaces the current one: an ok result or a fallback."""
+        return self.status is ReplanStatus.OK or self.fallback is not Fallback.NONE
 
 
 # --------------------------------------------------------------------------- compiled kernels
@@ -925,6 +949,7 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     segment = (plan.a, plan.b)
     problem = _build_problem(traj, reference, plan, mode, guidance, config, weights)
     hint = guidance if (mode is Mode.HTP and guidance is not None) else None
+    best = None   # (clearance, trajectory, costs) of the clearest failed attempt
     for attempt in range(config.max_retries + 1):
         attempts = attempt + 1
         t0 = time.perf_counter()
@@ -938,14 +963,30 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
         if clearance >= config.epsilon:
             status = ReplanStatus.OK
             break
+        if best is None or clearance > best[0]:
+            best = (clearance, candidate, costs)
         # only the collision weight changes between attempts: the problem's matrices stay
         weights = CostWeights(**{**weights.__dict__, "col": weights.col * config.retry_col_factor})
         box *= config.retry_box_factor
     t_s, t_hg, t_e = plan.t_s, plan.t_hg, plan.t_e
-    message = "" if status is ReplanStatus.OK else (
-        f"no collision-free span after {attempts} attempts (clearance {clearance:.3f} m < epsilon {config.epsilon} m)")
-    return ReplanResult(status=status, trajectory=candidate if status is ReplanStatus.OK else traj,
-                        segment=segment, iterations=iterations, evaluations=evaluations,
-                        opt_ms=(time.perf_counter() - t_wall) * 1e3, solve_ms=solve_s * 1e3, costs=costs,
-                        attempts=attempts, min_clearance=clearance, t_start=t_s, t_guidance=t_hg, t_end=t_e,
-                        message=message)
+    fallback = Fallback.NONE
+    prior = math.nan
+    out = candidate
+    if status is ReplanStatus.OK:
+        message = ""
+    else:
+        prior = _min_clearance(traj, edf, plan, config.check_spacing, config.epsilon)
+        clearance, out, costs = best
+        message = (f"no collision-free span after {attempts} attempts (clearance {clearance:.3f} m < epsilon "
+                   f"{config.epsilon} m; current trajectory {prior:.3f} m)")
+        if config.fallback and clearance >= prior + config.fallback_gain:
+            fallback = Fallback.BEST_EFFORT
+            message += ": fallback best_effort, the clearest attempt replaces it"
+        else:
+            out, clearance = traj, prior
+            message += ": fallback none, no attempt clears it better; the current trajectory stays"
+    return ReplanResult(status=status, trajectory=out, segment=segment, iterations=iterations,
+                        evaluations=evaluations, opt_ms=(time.perf_counter() - t_wall) * 1e3,
+                        solve_ms=solve_s * 1e3, costs=costs, attempts=attempts, min_clearance=clearance,
+                        t_start=t_s, t_guidance=t_hg, t_end=t_e, message=message, fallback=fallback,
+                        prior_clearance=prior)

@@ -7,7 +7,7 @@ import pytest
 from common.edf import TiledEdf
 from common.reference import build_reference
 from common.scenario import load_scenario
-from services.planner.optimizer import (Algorithm, Mode, ReplanConfig, ReplanStatus, _build_problem, _FieldQuery,
+from services.planner.optimizer import (Algorithm, Fallback, Mode, ReplanConfig, ReplanStatus, _build_problem, _FieldQuery,
                                         _Objective, _plan_horizon, replan)
 
 EPS = 0.25
@@ -229,3 +229,43 @@ def test_config_validation():
     with pytest.raises(ValueError):
         ReplanConfig(algorithm="newton")
     assert ReplanConfig(algorithm="lbfgs").algorithm is Algorithm.LBFGS
+
+
+# --------------------------------------------------------------- infeasible: fallback
+
+
+def _fine_course():
+    sc = load_scenario("short_course_changed")
+    ref = build_reference(sc).refine(4)
+    pole = sc.obstacles[0]
+    edf = pole_field(pole.center[:2], pole.radius, pole.center - [3.0, 3.0, 2.5], pole.center + [3.0, 3.0, 1.5])
+    t = np.linspace(ref.t0, ref.t_end, 20001)
+    t_pole = float(t[np.argmin(np.linalg.norm(ref(t)[:, :2] - pole.center[:2], axis=1))])
+    return ref, edf, t_pole
+
+
+def _clearance(traj, edf, t_a, t_b):
+    return float(edf.query(traj(np.linspace(t_a, t_b, 4000)))[0].min())
+
+
+def test_too_late_to_clear_the_pole_flies_the_clearest_attempt():
+    ref, edf, t_pole = _fine_course()
+    # 0.65 s before the pole: the rigid start leaves too little time to clear epsilon
+    cfg = ReplanConfig(max_free=14, max_retries=1)
+    res = replan(ref, ref, edf, t_pole - 0.65, "non_hg", None, cfg)
+    assert res.status is ReplanStatus.INFEASIBLE
+    assert res.fallback is Fallback.BEST_EFFORT and res.applies
+    assert res.trajectory is not ref and "best_effort" in res.message
+    before, after = _clearance(ref, edf, t_pole - 1, t_pole + 1), _clearance(res.trajectory, edf, t_pole - 1, t_pole + 1)
+    assert after >= before + cfg.fallback_gain - 1e-3
+    assert res.min_clearance > res.prior_clearance
+    # the fallback equals the current trajectory up to the replan's start (continuity)
+    t = np.linspace(ref.t0, res.t_start, 200)
+    np.testing.assert_allclose(res.trajectory(t), ref(t), atol=1e-9)
+
+
+def test_without_fallback_the_input_stays():
+    ref, edf, t_pole = _fine_course()
+    res = replan(ref, ref, edf, t_pole - 0.45, "non_hg", None, ReplanConfig(max_free=14, max_retries=1, fallback=False))
+    assert res.status is ReplanStatus.INFEASIBLE and res.fallback is Fallback.NONE
+    assert res.trajectory is ref and not res.applies
