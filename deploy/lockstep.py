@@ -281,7 +281,7 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
         delay = _delay_s(config, opt_ms) if ran else 0.0
         busy_until = t + delay
         applied = None
-        if status == "ok":
+        if status == "ok" or getattr(result, "applies", False):   # ok, or the planner's fallback
             applied = t + delay
             sim.set_trajectory(result.trajectory, t_apply=applied)
             flight.latency("replan_to_applied", delay * 1e3)

@@ -229,7 +229,8 @@ class PlannerNode:
         result = outcome
         traj_seq = self._record(outcome, "guidance", req.seq, req.stamp_ns, req.guidance)
         reply = msgs.ReplanReply(seq=req.seq, status=msgs.ReplanStatus(_status(result)),
-                                 trajectory=result.trajectory if _status(result) == "ok" else None,
+                                 trajectory=result.trajectory if getattr(result, "applies", _status(result) == "ok")
+                                 else None,
                                  segment=tuple(int(i) for i in result.segment) if result.segment is not None else None,
                                  iterations=int(result.iterations), evaluations=int(result.evaluations),
                                  opt_ms=float(result.opt_ms), costs=_finite(result.costs),
@@ -243,7 +244,7 @@ class PlannerNode:
         """Publish the new trajectory (if any) and the replan's log entry."""
         status = _status(result)
         traj_seq = None
-        if status == "ok":
+        if status == "ok" or getattr(result, "applies", False):   # ok, or the core's fallback
             traj_seq = self.publish_trajectory(msgs.TrajectoryReason(reason), request_seq, trigger_ns)
         self.metrics.count(f"replans_{reason}_{status}")
         self.pub_log.send(msgs.PlannerLog(
