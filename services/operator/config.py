@@ -53,10 +53,26 @@ class PilotConfig:
     obstacle_in_way_frac: float = 0.08   # of the image width: this thick and ahead, it blocks a hidden gate
     obstacle_gap_widths: float = 1.0     # gap kept from a near obstacle, in its apparent thicknesses
     center_band_frac: float = 0.25   # of the image width: half-width of the "way ahead" band
+    # A fresh user clicks clearly beside an obstacle: the guidance point (the click ray cut at
+    # speed x t_pred, GuidanceConfig) should clear the obstacle's surface by this much.
+    obstacle_clearance_m: float = 1.0   # m, wanted clearance of the guidance point from an obstacle
+    expected_t_pred_s: float = 1.0      # s, how far ahead the person expects the point (GuidanceConfig.t_pred)
+    expected_min_depth_m: float = 2.5   # m, and its floor (GuidanceConfig.min_depth)
+    # The obstacle's distance is judged from its apparent width and a typical size (a pole):
+    # D ~ fx x width / thickness_px; the click then also clears it by obstacle_clearance_m at D.
+    typical_obstacle_width_m: float = 0.6  # m
+    obstacle_passing_s: float = 0.5     # s: an obstacle judged nearer than speed x this is being passed --
+    #                                     too late for a click to help; the person no longer clicks beside it
+    look_ahead_gate_frac: float = 0.6   # of the image width: a gate this wide is about to be passed;
+    #                                     attention moves on to the next one (0 = wait for the referee)
     drop_stale_clicks: bool = True   # a click still pending for a gate just passed is withdrawn
     #                                  (the person sees the gate is behind; they do not click through it)
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.typical_obstacle_width_m) and self.typical_obstacle_width_m > 0):
+            raise ValueError(f"typical_obstacle_width_m must be > 0 m, got {self.typical_obstacle_width_m!r}")
+        if not (math.isfinite(self.expected_t_pred_s) and self.expected_t_pred_s > 0):
+            raise ValueError(f"expected_t_pred_s must be > 0 s, got {self.expected_t_pred_s!r}")
         _check_range("reaction_delay_s", *self.reaction_delay_s, positive=False)
         if self.reaction_delay_s[0] < 0:
             raise ValueError(f"reaction_delay_s must be >= 0, got {self.reaction_delay_s!r}")
@@ -66,7 +82,8 @@ class PilotConfig:
         if self.min_gate_pixels < 1 or self.min_opening_pixels < 1:
             raise ValueError("min_gate_pixels and min_opening_pixels must be >= 1")
         for name in ("clearance_frac", "near_obstacle_frac", "obstacle_in_way_frac", "obstacle_gap_widths",
-                     "center_band_frac"):
+                     "center_band_frac", "obstacle_clearance_m", "expected_min_depth_m", "obstacle_passing_s",
+                     "look_ahead_gate_frac"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be >= 0, got {value!r}")

@@ -108,29 +108,42 @@ def _near_obstacles(ids: np.ndarray, config: PilotConfig) -> list[_Blob]:
     return out
 
 
-def _blocking(blobs: list[_Blob], row: float, col: float, config: PilotConfig) -> _Blob | None:
+def _gap(blob: _Blob, config: PilotConfig, min_gap_px: float) -> float:
+    """The gap (px) a person keeps from a near obstacle's edge: ``obstacle_gap_widths`` x
+    its apparent thickness, and at least ``min_gap_px`` (the angle at which the guidance
+    point, cut at its expected depth, clears the obstacle by ``obstacle_clearance_m``) and
+    the angle at which the click ray clears it by that much at the obstacle's own distance,
+    judged from its apparent thickness and a typical size: ``D = fx w / T`` px, so the gap
+    is ``fx c / D = c T / w`` px (c the clearance, w ``typical_obstacle_width_m``)."""
+    at_obstacle = config.obstacle_clearance_m * blob.thickness / config.typical_obstacle_width_m
+    return max(config.obstacle_gap_widths * blob.thickness, float(min_gap_px), at_obstacle)
+
+
+def _blocking(blobs: list[_Blob], row: float, col: float, config: PilotConfig,
+              min_gap_px: float = 0.0) -> _Blob | None:
     """The near obstacle closest to the aim (row, col) px if it comes within its gap
-    (``obstacle_gap_widths`` x its thickness) of the aim; None if the way is clear."""
+    (:func:`_gap`) of the aim; None if the way is clear."""
     r, c = int(round(row)), int(round(col))
     best, best_excess = None, 0.0
     for blob in blobs:
         rows, cols = np.nonzero(blob.mask)
         dist = float(np.sqrt(np.min((rows - r) ** 2 + (cols - c) ** 2)))
-        excess = config.obstacle_gap_widths * blob.thickness - dist
+        excess = _gap(blob, config, min_gap_px) - dist
         if excess > best_excess:
             best, best_excess = blob, excess
     return best
 
 
 def _beside(blob: _Blob, row: float, col: float, prefer: tuple[float, float] | None,
-            config: PilotConfig, side: int | None = None) -> AimPoint | None:
+            config: PilotConfig, side: int | None = None, min_gap_px: float = 0.0,
+            allow_clip: bool = True) -> AimPoint | None:
     """A click in free space beside an obstacle: from the point of the obstacle's image
     axis nearest the aim (``row``, ``col`` px), sideways (perpendicular to that axis, so
     horizontally in the world for a pole, whatever the camera's roll) by half its
-    thickness plus ``obstacle_gap_widths`` thicknesses.  The side of ``prefer`` (x, y px)
+    thickness plus its gap (:func:`_gap`).  The side of ``prefer`` (x, y px)
     when given, else the side with more room in the image; ``side`` (-1 left, +1 right in
     the image), when given, wins over both: a person who chose a side keeps it.  None if
-    both fall outside."""
+    both fall outside (``allow_clip``: a point a little outside may be moved into the view)."""
     h, w = blob.mask.shape
     ys, xs = np.nonzero(blob.mask)
     pts = np.stack([xs, ys], axis=1).astype(float)
@@ -140,7 +153,8 @@ def _beside(blob: _Blob, row: float, col: float, prefer: tuple[float, float] | N
     axis = evecs[:, 1] if evals[1] > 1.5 * evals[0] else np.array([0.0, 1.0])   # blob's long axis
     normal = np.array([-axis[1], axis[0]])
     foot = mean + ((np.array([col, row]) - mean) @ axis) * axis
-    reach = 0.5 * blob.thickness + config.obstacle_gap_widths * blob.thickness
+    gap = _gap(blob, config, min_gap_px)
+    reach = 0.5 * blob.thickness + gap
     # the obstacle's extent across its axis at the foot may exceed the thickness (a box seen
     # from its corner): measure it on the pixels near the foot
     near = np.abs((pts - foot) @ axis) <= max(2.0, 0.5 * blob.thickness)
@@ -164,7 +178,7 @@ def _beside(blob: _Blob, row: float, col: float, prefer: tuple[float, float] | N
         gap) and still clears the obstacle by a quarter thickness; else None (a click in
         a corner of the view, beside an obstacle the drone is flying past, means nothing)."""
         q = np.clip(p, [0.0, 0.0], [w - 1.0, h - 1.0])
-        if np.linalg.norm(q - p) > 0.5 * config.obstacle_gap_widths * blob.thickness:
+        if np.linalg.norm(q - p) > 0.5 * gap:
             return None
         if np.sqrt(np.min((pts[:, 0] - q[0]) ** 2 + (pts[:, 1] - q[1]) ** 2)) >= 0.25 * blob.thickness:
             return q
@@ -174,6 +188,8 @@ def _beside(blob: _Blob, row: float, col: float, prefer: tuple[float, float] | N
     # either full gap first, then as far out as the image allows.
     tries = [order[0], clipped(order[0]), order[1], clipped(order[1])] if side else \
         [order[0], order[1], clipped(order[0]), clipped(order[1])]
+    if not allow_clip:
+        tries = [order[0], order[1]] if not side else [order[0]]
     for p in tries:
         if p is not None and 0.0 <= p[0] <= w - 1 and 0.0 <= p[1] <= h - 1:
             return aim(p)
@@ -197,7 +213,8 @@ def _cut_gate_centre(r0: int, r1: int, c0: int, c1: int, h: int, w: int) -> tupl
 
 
 def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
-             last_gate_x: float | None = None, avoid_side: int | None = None) -> AimPoint | None:
+             last_gate_x: float | None = None, avoid_side: int | None = None,
+             min_gap_px: float = 0.0, max_thickness_px: float = math.inf) -> AimPoint | None:
     """Where a person aims for gate ``gate`` on a frame of object ids (H, W) int.
 
     The opening is the hole inside the bounding box of the gate's pixels: the region the
@@ -209,7 +226,11 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
     the image border is aimed at its estimated centre, clipped to the image.  A gate not
     seen gives a click only when a near obstacle fills the way ahead (beside it, on the
     side the gate was last seen).  ``avoid_side`` (-1 / +1: left / right in the image)
-    keeps the side chosen for an earlier avoiding click.  None: nothing worth a click.
+    keeps the side chosen for an earlier avoiding click.  ``min_gap_px``: the least gap
+    kept from a near obstacle's edge (see :meth:`SyntheticPilot.min_gap_px`);
+    ``max_thickness_px``: obstacles that look thicker are being passed and are ignored
+    (see :meth:`SyntheticPilot.passing_thickness_px`).  None:
+    nothing worth a click.
     """
     ids = np.asarray(ids)
     if ids.ndim != 2:
@@ -217,7 +238,7 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
     h, w = ids.shape
     gate_mask = ids == GATE_ID_BASE + gate
     obstacle = ids >= OBSTACLE_ID_BASE
-    blobs = _near_obstacles(ids, config)
+    blobs = [b for b in _near_obstacles(ids, config) if b.thickness <= max_thickness_px]
     if int(gate_mask.sum()) < config.min_gate_pixels:
         # Gate not seen: only an obstacle filling the way ahead is worth a click.
         centre_band = [b for b in blobs
@@ -227,7 +248,7 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
             return None
         blob = max(centre_band, key=lambda b: b.thickness)
         prefer = None if last_gate_x is None else (last_gate_x, 0.5 * (h - 1))
-        return _beside(blob, 0.5 * (h - 1), 0.5 * (w - 1), prefer, config, avoid_side)
+        return _beside(blob, 0.5 * (h - 1), 0.5 * (w - 1), prefer, config, avoid_side, min_gap_px)
 
     rows, cols = np.nonzero(gate_mask)
     r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
@@ -246,9 +267,9 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
             return None            # the opening is hidden behind the bars (seen edge-on): wait
         else:
             x, y = bbox_centre
-        blob = _blocking(blobs, y, x, config)
+        blob = _blocking(blobs, y, x, config, min_gap_px)
         if blob is not None:
-            return _beside(blob, y, x, (x, y), config, avoid_side)
+            return _beside(blob, y, x, (x, y), config, avoid_side, min_gap_px)
         return AimPoint(x, y, ClickIntent.GATE)
 
     orow, ocol = np.nonzero(opening)
@@ -261,13 +282,13 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
     gap_ratio = np.full(vrow.shape, np.inf)    # min over near obstacles of distance / wanted gap
     for blob in blobs:
         d = ndimage.distance_transform_edt(~blob.mask)[vrow + r0, vcol + c0]
-        gap_ratio = np.minimum(gap_ratio, d / (config.obstacle_gap_widths * blob.thickness))
+        gap_ratio = np.minimum(gap_ratio, d / max(_gap(blob, config, min_gap_px), 1e-9))
     clear = ok & (gap_ratio >= 1.0)
     if not clear.any():
         # A near obstacle stands in the way of every open part of the gate: go beside it.
         cy, cx = centre[1] + r0, centre[0] + c0
-        blob = _blocking(blobs, cy, cx, config)
-        beside = None if blob is None else _beside(blob, cy, cx, (cx, cy), config, avoid_side)
+        blob = _blocking(blobs, cy, cx, config, min_gap_px)
+        beside = None if blob is None else _beside(blob, cy, cx, (cx, cy), config, avoid_side, min_gap_px)
         if beside is not None:
             return beside
         k = int(np.argmax(np.where(ok, gap_ratio, -np.inf)))          # the least bad open pixel
@@ -307,6 +328,8 @@ class SyntheticPilot:
         self._seq = 0
         self._last_gate_x: float | None = None   # px, where the next gate was last seen
         self._avoid_side: int | None = None      # the side chosen around an obstacle for this gate
+        self._last_view: tuple[float, np.ndarray] | None = None   # (t s, camera position m) of the last frame
+        self.speed: float | None = None          # m/s, the speed the person perceives (from the frames)
 
     # -- what the pilot learns ---------------------------------------------------------
     def on_event(self, event) -> None:
@@ -325,11 +348,10 @@ class SyntheticPilot:
             self.next_gate = gate
             self._last_gate_x = None
             self._avoid_side = None
+            # the person looks for the new next gate at once (a decision for it is due now)
+            self._next_decision = -math.inf
             if self.config.drop_stale_clicks:
-                before = len(self._pending)
                 self._pending = [c for c in self._pending if c.gate is None or c.gate >= gate]
-                if len(self._pending) < before:
-                    self._next_decision = -math.inf   # look again at once for the new next gate
         if self.n_gates is not None and self.next_gate >= self.n_gates:
             self.finished = True
 
@@ -338,12 +360,70 @@ class SyntheticPilot:
         """Look at an FPV frame (``t``, ``seq``, ``object_ids`` (H, W)) at sim time ``t``
         (default: the frame's time); maybe decide a click; return the clicks due by ``t``."""
         t = float(frame.t if t is None else t)
+        self._perceive_motion(frame)
+        if not self.finished and self._being_passed(frame.object_ids):
+            self.set_next_gate(self.next_gate + 1)
         if not self.finished and t >= self._next_decision:
-            aim = gate_aim(frame.object_ids, self.next_gate, self.config, self._last_gate_x, self._avoid_side)
+            aim = gate_aim(frame.object_ids, self.next_gate, self.config, self._last_gate_x, self._avoid_side,
+                           self.min_gap_px(frame), self.passing_thickness_px(frame))
             if aim is not None:
                 self._decide(frame, aim)
                 self._next_decision = t + 1.0 / self._rng.uniform(*self.config.click_rate_hz)
         return self.poll(t)
+
+    def _being_passed(self, ids) -> bool:
+        """Whether the next gate is about to be passed: its frame spans at least
+        ``look_ahead_gate_frac`` of the image width.  A person then already looks past it
+        for the following gate (and what stands in the way there); the last gate is kept."""
+        frac = self.config.look_ahead_gate_frac
+        if frac <= 0 or (self.n_gates is not None and self.next_gate >= self.n_gates - 1):
+            return False
+        cols = np.flatnonzero((np.asarray(ids) == GATE_ID_BASE + self.next_gate).any(axis=0))
+        return cols.size > 0 and (cols[-1] - cols[0] + 1) >= frac * np.shape(ids)[1]
+
+    def _perceive_motion(self, frame) -> None:
+        """The speed a person watching the frames perceives: camera travel between the last
+        two frames (smoothed).  Frames without a pose or time leave it unchanged."""
+        try:
+            from services.operator.guidance import pose_arrays
+
+            p, _ = pose_arrays(frame.pose)
+            t = float(frame.t)
+        except (AttributeError, TypeError, ValueError):
+            return
+        if self._last_view is not None and t > self._last_view[0]:
+            v = float(np.linalg.norm(p - self._last_view[1]) / (t - self._last_view[0]))
+            self.speed = v if self.speed is None else 0.5 * (self.speed + v)
+        self._last_view = (t, p)
+
+    @staticmethod
+    def _fx(frame) -> float:
+        try:
+            return float(frame.camera.K[0])
+        except (AttributeError, TypeError, IndexError):
+            return 0.5 * float(np.shape(frame.object_ids)[1])   # 90 deg field of view
+
+    def passing_thickness_px(self, frame) -> float:
+        """Apparent thickness (px) above which an obstacle is judged nearer than speed x
+        ``obstacle_passing_s`` (distance from a typical width: fx w / T): it is being passed
+        and a click beside it would land too late.  inf while the speed is unknown."""
+        c = self.config
+        if not self.speed or c.obstacle_passing_s <= 0:
+            return math.inf
+        return self._fx(frame) * c.typical_obstacle_width_m / (self.speed * c.obstacle_passing_s)
+
+    def min_gap_px(self, frame) -> float:
+        """Least gap (px) from a near obstacle's edge to a click beside it: the angle at which
+        a point at the expected guidance depth ``R = max(speed x t_pred, min_depth)`` lies
+        ``obstacle_clearance_m`` beside the obstacle's edge, ``fx * clearance / R`` (fx from
+        the frame's camera, else a 90 deg field of view).  A person aims further out the
+        nearer the guidance point will land, i.e. the slower the drone."""
+        c = self.config
+        if c.obstacle_clearance_m <= 0:
+            return 0.0
+        fx = self._fx(frame)
+        depth = max((self.speed or 0.0) * c.expected_t_pred_s, c.expected_min_depth_m, 1e-3)
+        return fx * c.obstacle_clearance_m / depth
 
     def _decide(self, frame, aim: AimPoint) -> None:
         h, w = np.shape(frame.object_ids)
