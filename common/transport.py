@@ -655,14 +655,10 @@ class MetricsReporter:
             self._applied.append((int(trajectory_seq), float(t)))
 
     def flush(self) -> None:
-        bus_stats = self.bus.stats.snapshot()
         with self._lock:
             lat, self._latency = self._latency, {}
             applied, self._applied = self._applied, []
             counters = dict(self.counters)
-            # what the bus rejected (bad payloads) and handler failures, per stream
-            counters.update({f"rejected/{k}": v for k, v in bus_stats["decode_errors"].items()})
-            counters.update({f"errors/{k}": v for k, v in bus_stats["handler_errors"].items()})
             seq = self._seq
             self._seq += 1
         # What the bus rejected, per stream label, so that status and reports show it too
