@@ -280,10 +280,18 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
     want = config.clearance_frac * math.sqrt(opening.sum())
     ok = room >= min(want, room.max())
     gap_ratio = np.full(vrow.shape, np.inf)    # min over near obstacles of distance / wanted gap
+    base_ratio = np.full(vrow.shape, np.inf)   # the same for the gap of obstacle_gap_widths thicknesses
     for blob in blobs:
         d = ndimage.distance_transform_edt(~blob.mask)[vrow + r0, vcol + c0]
         gap_ratio = np.minimum(gap_ratio, d / max(_gap(blob, config, min_gap_px), 1e-9))
+        base_ratio = np.minimum(base_ratio, d / max(config.obstacle_gap_widths * blob.thickness, 1e-9))
     clear = ok & (gap_ratio >= 1.0)
+    if not clear.any() and (ok & (base_ratio >= 1.0)).any():
+        # No part of the opening keeps the full gap, but some keeps the basic one: a person
+        # aims at the part of the opening farthest from the obstacle, not beside it (which
+        # would lead the drone away from the gate).
+        k = int(np.argmax(np.where(ok & (base_ratio >= 1.0), gap_ratio, -np.inf)))
+        return AimPoint(float(vcol[k] + c0), float(vrow[k] + r0), ClickIntent.AVOID)
     if not clear.any():
         # A near obstacle stands in the way of every open part of the gate: go beside it.
         cy, cx = centre[1] + r0, centre[0] + c0

@@ -227,7 +227,8 @@ class PlannerCore:
 
     def check_obstacle(self, t_now: float | None = None) -> bool:
         """Whether the upcoming trajectory within ``sensing_range`` m of path from ``t_now``
-        (default: the latest state's time) comes closer than epsilon to an obstacle."""
+        (default: the latest state's time) comes closer than epsilon + check_margin (the
+        optimizer's hard check) to an obstacle."""
         edf = self._edf
         if not _has_map(edf):
             return False
@@ -242,7 +243,7 @@ class PlannerCore:
         t_far = float(t[min(int(np.searchsorted(length, self.config.sensing_range)), t.size - 1)])
         n = int(math.ceil(self.config.sensing_range / self.config.check_spacing)) + 1
         d, _ = edf.query(traj(np.linspace(t_now, t_far, n)))
-        return bool(np.min(d) < self.config.replan.epsilon)
+        return bool(np.min(d) < self.config.replan.epsilon + self.config.replan.check_margin)
 
     def auto_replan(self, t_now: float | None = None) -> ReplanOutcome | None:
         """Replan if :meth:`check_obstacle` fires (at most every ``auto_replan_interval_s``).

@@ -21,9 +21,12 @@ may take effect from time ``t_now`` (the caller adds the expected optimization l
   *feasible domain* of paper VI-E);  ``L_hg`` acts at ``t_hg``, ``L_ref`` at the horizon's
   end ``t_e`` (the Greville time of control point ``b``);
 * checks the new span against the distance field at ``check_spacing`` m; a sample
-  closer than ``epsilon`` triggers a retry (collision weight x ``retry_col_factor``, box
-  x ``retry_box_factor``), at most ``max_retries`` times; then the status is
-  ``infeasible`` and the returned trajectory is the *unchanged* input.
+  closer than ``epsilon + check_margin`` triggers a retry (collision weight x
+  ``retry_col_factor``, box x ``retry_box_factor``), at most ``max_retries`` times; then
+  the status is ``infeasible`` and the returned trajectory is the clearest attempt if it
+  clears the obstacle strictly better than the input (``fallback = best_effort``: the
+  caller flies it -- a trajectory known to collide is never kept when a clearer one
+  exists), else the *unchanged* input (``fallback = none``).
 
 Why guidance converges faster (paper VI-E) and how the comparison is kept honest
 --------------------------------------------------------------------------------
@@ -111,8 +114,12 @@ class ReplanConfig:
 
     weights: CostWeights = field(default_factory=CostWeights)
     epsilon: float = 0.25            # m, safety threshold of the collision check (paper VI-A)
-    epsilon_margin: float = 0.10     # m added to epsilon inside the cost: the penalty's optimum
-    #                                  sits slightly inside its threshold, the check must not
+    check_margin: float = 0.10       # m added to epsilon by the hard post-check (and the planner's
+    #                                  obstacle check): the vehicle (radius 0.2 m) tracks its
+    #                                  trajectory to a few cm, and epsilon 0.25 m alone left 5 cm --
+    #                                  flights grazed gates at 0.18-0.19 m (BENCHMARKS.md, "Flights")
+    epsilon_margin: float = 0.20     # m added to epsilon inside the cost: the penalty's optimum
+    #                                  sits slightly inside its threshold, the check's must not
     max_speed: float = 10.0          # m/s, vehicle limit
     max_accel: float = 10.0          # m/s^2, vehicle limit
     feasibility_fraction: float = 0.9  # L_fea acts beyond this fraction of the limits (paper V-C-4)
@@ -150,6 +157,8 @@ class ReplanConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"ReplanConfig.{name} must be a positive number, got {v!r}")
+        if not (0 <= self.check_margin <= self.epsilon_margin):
+            raise ValueError(f"ReplanConfig.check_margin must be in [0, epsilon_margin] m, got {self.check_margin!r}")
         if not (0 <= self.epsilon_margin < 1.0):
             raise ValueError(f"ReplanConfig.epsilon_margin must be in [0, 1) m, got {self.epsilon_margin!r}")
         if not (1 <= self.min_free <= self.max_free):
@@ -950,6 +959,7 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     problem = _build_problem(traj, reference, plan, mode, guidance, config, weights)
     hint = guidance if (mode is Mode.HTP and guidance is not None) else None
     best = None   # (clearance, trajectory, costs) of the clearest failed attempt
+    threshold = config.epsilon + config.check_margin   # m, the hard check
     for attempt in range(config.max_retries + 1):
         attempts = attempt + 1
         t0 = time.perf_counter()
@@ -959,8 +969,8 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
         iterations += obj.iterations
         evaluations += obj.evaluations
         candidate = traj.replace_ctrl(plan.a, x)
-        clearance = _min_clearance(candidate, edf, plan, config.check_spacing, config.epsilon)
-        if clearance >= config.epsilon:
+        clearance = _min_clearance(candidate, edf, plan, config.check_spacing, threshold)
+        if clearance >= threshold:
             status = ReplanStatus.OK
             break
         if best is None or clearance > best[0]:
@@ -975,10 +985,10 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     if status is ReplanStatus.OK:
         message = ""
     else:
-        prior = _min_clearance(traj, edf, plan, config.check_spacing, config.epsilon)
+        prior = _min_clearance(traj, edf, plan, config.check_spacing, threshold)
         clearance, out, costs = best
         message = (f"no collision-free span after {attempts} attempts (clearance {clearance:.3f} m < epsilon "
-                   f"{config.epsilon} m; current trajectory {prior:.3f} m)")
+                   f"{config.epsilon} m + margin {config.check_margin} m; current trajectory {prior:.3f} m)")
         if config.fallback and clearance >= prior + config.fallback_gain:
             fallback = Fallback.BEST_EFFORT
             message += ": fallback best_effort, the clearest attempt replaces it"
