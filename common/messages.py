@@ -941,6 +941,33 @@ class PlannerLog(Message):
                    guidance=None if g is None else _vec(g, f"{w}.guidance", 3), stamp_ns=_stamp(d, w))
 
 
+class CommandName(str, Enum):
+    START = "start"
+    PAUSE = "pause"
+
+
+@dataclass(frozen=True, eq=False)
+class Command(Message):
+    """A mission command from the operator (key ``operator/command``, additive to the
+    contract): ``start`` runs the sim clock, ``pause`` holds it (the vehicle freezes)."""
+
+    KEY: ClassVar[str] = "operator/command"
+    t: float
+    seq: int
+    name: CommandName
+    stamp_ns: int = 0
+
+    def to_wire(self) -> dict:
+        return {"t": float(self.t), "stamp_ns": int(self.stamp_ns), "seq": int(self.seq),
+                "name": CommandName(self.name).value}
+
+    @classmethod
+    def from_wire(cls, d: dict, limits: Limits) -> "Command":
+        w = "command"
+        name = CommandName(_as_str(_get(d, "name", w), f"{w}.name", {c.value for c in CommandName}))
+        return cls(t=_time(d, w, limits), seq=_seq(d, w), name=name, stamp_ns=_stamp(d, w))
+
+
 # Keys under which the operator republishes what it asked and what came back, so that a
 # recording of htp/<ns>/** holds the replan requests (for `htp replay --offline`).
 OPERATOR_REQUEST_KEY = "operator/request"
@@ -953,7 +980,7 @@ OPERATOR_REPLY_KEY = "operator/reply"
 M = TypeVar("M", bound=Message)
 
 STREAM_TYPES: tuple[type[Message], ...] = (State, DepthCloud, FpvFrame, Event, EdfTile, Click, Guidance, TrajectoryMsg,
-                                           Metrics, PlannerLog)
+                                           Metrics, PlannerLog, Command)
 
 
 def encode(msg: Message, stamp_ns: int | None = None) -> bytes:

@@ -218,7 +218,9 @@ def run(args) -> int:
     specs = service_specs(scenario=args.scenario, mode=args.mode, pilot=args.pilot, seed=args.seed,
                           total_time=args.total_time, rtf=args.rtf, router_listen=[args.router],
                           connect=[args.router], ns=args.ns, console_port=args.console_port,
-                          max_restarts=args.max_restarts)
+                          max_restarts=args.max_restarts,
+                          # a person flies: the sim clock waits for the page's start button
+                          sim_extra=["--wait-start"] if args.pilot == "console" else [])
     for spec in specs:
         group.start(spec)
     print(f"htp up: logs in {args.logs}/ (router, mapper, planner, operator, sim)", flush=True)
@@ -235,6 +237,8 @@ def run(args) -> int:
             print("htp up: all services alive", flush=True)
         if args.pilot == "console":
             print(f"htp up: console at {_console_url(group, args.console_port)}", flush=True)
+            print("htp up: the mission starts from the page (Start button or S); the sim clock waits until then",
+                  flush=True)
         print("htp up: Ctrl-C stops everything", flush=True)
         while not shutdown.wait(0.5):
             gone = group.poll()

@@ -5,7 +5,9 @@ Subscribes ``sim/fpv``, ``sim/state`` and ``sim/event``.  A pilot clicks: ``synt
 clicks of a recorded session, re-issued at their sim times), ``console`` (the browser
 console; its URL is logged and printed) or ``none``.  Each click becomes guidance through
 the core; the node publishes ``operator/click`` and ``operator/guidance``, sends the replan
-request as a get on ``planner/replan`` (non-blocking) and records the reply.  For recording,
+request as a get on ``planner/replan`` (non-blocking) and records the reply.  The console's
+start / pause buttons become :class:`common.messages.Command` on ``operator/command`` (the
+sim holds or releases its clock).  For recording,
 each request and reply is republished on ``operator/request`` / ``operator/reply``.  In
 ``non_hg`` mode the baseline ignores the person: clicks and guidance are published for
 comparison, but no request is sent (``--query-non-hg`` sends guidance-free requests).
@@ -221,6 +223,9 @@ def run(args, shutdown: Shutdown | None = None) -> int:
         pub_guid = bus.publisher(msgs.Guidance, reliable_block=True)
         pub_req = bus.publisher(bus.keys.operator_request, label="operator/request", reliable_block=True)
         pub_rep = bus.publisher(bus.keys.operator_reply, label="operator/reply", reliable_block=True)
+        pub_cmd = bus.publisher(msgs.Command, reliable_block=True)
+        command_seq = [0]
+        command_lock = threading.Lock()
         fpv, state = _Latest(), _Latest()
         events: queue.Queue = queue.Queue()
         console_clicks: queue.Queue = queue.Queue()
@@ -253,8 +258,19 @@ def run(args, shutdown: Shutdown | None = None) -> int:
             def on_console_click(u, v, frame_seq):
                 console_clicks.put((float(u), float(v), None if frame_seq is None else int(frame_seq)))
 
+            def on_console_command(name):
+                latest_state, _ = state.get()
+                with command_lock:
+                    seq, command_seq[0] = command_seq[0], command_seq[0] + 1
+                pub_cmd.send(msgs.Command(t=0.0 if latest_state is None else latest_state.t, seq=seq,
+                                          name=msgs.CommandName(name)))
+                metrics.count(f"commands/{name}")
+                if feed is not None:   # start: "running" again once the sim clock moves
+                    feed.set_mission("paused" if name == "pause" else None)
+                log.info("console command: %s (seq %d)", name, seq)
+
             console = ConsoleServer(args.console_bind, args.console_port, on_click=on_console_click,
-                                    on_command=lambda name: log.info("console command: %s", name),
+                                    on_command=on_console_command,
                                     token=args.console_token).start()
             print(f"htp operator console: {console.url}", flush=True)
             from services.operator.console.feed import ConsoleFeed

@@ -8,6 +8,12 @@ services named by ``--wait-for`` are up), then runs at ``--rtf`` sim seconds per
 bounds) it stops stepping and stays up until SIGINT/SIGTERM (or exits with
 ``--exit-on-finish``).
 
+Start / pause: ``operator/command`` messages (:class:`common.messages.Command`) hold and
+release the clock.  While paused the sim takes no physics steps (the clock and the vehicle
+freeze; new trajectories wait in the inbox) but keeps publishing the frozen state and the
+last FPV frame, both at the FPV rate, so the console still shows the view.  With
+``--wait-start`` the clock is held from the start until a ``start`` command arrives.
+
 Latency measured here: ``replan_to_applied`` (ms) = wall time the vehicle took a trajectory
 over - the trajectory's ``trigger_stamp_ns`` (the replan request or obstacle tile that caused it).
 """
@@ -36,6 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wait-for", default="", metavar="SERVICES",
                         help="comma-separated services whose liveliness tokens must be up before the clock starts")
     parser.add_argument("--exit-on-finish", action="store_true", help="exit after a terminal event")
+    parser.add_argument("--wait-start", action="store_true",
+                        help="hold the clock until a start command arrives on operator/command (the console)")
     parser.add_argument("--linger", type=float, default=1.0,
                         help="with --exit-on-finish: wall seconds to keep publishing metrics after the end")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -84,6 +92,27 @@ class _Inbox:
         with self._lock:
             msg, self._msg = self._msg, None
         return msg
+
+
+class _Control:
+    """The paused flag, set by ``operator/command`` messages from the zenoh thread."""
+
+    def __init__(self, paused: bool = False):
+        self._lock = threading.Lock()
+        self._paused = bool(paused)
+        self.changed = threading.Event()
+
+    @property
+    def paused(self) -> bool:
+        with self._lock:
+            return self._paused
+
+    def on_command(self, msg: msgs.Command, _key: str, _recv_ns: int) -> None:
+        with self._lock:
+            was, self._paused = self._paused, msg.name is msgs.CommandName.PAUSE
+        if was != self._paused:
+            self.changed.set()
+        log.info("command %s (seq %d): clock %s", msg.name.value, msg.seq, "held" if self._paused else "running")
 
 
 def _take_current(reply, inbox: "_Inbox", limits) -> None:
@@ -139,6 +168,8 @@ def run(args, shutdown: Shutdown | None = None) -> int:
         pub_event = bus.publisher(msgs.Event, reliable_block=True)
         inbox = _Inbox()
         bus.subscribe(msgs.TrajectoryMsg, inbox.put)
+        control = _Control(paused=getattr(args, "wait_start", False))
+        bus.subscribe(msgs.Command, control.on_command)
         bus.declare_alive()
         bus.start_stats_log(shutdown)
         metrics.start(shutdown)
@@ -157,21 +188,40 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                 next_ask = time.monotonic() + 1.0
                 bus.get_async(bus.keys.key("planner/current"), lambda reply, ns: _take_current(reply, inbox, limits),
                               timeout=1.0, label="planner/current")
-        log.info("first trajectory received; clock starts")
+        log.info("first trajectory received; %s", "clock held until a start command" if control.paused
+                 else "clock starts")
         try:
-            _loop(core, config, args, bus, metrics, inbox, shutdown, pub_state, pub_depth, pub_fpv, pub_event)
+            _loop(core, config, args, bus, metrics, inbox, shutdown, pub_state, pub_depth, pub_fpv, pub_event,
+                  control)
         finally:
             metrics.flush()
             log.info("sim stopping (%s); %s", shutdown.reason or "done", bus.stats.summary())
     return 0
 
 
-def _loop(core, config, args, bus, metrics, inbox, shutdown, pub_state, pub_depth, pub_fpv, pub_event) -> None:
+def _loop(core, config, args, bus, metrics, inbox, shutdown, pub_state, pub_depth, pub_fpv, pub_event,
+          control: _Control | None = None) -> None:
     dt = 1.0 / config.state_hz
     state_seq = event_seq = 0
     wall0 = time.monotonic()
     t0 = core.t
+    last_fpv: msgs.FpvFrame | None = None
     while not shutdown.requested:
+        if control is not None and control.paused and not core.done:
+            # Held: no physics steps and no trajectory taken; the frozen state and the last
+            # view keep going out so the console shows where the vehicle is.
+            metrics.count("paused_ticks")
+            if last_fpv is None:
+                last_fpv = to_fpv_msg(core.fpv_frame(), config.fpv_format, config.fpv_jpeg_quality)
+            pub_state.send(msgs.State.of(core.state(), seq=state_seq))
+            state_seq += 1
+            pub_fpv.send(last_fpv)
+            control.changed.clear()
+            if control.paused:
+                control.changed.wait(1.0 / config.fpv_hz)
+            # resume where the clock stopped: no catch-up sprint for the time spent paused
+            wall0 = time.monotonic() - (core.t - t0) / args.rtf if args.rtf > 0 else time.monotonic()
+            continue
         msg = inbox.take()
         if msg is not None:
             try:
@@ -200,7 +250,8 @@ def _loop(core, config, args, bus, metrics, inbox, shutdown, pub_state, pub_dept
         if core.depth_due():
             pub_depth.send(to_depth_msg(core.depth_frame()))
         if core.fpv_due():
-            pub_fpv.send(to_fpv_msg(core.fpv_frame(), config.fpv_format, config.fpv_jpeg_quality))
+            last_fpv = to_fpv_msg(core.fpv_frame(), config.fpv_format, config.fpv_jpeg_quality)
+            pub_fpv.send(last_fpv)
         for ev in core.events():
             pub_event.send(to_event_msg(ev, event_seq))
             event_seq += 1

@@ -53,6 +53,7 @@ def examples(seed=0) -> list[m.Message]:
         m.PlannerLog(t=4.1, seq=2, reason="guidance", status="ok", request_seq=5, trajectory_seq=2, opt_ms=12.5,
                      iterations=22, evaluations=40, segment=(3, 8), costs={"total": 2.0}, guidance=np.array([1.0, 2, 3]),
                      stamp_ns=27),
+        m.Command(t=0.0, seq=3, name=m.CommandName.PAUSE, stamp_ns=29),
     ]
 
 
@@ -140,6 +141,7 @@ REQUIRED = {
     m.TrajectoryMsg: ["t", "stamp_ns", "seq", "trajectory"],
     m.Metrics: ["t", "stamp_ns", "seq", "service"],
     m.PlannerLog: ["t", "stamp_ns", "seq", "reason", "status"],
+    m.Command: ["t", "stamp_ns", "seq", "name"],
 }
 
 
@@ -289,6 +291,20 @@ def test_error_reply_payload():
     err = _reject(m.ReplanRequest, {"seq": 1}, ErrorCode.MISSING_KEY)
     reply = msgpack.unpackb(m.encode_map(err.to_reply()))
     assert reply["error"] == "missing_key" and "stamp_ns" in reply["message"]
+
+
+def test_command_names_and_rejections():
+    for name in ("start", "pause"):
+        wire = m.Command(t=1.0, seq=0, name=m.CommandName(name)).to_wire()
+        wire["stamp_ns"] = 1
+        assert m.decode(m.Command, msgpack.packb(wire)).name is m.CommandName(name)
+    wire = m.Command(t=1.0, seq=0, name=m.CommandName.START, stamp_ns=1).to_wire()
+    err = _reject(m.Command, {**wire, "name": "launch"}, ErrorCode.OUT_OF_RANGE)
+    assert "command.name" in err.message
+    _reject(m.Command, {**wire, "name": 1}, ErrorCode.WRONG_TYPE)
+    _reject(m.Command, {**wire, "seq": -1}, ErrorCode.OUT_OF_RANGE)
+    _reject(m.Command, {**wire, "t": math.nan}, ErrorCode.NOT_FINITE)
+    assert m.type_for_key("operator/command") is m.Command
 
 
 def test_type_for_key():
