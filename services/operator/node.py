@@ -21,6 +21,7 @@ import argparse
 import json
 import logging
 import queue
+import sys
 import threading
 from pathlib import Path
 
@@ -44,7 +45,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="serve the browser console with any pilot (always on with --pilot console)")
     parser.add_argument("--console-bind", default="127.0.0.1", help="console HTTP bind address")
     parser.add_argument("--console-port", type=int, default=8080, help="console HTTP port (0 = any free)")
-    parser.add_argument("--console-token", default=None, help="console access token (required off loopback)")
+    parser.add_argument("--console-token", default=None,
+                        help="console access token (off loopback one is generated when not given)")
+    parser.add_argument("--console-no-token", action="store_true",
+                        help="serve the console without a token (refused unless bound to loopback)")
     parser.add_argument("--replan-timeout", type=float, default=2.0, help="s to wait for a replan reply")
     parser.add_argument("--query-non-hg", action="store_true",
                         help="in non_hg mode still send each click as a replan request (without guidance)")
@@ -187,6 +191,25 @@ class _Latest:
             return self.value, self.version
 
 
+def console_token(bind: str, token: str | None, no_token: bool = False) -> tuple[str | None, bool]:
+    """The console's access token for ``bind``: ``(token, generated)``.  On loopback the
+    given one (or None); off loopback the given one, else a fresh one (``generated`` True).
+    Raises ValueError with the reason when the user asked for no token off loopback, or
+    gave both / a too short one."""
+    from services.operator.console.server import MIN_TOKEN_LENGTH, generate_token, is_loopback
+
+    if no_token and token is not None:
+        raise ValueError("--console-token and --console-no-token exclude each other")
+    if token is not None and len(token) < MIN_TOKEN_LENGTH:
+        raise ValueError(f"--console-token must have at least {MIN_TOKEN_LENGTH} characters")
+    if token is not None or is_loopback(bind):
+        return token, False
+    if no_token:
+        raise ValueError(f"the console will not serve {bind} (reachable from other machines) without an access "
+                         "token: drop --console-no-token (a token is then generated) or bind 127.0.0.1")
+    return generate_token(), True
+
+
 class _ConsoleClick:
     """A browser click in the shape OperatorCore.click takes."""
 
@@ -201,6 +224,18 @@ def run(args, shutdown: Shutdown | None = None) -> int:
     from services.operator.config import OperatorConfig
     from services.operator.core import ClickStatus, OperatorCore
 
+    token = None
+    if args.pilot == "console" or args.console:
+        try:
+            token, generated = console_token(args.console_bind, args.console_token,
+                                             getattr(args, "console_no_token", False))
+        except ValueError as exc:
+            log.error("console: %s", exc)
+            print(f"htp operator: {exc}", file=sys.stderr, flush=True)
+            return 2
+        if generated:
+            log.warning("console bound to %s without --console-token: generated an access token; the page needs "
+                        "the URL printed below (it ends in ?token=...)", args.console_bind)
     scenario = None
     limits = msgs.DEFAULT_LIMITS
     if args.scenario:
@@ -269,9 +304,16 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                     feed.set_mission("paused" if name == "pause" else None)
                 log.info("console command: %s (seq %d)", name, seq)
 
-            console = ConsoleServer(args.console_bind, args.console_port, on_click=on_console_click,
-                                    on_command=on_console_command,
-                                    token=args.console_token).start()
+            try:
+                console = ConsoleServer(args.console_bind, args.console_port, on_click=on_console_click,
+                                        on_command=on_console_command, token=token).start()
+            except (ValueError, OSError) as exc:   # a bad address, the port in use: say so, no traceback
+                log.error("console cannot serve %s:%s: %s", args.console_bind, args.console_port, exc)
+                print(f"htp operator: the console cannot serve {args.console_bind}:{args.console_port}: {exc}",
+                      file=sys.stderr, flush=True)
+                if isinstance(pilot, PilotProcess):
+                    pilot.close()
+                return 2
             print(f"htp operator console: {console.url}", flush=True)
             from services.operator.console.feed import ConsoleFeed
 

@@ -74,3 +74,75 @@ def test_console_start_and_pause_are_published_as_commands(console_operator):
     assert [c.seq for c in cmds] == [0, 1, 2]
     assert keys == {client.keys.key("operator/command")}
     assert all(c.t == 2.5 and c.stamp_ns > 0 for c in cmds), "stamped with the latest sim time"
+
+
+# -- access off loopback: a generated token, or a clean refusal ------------------------------
+
+def test_console_token_rules():
+    assert operator_node.console_token("127.0.0.1", None) == (None, False)
+    assert operator_node.console_token("localhost", None, no_token=True) == (None, False)
+    given = "a-token-of-enough-length"
+    assert operator_node.console_token("0.0.0.0", given) == (given, False)
+    token, generated = operator_node.console_token("192.168.1.20", None)
+    assert generated and len(token) >= 16 and token != operator_node.console_token("192.168.1.20", None)[0]
+    with pytest.raises(ValueError, match="without an access token"):
+        operator_node.console_token("0.0.0.0", None, no_token=True)
+    with pytest.raises(ValueError, match="at least"):
+        operator_node.console_token("0.0.0.0", "short")
+    with pytest.raises(ValueError, match="exclude"):
+        operator_node.console_token("0.0.0.0", given, no_token=True)
+
+
+def test_off_loopback_without_a_token_on_request_exits_cleanly(capsys):
+    args = _args("--listen", tr.loopback_endpoint(), "--ns", "toc2", "--console-bind", "0.0.0.0",
+                 "--console-port", "0", "--console-no-token")
+    assert operator_node.run(args, shutdown=tr.Shutdown(install=False)) == 2
+    err = capsys.readouterr().err
+    assert "without an access token" in err and "Traceback" not in err
+
+
+def test_off_loopback_the_operator_generates_a_token_and_prints_the_url_with_it(capsys):
+    # Bound to every interface for a few seconds, guarded by the generated token.
+    ep, port = tr.loopback_endpoint(), tr.free_port()
+    args = _args("--listen", ep, "--ns", "toc3", "--console-bind", "0.0.0.0", "--console-port", str(port))
+    shutdown = tr.Shutdown(install=False)
+    th = threading.Thread(target=operator_node.run, args=(args,), kwargs={"shutdown": shutdown}, daemon=True)
+    th.start()
+    try:
+        url = None
+        deadline = time.monotonic() + 20
+        out = ""
+        while time.monotonic() < deadline and url is None:
+            out += capsys.readouterr().out
+            for line in out.splitlines():
+                if "htp operator console:" in line:
+                    url = line.split("htp operator console:", 1)[1].strip()
+            time.sleep(0.05)
+        assert url is not None and "?token=" in url, out
+        token = url.split("?token=", 1)[1]
+        assert len(token) >= 16 and f":{port}/" in url
+
+        async def fetch(query):
+            async with aiohttp.ClientSession() as http:
+                async with http.get(f"http://127.0.0.1:{port}/{query}") as resp:
+                    return resp.status
+
+        assert asyncio.run(fetch("")) == 401
+        assert asyncio.run(fetch(f"?token={token}")) == 200
+    finally:
+        shutdown.request("test over")
+        th.join(20)
+    assert not th.is_alive()
+
+
+def test_console_port_in_use_exits_cleanly(capsys):
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        port = busy.getsockname()[1]
+        args = _args("--listen", tr.loopback_endpoint(), "--ns", "toc4", "--console-port", str(port))
+        assert operator_node.run(args, shutdown=tr.Shutdown(install=False)) == 2
+    err = capsys.readouterr().err
+    assert "cannot serve" in err and "Traceback" not in err
