@@ -185,15 +185,36 @@ def service_specs(*, scenario: str, mode: str, pilot: str, seed: int, total_time
     return specs
 
 
-def _console_url(group: ProcessGroup, port: int, wait_s: float = 5.0) -> str:
-    """The console URL the operator printed in its log (the port may have been chosen freely)."""
+def _console_url(group: ProcessGroup, _port: int | None = None, wait_s: float = 15.0) -> str:
+    """The console URL the operator printed in its log (its own: the port may have been
+    chosen freely, the token generated), or where to look if it has not printed one within
+    ``wait_s``.  Only the current run counts: the log file is appended to, run after run.
+    (``_port`` is unused, kept for the callers.)"""
     deadline = time.monotonic() + wait_s
-    while time.monotonic() < deadline:
-        for line in reversed(group.tail("operator", 200).splitlines()):
+    while True:
+        lines = group.tail("operator", 200).splitlines()
+        starts = [i for i, line in enumerate(lines) if line.startswith("===== ")]
+        for line in reversed(lines[starts[-1] + 1:] if starts else lines):
             if "htp operator console:" in line:
                 return line.split("htp operator console:", 1)[1].strip()
+        if time.monotonic() >= deadline:
+            return f"(not printed yet: see {group.log_path('operator')})"
         time.sleep(0.1)
-    return f"http://127.0.0.1:{port}/"
+
+
+def console_args(bind: str, token: str | None, no_token: bool = False) -> list[str]:
+    """The operator's console options for ``htp up``.  Off loopback without a token, one is
+    generated here (not by the operator) so that a restarted operator keeps the same URL.
+    Raises ValueError (the reason) for --console-no-token off loopback or a bad token."""
+    from services.operator.node import console_token
+
+    token, _generated = console_token(bind, token, no_token)
+    out = ["--console-bind", bind]
+    if token is not None:
+        out += ["--console-token", token]
+    if no_token:
+        out.append("--console-no-token")
+    return out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -207,18 +228,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--router", default=DEFAULT_ROUTER_ENDPOINT,
                         help=f"router endpoint to listen on and connect to (default {DEFAULT_ROUTER_ENDPOINT})")
     parser.add_argument("--console-port", type=int, default=8080)
+    parser.add_argument("--console-bind", default="127.0.0.1",
+                        help="console HTTP bind address (off loopback a token is generated unless given)")
+    parser.add_argument("--console-token", default=None, help="console access token (>= 16 characters)")
+    parser.add_argument("--console-no-token", action="store_true",
+                        help="no console token (refused unless the console binds loopback)")
     parser.add_argument("--logs", type=Path, default=Path("out/logs"), help="one log file per service here")
     parser.add_argument("--max-restarts", type=int, default=3, help="restarts per crashed service")
     parser.add_argument("--startup-timeout", type=float, default=120.0, help="s to wait for every token")
 
 
 def run(args) -> int:
+    try:
+        operator_extra = console_args(args.console_bind, args.console_token, args.console_no_token)
+    except ValueError as exc:
+        print(f"htp up: {exc}", flush=True)
+        return 2
     shutdown = Shutdown()
     group = ProcessGroup(args.logs, log_level=args.log_level)
     specs = service_specs(scenario=args.scenario, mode=args.mode, pilot=args.pilot, seed=args.seed,
                           total_time=args.total_time, rtf=args.rtf, router_listen=[args.router],
                           connect=[args.router], ns=args.ns, console_port=args.console_port,
-                          max_restarts=args.max_restarts,
+                          max_restarts=args.max_restarts, operator_extra=operator_extra,
                           # a person flies: the sim clock waits for the page's start button
                           sim_extra=["--wait-start"] if args.pilot == "console" else [])
     for spec in specs:
@@ -236,7 +267,7 @@ def run(args) -> int:
         else:
             print("htp up: all services alive", flush=True)
         if args.pilot == "console":
-            print(f"htp up: console at {_console_url(group, args.console_port)}", flush=True)
+            print(f"htp up: console at {_console_url(group)}", flush=True)
             print("htp up: the mission starts from the page (Start button or S); the sim clock waits until then",
                   flush=True)
         print("htp up: Ctrl-C stops everything", flush=True)
