@@ -1,6 +1,7 @@
 """Console video benchmark: frames per second and publish-to-screen age in a real browser.
 
-    .venv/bin/python -m services.operator.console.bench [--fps 15 30 0] [--seconds 8] [--size 640x480]
+    htp bench console [--fps 15 30 0] [--seconds 8] [--size 640x480]
+    (or .venv/bin/python -m services.operator.console.bench with the same options)
 
 For each target rate (0 = as fast as the publisher can encode) it starts a ConsoleServer,
 publishes synthetic JPEG frames from a thread (like the operator node's Zenoh callback),
@@ -76,20 +77,28 @@ def measure(fps: float, seconds: float, width: int, height: int, browser) -> dic
     }
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fps", type=float, nargs="+", default=[15.0, 30.0, 0.0],
                         help="publish rates to try (frames/s); 0 = as fast as possible")
     parser.add_argument("--seconds", type=float, default=8.0, help="measuring time per rate (s)")
     parser.add_argument("--size", default="640x480", help="frame size WIDTHxHEIGHT (pixels)")
-    args = parser.parse_args(argv)
-    width, height = (int(x) for x in args.size.lower().split("x"))
+
+
+def run(args) -> int:
+    """``htp bench console``: the table for ``args.fps`` / ``args.seconds`` / ``args.size``."""
+    try:
+        width, height = (int(x) for x in args.size.lower().split("x"))
+    except ValueError:
+        print(f"--size must be WIDTHxHEIGHT, got {args.size!r}")
+        return 2
     if not os.path.exists(CHROMIUM):
-        parser.exit(2, f"{CHROMIUM} is missing: run deploy/setup.sh (it installs chromium)\n")
+        print(f"{CHROMIUM} is missing: run deploy/setup.sh (it installs chromium)")
+        return 2
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
-        parser.exit(2, "playwright is missing: .venv/bin/pip install -e '.[dev]'\n")
+        print("playwright is missing: .venv/bin/pip install -e '.[dev]'")
+        return 2
 
     rows = []
     with sync_playwright() as pw:
@@ -106,6 +115,12 @@ def main(argv=None) -> int:
         print(f"{target:>10} {r['published_fps']:10.1f} {r['shown_fps']:10.1f} {r['age_p50']:11.1f} "
               f"{r['age_p95']:11.1f} {r['skipped']:8d}")
     return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
 
 
 if __name__ == "__main__":
