@@ -215,3 +215,47 @@ def test_replay_reads_recorded_mcap_sessions():
         got = pilot.poll(1e9)
         assert len(got) == n and all(c.source == "replay" for c in got)
         assert [c.t for c in got] == sorted(c.t for c in got)
+
+
+# ------------------------------------------------------------------ clearance of beside-clicks
+def _pole_frame(col0=70, width=16):
+    ids = np.ones((H, W), np.int32)
+    ids[:, col0:col0 + width] = 200          # a pole ahead, the gate hidden behind it
+    return ids
+
+
+def test_a_wider_gap_puts_the_beside_click_further_from_the_obstacle():
+    ids = _pole_frame()
+    near = gate_aim(ids, 0)
+    far = gate_aim(ids, 0, min_gap_px=30.0)
+    assert near is not None and far is not None and near.intent is far.intent is ClickIntent.AVOID
+    edge = lambda a: min(abs(a.x - 70), abs(a.x - 85))   # noqa: E731  distance to the pole edge, px
+    assert edge(far) > edge(near) and edge(far) >= 30.0 - 1.0
+
+
+def test_the_pilot_keeps_a_metric_clearance_at_the_expected_guidance_depth():
+    """min gap = fx x clearance / depth: a slower drone (nearer guidance point) needs a wider angle."""
+    cfg = PilotConfig(obstacle_clearance_m=1.0, expected_t_pred_s=1.0, expected_min_depth_m=2.5)
+    slow, fast = SyntheticPilot(0, cfg), SyntheticPilot(0, cfg)
+    slow.speed, fast.speed = 2.0, 8.0
+    frame = Frame(0.0, 0, _pole_frame())
+    fx = W / 2.0                                  # 90 deg field of view without a camera model
+    assert slow.min_gap_px(frame) == pytest.approx(fx * 1.0 / 2.5)   # floored at min depth
+    assert fast.min_gap_px(frame) == pytest.approx(fx * 1.0 / 8.0)
+
+
+def test_an_obstacle_being_passed_gets_no_beside_click():
+    ids = _pole_frame(col0=60, width=40)         # very near: 40 px thick
+    assert gate_aim(ids, 0) is not None
+    assert gate_aim(ids, 0, max_thickness_px=30.0) is None
+
+
+def test_attention_moves_to_the_next_gate_when_the_current_one_fills_the_view():
+    ids = np.ones((H, W), np.int32)
+    ring(ids, 0, 0, 10, 110, 8)                  # gate 0 spans 110 of 160 px: about to be passed
+    pilot = SyntheticPilot(0, PilotConfig(look_ahead_gate_frac=0.6), n_gates=3)
+    pilot.observe(Frame(0.0, 0, ids))
+    assert pilot.next_gate == 1
+    last = SyntheticPilot(0, PilotConfig(look_ahead_gate_frac=0.6), n_gates=1)
+    last.observe(Frame(0.0, 0, ids))
+    assert last.next_gate == 0                   # the last gate is never skipped
