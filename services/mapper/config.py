@@ -48,6 +48,14 @@ class MapperConfig:
     l_max: float = 2.0  # log-odds clamp (4 free observations clear a saturated voxel)
     l_occupied: float = 0.0  # occupied when log-odds > this
     clear_margin: float = 0.1  # m, a voxel must lie this far in front of the measured range to be seen free
+    # m, hits are thickened this far *behind* the measured surface along the ray.  A depth camera
+    # sees only the near shell of a solid; its unobserved inside reads as free, so a path through a
+    # pole's middle would read ~its radius from the shell (> epsilon).  A few voxels of assumed
+    # solid behind every return make solids read solid (0 = off).  Off by default: measured on the
+    # test fly-by, 0.1-0.2 m moves 9 % of the near-surface distances by > 5 cm (up to 0.15 m) at
+    # the 0.2 m gate bars (rays leave a thin bar through its side), and short_course_changed flights
+    # were not better with 0.15 m (BENCHMARKS.md, "Flights"): every pole path crosses its seen shell.
+    solid_depth: float = 0.0
     clear_block_px: int = 2  # px, range-image block edge for projective clearing (covers subsampled clouds)
     clear_bin_rad: float = 0.012  # rad, angular bins when a frame has no camera intrinsics (>= 2 pixel pitches, no holes)
     # Pixels without a return are free up to the range (the sim drops far returns).  Assumes the cloud
@@ -77,6 +85,8 @@ class MapperConfig:
             object.__setattr__(self, name, value)
         if not all(b > a for a, b in zip(self.world_min, self.world_max)):
             raise ValueError(f"MapperConfig: world_max {self.world_max} must exceed world_min {self.world_min}")
+        if not (math.isfinite(self.solid_depth) and 0 <= self.solid_depth <= self.d_max):
+            raise ValueError(f"MapperConfig.solid_depth must be in [0, d_max] m, got {self.solid_depth!r}")
         if not (math.isfinite(self.world_margin) and self.world_margin >= 0):
             raise ValueError(f"MapperConfig.world_margin must be >= 0, got {self.world_margin!r}")
         if self.edt_method not in EDT_METHODS:

@@ -237,8 +237,31 @@ class MapperCore:
 
             cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(pts.astype(np.float32)))
             pts = cloud.voxel_down_sample(c.resolution).point.positions.numpy().astype(np.float64)
-            return self.layout.voxel_index(pts)  # centroids stay in their voxel (grids aligned at 0)
-        return unique_voxels(self.layout.voxel_index(pts))
+            return self._thicken(f, self.layout.voxel_index(pts))  # centroids stay in their voxel
+        return self._thicken(f, unique_voxels(self.layout.voxel_index(pts)))
+
+    def _thicken(self, f: _Frame, hits: np.ndarray) -> np.ndarray:
+        """``hits`` (M, 3) voxel indices plus the voxels up to ``solid_depth`` m behind each
+        along its ray from the camera (steps of one voxel), clipped to the mapped box.
+
+        Why: a depth camera sees only the near shell of a solid.  With unobserved space
+        free, a pole reads as a thin arc, and a path through its middle is ~its radius
+        from that arc -- above the planner's epsilon, so it would be judged safe.  Solids
+        the vehicle can meet are thicker than ``solid_depth`` (0.2 m: gate bars are 0.2 m,
+        poles >= 0.4 m across), so assuming a few voxels of solid behind each return makes
+        them read solid, and seldom closes free space (an extension never reaches past a
+        surface the camera saw in front of it: that surface would have returned instead)."""
+        c = self.config
+        n = int(math.floor(c.solid_depth / c.resolution + 1e-9))
+        if n <= 0 or len(hits) == 0:
+            return hits
+        centers = self.layout.voxel_center(hits)
+        ray = centers - f.pose.p
+        ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-9)
+        steps = np.arange(1, n + 1, dtype=float) * c.resolution
+        behind = (centers[None, :, :] + steps[:, None, None] * ray[None, :, :]).reshape(-1, 3)
+        behind = np.clip(behind, self._world_lo, self._world_hi - 1e-6 * c.resolution)
+        return unique_voxels(np.concatenate([hits, self.layout.voxel_index(behind)]))
 
     def _clear(self, f: _Frame, hits: np.ndarray) -> np.ndarray:
         """Projective free-space clearing of the occupied voxels near the camera; returns the

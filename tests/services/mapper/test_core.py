@@ -344,3 +344,26 @@ def test_edt_methods_agree_with_brute_force():
     core = MapperCore(MapperConfig(d_max=0.3, safety_epsilon=0.05))
     direct = core._distance_to_voxels(np.zeros(3, np.int64), np.array(occ.shape), occupied)
     assert np.allclose(direct, brute, atol=1e-6)
+
+
+def test_solid_depth_makes_the_inside_behind_a_seen_surface_read_solid():
+    """A depth camera sees a pole's near shell only; ``solid_depth`` thickens each return
+    along its ray, so points just behind the surface read (near) zero instead of the
+    distance to the thin shell."""
+    scenario = load_scenario("short_course_changed")
+    world = World(scenario)
+    pole = scenario.obstacles[0]
+    eye = np.array([pole.center[0] - 2.0, pole.center[1], 1.5])
+    frame = DepthCamera(CAMERA, RANGE).render(world, body_camera(eye, 0.0), t=0.0, seq=0)
+    behind = np.array([[pole.center[0] - pole.radius + 0.12, pole.center[1], 1.5]])   # 12 cm inside
+    reads = {}
+    for depth in (0.0, 0.2):
+        core = MapperCore(MapperConfig(world_max=tuple(scenario.world_size), solid_depth=depth))
+        client = TiledEdf()
+        for u in core.integrate(frame):
+            client.apply(core.encode(u))
+        reads[depth] = float(client.query(behind)[0][0])
+    assert reads[0.0] >= 0.08           # the shell is ~12 cm away
+    assert reads[0.2] <= 0.03           # solid
+    with pytest.raises(ValueError):
+        MapperConfig(solid_depth=-0.1)
