@@ -13,10 +13,11 @@ def htp_flight():
 
 
 @pytest.mark.xfail(strict=False, reason=(
-    "integration of all cores: on 2026-12-12 HTP flights of short_course_changed pass all gates without "
-    "collision in about 1 of 5 seeds -- grazing contacts (clearance 0.18-0.20 m < vehicle radius 0.2 m; "
-    "planner epsilon 0.25 m leaves 5 cm for tracking and EDF error), obstacle replans 'infeasible' "
-    "within 0.5 s of the pole, gate 2 (5 m after the pole) missed after the swerve; see the report"))
+    "integration of all cores: on 2026-12-12 01:45 UTC HTP flights of short_course_changed pass 3/3 gates "
+    "in 10 of 10 seeds (0-9) and without any collision in 7 of 10 (seed 0 is among the 3): the others graze "
+    "gate 2's bar (clearance 0.18-0.19 m < vehicle radius 0.2 m) after the swerve around the pole, or the "
+    "pole itself -- the bar is mapped only 2.5 m (0.4-0.5 s) ahead, too late to swerve at 10 m/s^2; "
+    "BENCHMARKS.md, 'Flights'"))
 def test_htp_flight_of_the_changed_short_course_passes_every_gate_without_collision(htp_flight):
     r = htp_flight
     assert r["deployment"] == "lockstep" and r["mode"] == "htp" and r["pilot"] == "synthetic"
