@@ -24,10 +24,10 @@ SESSIONS = sorted((REPO / "tests/data").glob("short_course_changed*.mcap"))
 pytestmark = pytest.mark.timeout(300)
 
 OUTCOME = pytest.mark.xfail(strict=False, reason=(
-    "flight outcome of the integrated cores: on 2026-12-12 process flights of short_course_changed "
-    "(synthetic pilot) passed 3/3 gates in about half of the runs and without any collision in about "
-    "1 of 4 (grazing contacts 0.18-0.20 m < vehicle radius 0.2 m, as in the lockstep runs: "
-    "tests/deploy/test_lockstep.py); the deployment itself is asserted by the other tests"))
+    "flight outcome of the integrated cores: at 01:45 UTC on 2026-12-12, 8 process flights of "
+    "short_course_changed (synthetic pilot, seeds 0-7) passed 3/3 gates in 5 and were clean (3/3, no "
+    "collision) in 2; the others grazed the pole or a gate frame, as the lockstep runs do "
+    "(tests/deploy/test_lockstep.py); the deployment itself is asserted by the other tests"))
 
 
 def _fly(tmp_path, *extra, name="flight"):
