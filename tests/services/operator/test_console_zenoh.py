@@ -83,6 +83,8 @@ def system():
     clicks, guidance, requests = queue.Queue(), queue.Queue(), queue.Queue()
     bus.subscribe(msgs.Click, lambda m, k, r: clicks.put(m))
     bus.subscribe(msgs.Guidance, lambda m, k, r: guidance.put(m))
+    commands = queue.Queue()
+    bus.subscribe(msgs.Command, lambda m, k, r: commands.put(m))
 
     def planner(query):
         request = msgs.decode(msgs.ReplanRequest, query.payload.to_bytes())
@@ -112,7 +114,7 @@ def system():
     threading.Thread(target=lambda: [lines.append(x) for x in node.stdout], daemon=True).start()
     sim = FakeSim(bus)
     yield {"url": url, "sim": sim, "clicks": clicks, "guidance": guidance, "requests": requests, "log": lines,
-           "node": node}
+           "node": node, "commands": commands}
     sim.close()
     node.terminate()
     try:
@@ -198,3 +200,18 @@ def test_garbage_from_a_browser_does_not_hurt_the_operator_service(system, page)
     page.mouse.click(box["x"] + 0.5 * box["width"], box["y"] + 0.5 * box["height"])
     click = system["clicks"].get(timeout=10)
     assert click.frame_seq == last and abs(click.u - 0.5) < 0.01
+
+
+def test_the_pause_and_start_buttons_become_commands_on_zenoh(system, page):
+    page.wait_for_function("() => window.htpConsole && htpConsole.framesShown > 0", timeout=30000)
+    page.locator("#btn-pause").click()
+    cmd = system["commands"].get(timeout=10)
+    assert cmd.name is msgs.CommandName.PAUSE and cmd.seq == 0 and cmd.t > 0
+    page.wait_for_function("() => document.getElementById('mission-state').textContent === 'mission: paused'",
+                           timeout=10000)
+    page.keyboard.press("s")
+    cmd = system["commands"].get(timeout=10)
+    assert cmd.name is msgs.CommandName.START and cmd.seq == 1
+    # the fake sim's clock runs: the page shows the mission running again
+    page.wait_for_function("() => document.getElementById('mission-state').textContent === 'mission: running'",
+                           timeout=10000)
