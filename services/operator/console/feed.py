@@ -174,7 +174,8 @@ class ConsoleFeed:
     def set_mission(self, mission: str | None) -> None:
         """What the mission is doing: ``"running"``, ``"paused"``, ... (None: infer it from
         the states: ``"waiting"`` before the first, ``"running"`` while the sim clock
-        advances, ``"stopped"`` when it has not for ``stall_s``; a terminal event wins)."""
+        advances, ``"stopped"`` when it has not for ``stall_s`` (``"ready"`` if it is held at
+        t = 0: the sim waits for the start button); a terminal event wins)."""
         with self._lock:
             self._mission = mission
             self._next_status = 0.0
@@ -216,7 +217,10 @@ class ConsoleFeed:
             if state is None:
                 mission = "waiting"
             else:
-                mission = "running" if time.monotonic() - moved_at < self.config.stall_s else "stopped"
+                if time.monotonic() - moved_at < self.config.stall_s:
+                    mission = "running"
+                else:   # a clock held at zero has not started yet (htp sim --wait-start: press Start)
+                    mission = "ready" if float(state.t) == 0.0 else "stopped"
         # gates are flown in order: the next one follows the last passed or missed
         next_gate = None if n_gates is None or last_gate + 1 >= n_gates else last_gate + 1
         return {

@@ -163,6 +163,16 @@ def test_mission_state_is_inferred_from_the_sim_clock_unless_set():
     assert feed.status()["mission"] == "paused"
 
 
+def test_a_clock_held_at_zero_is_ready_to_start():
+    feed = ConsoleFeed(RecordingConsole(), config=FeedConfig(stall_s=0.05))
+    feed.on_state(state(t=0.0))
+    time.sleep(0.1)
+    feed.on_state(state(t=0.0))
+    assert feed.status()["mission"] == "ready"
+    feed.on_state(state(t=0.01))
+    assert feed.status()["mission"] == "running"
+
+
 def test_the_initial_trajectory_is_the_reference_when_no_scenario_gives_one():
     feed = ConsoleFeed(RecordingConsole())
     spline = UniformBSpline(0.0, 0.5, np.random.default_rng(2).normal(size=(10, 3)))
