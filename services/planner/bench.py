@@ -14,10 +14,20 @@ world's gates and obstacles, computed from the simulator's meshes):
   gate; the next click continues to the gate.  Non-HG, from the same trajectory, only
   has the reference to return to.
 
-Every case is run at several lead times before the event.  Both modes solve the same
-problem (same horizon, start, box, tolerances), Non-HG without L_hg.  ``opt_ms`` is the
-wall time of the whole replan call.  The *guided* ratios compare the two modes on the
-cases where HTP has a guidance point that Non-HG lacks (``gate`` and ``followup``).
+Every case is run at several lead times before the event.  Guidance points are made as
+in flight (services.operator.guidance with the operator's defaults): the synthetic pilot
+decides on a frame a reaction delay old (``REACTION_S``, the middle of its 0.3-0.6 s),
+its ray from that frame's camera through the target is cut ``speed * t_pred`` (floored at
+``min_depth``) from where the camera is when the click lands.  Both modes solve the same
+problem (same horizon, start policy, box, tolerances), Non-HG without L_hg.  ``opt_ms`` is
+the wall time of the whole replan call, ``solve_ms`` its NLopt part; ``it`` is NLopt's
+evaluation count (the paper's iterations, see services.planner.optimizer), ``steps`` the
+evaluations that improved the best value.  The *guided* ratios compare the two modes on the
+cases where HTP has a guidance point that Non-HG lacks (``gate`` and ``followup``); the
+*guided, colliding* ratios on those of them whose current trajectory runs into an obstacle
+ahead -- the only ones where the baseline would replan at all in flight (it is triggered by
+a collision ahead; elsewhere it keeps its trajectory and its rows here measure MMA
+confirming a start point that is already optimal).
 """
 from __future__ import annotations
 
@@ -34,12 +44,15 @@ import numpy as np
 
 from common.reference import build_reference
 from common.scenario import load_scenario
+from services.operator.config import GuidanceConfig
+from services.operator.guidance import guidance_depth
 from services.planner.config import PlannerConfig
 from services.planner.optimizer import Algorithm, ReplanConfig, replan
 
 LEADS_S = (1.2, 1.6, 2.0)       # s before an obstacle the replan starts from
 GATE_LEADS_S = (1.5, 2.0, 2.5)  # s before a moved gate (a pilot sees a gate from farther)
 FIELD_HALF = np.array([7.0, 7.0, 2.5])  # m, half-size of each case's local EDF box (z: whole height)
+REACTION_S = 0.45               # s, frame seen -> click landed (middle of PilotConfig.reaction_delay_s)
 
 
 @dataclass(frozen=True)
@@ -50,6 +63,7 @@ class Case:
     guidance: np.ndarray
     field_key: str
     start: object = None      # current trajectory (None: the reference)
+    collides: bool = False    # the current trajectory comes within epsilon of an obstacle ahead
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -88,13 +102,30 @@ def build_fields(scenario, centers: dict[str, np.ndarray], resolution: float = 0
     return fields
 
 
-def click_guidance(traj, t_now: float, target: np.ndarray, t_pred: float = 1.0, min_depth: float = 2.0) -> np.ndarray:
-    """The guidance point a click on ``target`` gives (DESIGN.md): the ray from the vehicle
-    (camera at the body origin) through the target, cut at depth speed x t_pred."""
-    p = traj(t_now)
-    ray = target - p
-    depth = max(float(np.linalg.norm(traj(t_now, 1))) * t_pred, min_depth)
-    return p + depth * ray / np.linalg.norm(ray)
+def click_guidance(traj, t_now: float, target: np.ndarray, guidance: GuidanceConfig = GuidanceConfig(),
+                   reaction_s: float = REACTION_S) -> np.ndarray:
+    """The guidance point (3,) m a click on ``target`` landing at ``t_now`` gives, as the
+    operator makes it (services.operator.guidance.click_to_guidance, DESIGN.md): the pilot
+    saw the frame at ``t_now - reaction_s``; the ray from that frame's camera (at the body
+    origin) through the target is cut at depth ``clip(speed * t_pred, min_depth, max_depth)``
+    from the camera's position at ``t_now`` (speed at ``t_now``)."""
+    p = traj(max(t_now - reaction_s, traj.t0))
+    c = traj(t_now)
+    ray = (target - p) / np.linalg.norm(target - p)
+    depth = guidance_depth(float(np.linalg.norm(traj(t_now, 1))), guidance.t_pred, guidance.min_depth,
+                           guidance.max_depth)
+    if not guidance.from_current_position:
+        return p + depth * ray
+    b = float(ray @ (p - c))
+    disc = b * b - (float((p - c) @ (p - c)) - depth * depth)
+    s_cut = -b + math.sqrt(disc) if disc >= 0 else depth
+    return p + max(s_cut, 0.0) * ray
+
+
+def _collides_ahead(traj, field, t_now: float, config: ReplanConfig) -> bool:
+    """Whether ``traj`` comes within ``epsilon`` of an obstacle in the replan's look-ahead."""
+    t = np.linspace(t_now, min(t_now + config.lookahead_s, traj.t_end), 400)
+    return bool(np.min(field.query(traj(t))[0]) < config.epsilon)
 
 
 def make_cases(scenario, reference, config: ReplanConfig):
@@ -136,6 +167,8 @@ def make_cases(scenario, reference, config: ReplanConfig):
                 continue
             cases.append(Case(f"followup:{key}@{lead:.1f}s", "followup", t_now,
                               click_guidance(first.trajectory, t_now, gate.center), key, first.trajectory))
+    cases = [replace(c, collides=_collides_ahead(reference if c.start is None else c.start, fields[c.field_key],
+                                                 c.t_now, config)) for c in cases]
     return cases, fields
 
 
@@ -153,23 +186,37 @@ def _run_case(case: Case, reference, fields, mode: str, config: ReplanConfig, re
     hg_dist = None
     if res.t_guidance is not None:
         hg_dist = float(np.linalg.norm(res.trajectory(res.t_guidance) - guidance))
-    return {"case": case.name, "kind": case.kind, "mode": mode, "status": res.status.value,
+    return {"case": case.name, "kind": case.kind, "mode": mode, "status": res.status.value, "collides": case.collides,
             "iterations": res.iterations, "evaluations": res.evaluations, "attempts": res.attempts,
+            "improving_steps": res.improving_steps,
             "opt_ms_median": float(np.median(times)), "opt_ms_min": float(np.min(times)),
             "solve_ms_median": float(np.median(solve)), "cpu_ms_median": float(np.median(cpu)), "cpu": cpu, "free_points": res.segment[1] - res.segment[0] + 1,
-            "clearance_m": res.min_clearance, "guidance_miss_m": hg_dist, "times": times}
+            "clearance_m": res.min_clearance, "guidance_miss_m": hg_dist, "times": times, "solve": solve}
 
 
-def _summary(rows, mode: str, kinds=None) -> dict:
-    sel = [r for r in rows if r["mode"] == mode and (kinds is None or r["kind"] in kinds)]
+def _summary(rows, mode: str, kinds=None, colliding_only: bool = False) -> dict:
+    sel = [r for r in rows if r["mode"] == mode and (kinds is None or r["kind"] in kinds)
+           and (r["collides"] or not colliding_only)]
     all_times = np.concatenate([r["times"] for r in sel]) if sel else np.array([np.nan])
     all_cpu = np.concatenate([r["cpu"] for r in sel]) if sel else np.array([np.nan])
+    all_solve = np.concatenate([r["solve"] for r in sel]) if sel else np.array([np.nan])
     return {"opt_ms_median": float(np.median(all_times)), "opt_ms_p95": float(np.percentile(all_times, 95)),
             "cpu_ms_median": float(np.median(all_cpu)), "cpu_ms_p95": float(np.percentile(all_cpu, 95)),
+            "solve_ms_median": float(np.median(all_solve)),
             "iterations_mean": float(np.mean([r["iterations"] for r in sel])) if sel else float("nan"),
+            "improving_steps_mean": float(np.mean([r["improving_steps"] for r in sel])) if sel else float("nan"),
             "evaluations_mean": float(np.mean([r["evaluations"] for r in sel])) if sel else float("nan"),
             "ok_rate": float(np.mean([r["status"] == "ok" for r in sel])) if sel else float("nan"),
             "cases": len(sel)}
+
+
+def _ratios(h: dict, n: dict) -> dict:
+    return {"htp": h, "non_hg": n, "time_ratio": h["opt_ms_median"] / n["opt_ms_median"],
+            "cpu_time_ratio": h["cpu_ms_median"] / n["cpu_ms_median"],
+            "solve_time_ratio": h["solve_ms_median"] / n["solve_ms_median"],
+            "iteration_ratio": h["iterations_mean"] / n["iterations_mean"],
+            "improving_step_ratio": h["improving_steps_mean"] / n["improving_steps_mean"],
+            "evaluation_ratio": h["evaluations_mean"] / n["evaluations_mean"]}
 
 
 def run(args) -> int:
@@ -193,11 +240,8 @@ def run(args) -> int:
     guided = ("gate", "followup")
     summary = {"htp": _summary(rows, "htp"), "non_hg": _summary(rows, "non_hg")}
     g_htp, g_non = _summary(rows, "htp", guided), _summary(rows, "non_hg", guided)
-    summary["guided"] = {"htp": g_htp, "non_hg": g_non,
-                         "time_ratio": g_htp["opt_ms_median"] / g_non["opt_ms_median"],
-                         "cpu_time_ratio": g_htp["cpu_ms_median"] / g_non["cpu_ms_median"],
-                         "iteration_ratio": g_htp["iterations_mean"] / g_non["iterations_mean"],
-                         "evaluation_ratio": g_htp["evaluations_mean"] / g_non["evaluations_mean"]}
+    summary["guided"] = _ratios(g_htp, g_non)
+    summary["guided_colliding"] = _ratios(_summary(rows, "htp", guided, True), _summary(rows, "non_hg", guided, True))
     summary["all_time_ratio"] = summary["htp"]["opt_ms_median"] / summary["non_hg"]["opt_ms_median"]
     summary["all_iteration_ratio"] = summary["htp"]["iterations_mean"] / summary["non_hg"]["iterations_mean"]
     summary["setup"] = {"scenario": scenario.name, "total_time_s": scenario.total_time_s,
@@ -209,7 +253,7 @@ def run(args) -> int:
                           "cpus": os.cpu_count(), "python": platform.python_version(),
                           "loadavg": os.getloadavg() if hasattr(os, "getloadavg") else None}
     summary["date"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-    summary["rows"] = [{k: v for k, v in r.items() if k not in ("times", "cpu")} for r in rows]
+    summary["rows"] = [{k: v for k, v in r.items() if k not in ("times", "cpu", "solve")} for r in rows]
     _print(rows, summary)
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
@@ -220,28 +264,36 @@ def run(args) -> int:
 def _print(rows, summary) -> None:
     print(f"htp bench planner  {summary['setup']['scenario']}  T={summary['setup']['total_time_s']:g}s  "
           f"{summary['setup']['algorithm']}  dt={summary['setup']['dt_s']:.3f}s  repeats={summary['setup']['repeats']}")
-    head = f"{'case':30s} {'mode':7s} {'status':10s} {'it':>4s} {'ev':>4s} {'free':>4s} {'ms med':>8s} " \
-           f"{'ms min':>8s} {'cpu ms':>8s} {'clear m':>8s} {'hg miss':>8s}"
+    head = f"{'case':30s} {'mode':7s} {'status':10s} {'col':>3s} {'it':>4s} {'steps':>5s} {'free':>4s} {'ms med':>8s} " \
+           f"{'solve ms':>8s} {'cpu ms':>8s} {'clear m':>8s} {'hg miss':>8s}"
     print(head)
     print("-" * len(head))
     for r in rows:
         miss = "" if r["guidance_miss_m"] is None or r["mode"] == "non_hg" else f"{r['guidance_miss_m']:.2f}"
-        print(f"{r['case']:30s} {r['mode']:7s} {r['status']:10s} {r['iterations']:4d} {r['evaluations']:4d} "
-              f"{r['free_points']:4d} {r['opt_ms_median']:8.2f} {r['opt_ms_min']:8.2f} {r['cpu_ms_median']:8.2f} "
-              f"{r['clearance_m']:8.3f} {miss:>8s}")
+        print(f"{r['case']:30s} {r['mode']:7s} {r['status']:10s} {'yes' if r['collides'] else 'no':>3s} "
+              f"{r['iterations']:4d} {r['improving_steps']:5d} {r['free_points']:4d} {r['opt_ms_median']:8.2f} "
+              f"{r['solve_ms_median']:8.2f} {r['cpu_ms_median']:8.2f} {r['clearance_m']:8.3f} {miss:>8s}")
+    print("(col: the current trajectory runs into an obstacle ahead; it: NLopt evaluations = the paper's "
+          "iterations; steps: evaluations that improved the best value)")
     print()
-    print(f"{'':22s} {'ms median':>10s} {'ms p95':>8s} {'cpu med':>8s} {'cpu p95':>8s} {'it mean':>8s} "
-          f"{'ev mean':>8s} {'ok':>5s}")
-    for label, s in (("htp (all)", summary["htp"]), ("non_hg (all)", summary["non_hg"]),
-                     ("htp (guided)", summary["guided"]["htp"]), ("non_hg (guided)", summary["guided"]["non_hg"])):
-        print(f"{label:22s} {s['opt_ms_median']:10.2f} {s['opt_ms_p95']:8.2f} {s['cpu_ms_median']:8.2f} "
-              f"{s['cpu_ms_p95']:8.2f} {s['iterations_mean']:8.1f} {s['evaluations_mean']:8.1f} {s['ok_rate']:5.2f}")
-    g = summary["guided"]
+    print(f"{'':26s} {'cases':>5s} {'ms median':>10s} {'ms p95':>8s} {'cpu med':>8s} {'cpu p95':>8s} {'solve med':>9s} "
+          f"{'it mean':>8s} {'steps':>6s} {'ok':>5s}")
+    groups = (("all", summary["htp"], summary["non_hg"]),
+              ("guided", summary["guided"]["htp"], summary["guided"]["non_hg"]),
+              ("guided, colliding", summary["guided_colliding"]["htp"], summary["guided_colliding"]["non_hg"]))
+    for name, h, n in groups:
+        for mode, s in (("htp", h), ("non_hg", n)):
+            print(f"{mode + ' (' + name + ')':26s} {s['cases']:5d} {s['opt_ms_median']:10.2f} {s['opt_ms_p95']:8.2f} "
+                  f"{s['cpu_ms_median']:8.2f} {s['cpu_ms_p95']:8.2f} {s['solve_ms_median']:9.2f} "
+                  f"{s['iterations_mean']:8.1f} {s['improving_steps_mean']:6.1f} {s['ok_rate']:5.2f}")
     load = summary["machine"]["loadavg"]
     if load:
         print(f"load average during the run: {load[0]:.1f} on {summary['machine']['cpus']} CPUs "
               "(wall times include waiting for a CPU; 'cpu' columns are this thread's CPU time)")
-    print(f"guided htp/non_hg: time ratio {g['time_ratio']:.2f} (cpu {g['cpu_time_ratio']:.2f}; target <= 0.45), iteration ratio "
-          f"{g['iteration_ratio']:.2f} (target <= 0.5), evaluation ratio {g['evaluation_ratio']:.2f}")
+    for label, key in (("guided", "guided"), ("guided, colliding", "guided_colliding")):
+        g = summary[key]
+        print(f"{label} htp/non_hg: time ratio {g['time_ratio']:.2f} (cpu {g['cpu_time_ratio']:.2f}, NLopt part "
+              f"{g['solve_time_ratio']:.2f}; target <= 0.45), iteration ratio {g['iteration_ratio']:.2f} "
+              f"(target <= 0.5), improving-step ratio {g['improving_step_ratio']:.2f}")
     print(f"all cases htp/non_hg: time ratio {summary['all_time_ratio']:.2f}, iteration ratio "
           f"{summary['all_iteration_ratio']:.2f}")

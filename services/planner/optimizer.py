@@ -35,13 +35,21 @@ the optimum lies *inside* the box, at the balance of the weaker, ill-conditioned
 reference / smoothness / collision terms, and MMA approaches it with many short
 conservative steps.  Both modes solve the identical problem except for ``L_hg``:
 same free control points and horizon (computed from the guidance point in both modes
-when one is given), same initial point (the current trajectory), same box, same
-tolerances and evaluation cap, same check and retries.
+when one is given), same start policy (the current trajectory, or for a colliding span
+the sideways-shifted guess of ``_detour_start``: the collision-free initial path a
+front-end search gives the paper's baseline [6]; without it neither mode reliably leaves
+an obstacle on the path, BENCHMARKS.md "Planner"), same box, same tolerances and
+evaluation cap, same check and retries.
 
-``iterations`` counts accepted iterates (evaluations that improved the best objective),
-which for MMA/CCSAQ are the outer iterations; ``evaluations`` counts every
-objective+gradient evaluation.  ``opt_ms`` is the wall time of the whole call (set-up,
-solve, check and retries), ``solve_ms`` the NLopt part only.
+``iterations`` is NLopt's own count (``opt.get_numevals()``, what ``maxeval`` limits),
+summed over the attempts: for these gradient algorithms one objective+gradient call each,
+and what the paper's Fast-Planner-style baseline (ref. [6]) counts as an iteration (its
+cost function counts its calls) -- the paper's time per iteration is the same in both
+modes (38.49 / 22.38 vs 92.20 / 51.57 ms), as it is for this count and not for the next
+one.  ``improving_steps`` counts the evaluations that improved the best objective (about
+MMA's accepted outer iterates).  ``evaluations`` counts every objective+gradient call of
+the optimizer (equal to ``iterations`` for NLopt's algorithms).  ``opt_ms`` is the wall
+time of the whole call (set-up, solve, check and retries), ``solve_ms`` the NLopt part only.
 """
 from __future__ import annotations
 
@@ -165,6 +173,7 @@ class ReplanResult:
     t_guidance: float | None
     t_end: float
     message: str = ""
+    improving_steps: int = 0    # evaluations that improved the best objective (see module doc)
 
     @property
     def ok(self) -> bool:
@@ -866,6 +875,7 @@ def _solve(problem: _Problem, edf, config: ReplanConfig, weights: CostWeights, b
         opt.optimize(start)
     except (nlopt.ForcedStop, nlopt.RoundoffLimited, RuntimeError, ValueError):
         pass  # the best point seen so far is used; the collision check decides
+    obj.nlopt_evals = int(opt.get_numevals())
     costs = obj.terms(obj.best_x)
     return obj.best_x.reshape(-1, 3), costs, obj
 
@@ -914,7 +924,7 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     edf = _FieldQuery(edf, config.use_compiled)
     weights = config.weights
     box = config.box
-    iterations = evaluations = 0
+    iterations = evaluations = improving = 0
     solve_s = 0.0
     attempts = 0
     costs: dict = {}
@@ -931,7 +941,8 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
         x_start = _detour_start(problem, edf, config, box, hint) if config.detour_start else None
         x, costs, obj = _solve(problem, edf, config, weights, box, x_start)
         solve_s += time.perf_counter() - t0
-        iterations += obj.iterations
+        iterations += obj.nlopt_evals
+        improving += obj.iterations
         evaluations += obj.evaluations
         candidate = traj.replace_ctrl(plan.a, x)
         clearance = _min_clearance(candidate, edf, plan, config.check_spacing, config.epsilon)
@@ -948,4 +959,4 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
                         segment=segment, iterations=iterations, evaluations=evaluations,
                         opt_ms=(time.perf_counter() - t_wall) * 1e3, solve_ms=solve_s * 1e3, costs=costs,
                         attempts=attempts, min_clearance=clearance, t_start=t_s, t_guidance=t_hg, t_end=t_e,
-                        message=message)
+                        message=message, improving_steps=improving)
