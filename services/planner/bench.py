@@ -13,6 +13,11 @@ world's gates and obstacles, computed from the simulator's meshes):
   vehicle is already on a trajectory a previous guided replan bent towards the moved
   gate; the next click continues to the gate.  Non-HG, from the same trajectory, only
   has the reference to return to.
+* ``onpath:*`` -- the most common click in flight: the synthetic pilot clicks the centre of
+  every next gate at 1-3 Hz, also of the unchanged ones the trajectory already passes
+  (gates 2 and 10).  The guidance then lies within the box's reach; Non-HG has nothing to
+  do (and in flight would not replan).  Not in the *guided* ratios (they compare replans
+  where the guidance asks for a change), reported in the table and in *all*.
 
 Every case is run at several lead times before the event.  Guidance points are made as
 in flight (services.operator.guidance with the operator's defaults): the synthetic pilot
@@ -155,6 +160,14 @@ def make_cases(scenario, reference, config: ReplanConfig):
             t_now = t_ev - lead
             cases.append(Case(f"gate:{key}@{lead:.1f}s", "gate", t_now, click_guidance(reference, t_now, gate.center),
                               key))
+    for i in (1, 9):  # gates 2 and 10: unchanged, the reference runs through their centres
+        gate = scenario.gates[i]
+        t_ev = _time_of_closest(reference, gate.center)
+        centers[gate.name] = gate.center
+        for lead in GATE_LEADS_S:
+            t_now = t_ev - lead
+            cases.append(Case(f"onpath:{gate.name}@{lead:.1f}s", "onpath", t_now,
+                              click_guidance(reference, t_now, gate.center), gate.name))
     fields = build_fields(scenario, centers)
     # follow-ups: a first guided replan 0.4 s earlier, from which both modes continue
     for key, (gate, t_ev) in gates.items():
@@ -242,6 +255,7 @@ def run(args) -> int:
     g_htp, g_non = _summary(rows, "htp", guided), _summary(rows, "non_hg", guided)
     summary["guided"] = _ratios(g_htp, g_non)
     summary["guided_colliding"] = _ratios(_summary(rows, "htp", guided, True), _summary(rows, "non_hg", guided, True))
+    summary["onpath"] = _ratios(_summary(rows, "htp", ("onpath",)), _summary(rows, "non_hg", ("onpath",)))
     summary["all_time_ratio"] = summary["htp"]["opt_ms_median"] / summary["non_hg"]["opt_ms_median"]
     summary["all_iteration_ratio"] = summary["htp"]["iterations_mean"] / summary["non_hg"]["iterations_mean"]
     summary["setup"] = {"scenario": scenario.name, "total_time_s": scenario.total_time_s,
@@ -280,7 +294,8 @@ def _print(rows, summary) -> None:
           f"{'it mean':>8s} {'steps':>6s} {'ok':>5s}")
     groups = (("all", summary["htp"], summary["non_hg"]),
               ("guided", summary["guided"]["htp"], summary["guided"]["non_hg"]),
-              ("guided, colliding", summary["guided_colliding"]["htp"], summary["guided_colliding"]["non_hg"]))
+              ("guided, colliding", summary["guided_colliding"]["htp"], summary["guided_colliding"]["non_hg"]),
+              ("on-path clicks", summary["onpath"]["htp"], summary["onpath"]["non_hg"]))
     for name, h, n in groups:
         for mode, s in (("htp", h), ("non_hg", n)):
             print(f"{mode + ' (' + name + ')':26s} {s['cases']:5d} {s['opt_ms_median']:10.2f} {s['opt_ms_p95']:8.2f} "
@@ -290,7 +305,7 @@ def _print(rows, summary) -> None:
     if load:
         print(f"load average during the run: {load[0]:.1f} on {summary['machine']['cpus']} CPUs "
               "(wall times include waiting for a CPU; 'cpu' columns are this thread's CPU time)")
-    for label, key in (("guided", "guided"), ("guided, colliding", "guided_colliding")):
+    for label, key in (("guided", "guided"), ("guided, colliding", "guided_colliding"), ("on-path clicks", "onpath")):
         g = summary[key]
         print(f"{label} htp/non_hg: time ratio {g['time_ratio']:.2f} (cpu {g['cpu_time_ratio']:.2f}, NLopt part "
               f"{g['solve_time_ratio']:.2f}; target <= 0.45), iteration ratio {g['iteration_ratio']:.2f} "

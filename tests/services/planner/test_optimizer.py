@@ -229,3 +229,14 @@ def test_config_validation():
     with pytest.raises(ValueError):
         ReplanConfig(algorithm="newton")
     assert ReplanConfig(algorithm="lbfgs").algorithm is Algorithm.LBFGS
+
+
+def test_iterations_are_nlopt_evaluations_and_improving_steps_a_subset(course):
+    """``iterations`` is NLopt's own evaluation count (the paper's iterations); the
+    evaluations that improved the best value are at most that many."""
+    sc, ref, edf, pole, t_pole = course
+    cfg = ReplanConfig(maxeval=30)
+    for mode in ("htp", "non_hg"):
+        res = replan(ref, ref, edf, t_pole - 2.0, mode, guidance_beside(ref, pole, t_pole), cfg)
+        assert res.iterations == res.evaluations
+        assert 1 <= res.improving_steps <= res.iterations <= cfg.maxeval * res.attempts
