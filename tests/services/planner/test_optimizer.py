@@ -269,3 +269,14 @@ def test_without_fallback_the_input_stays():
     res = replan(ref, ref, edf, t_pole - 0.45, "non_hg", None, ReplanConfig(max_free=14, max_retries=1, fallback=False))
     assert res.status is ReplanStatus.INFEASIBLE and res.fallback is Fallback.NONE
     assert res.trajectory is ref and not res.applies
+
+
+def test_iterations_are_nlopt_evaluations_and_improving_steps_a_subset(course):
+    """``iterations`` is NLopt's own evaluation count (the paper's iterations); the
+    evaluations that improved the best value are at most that many."""
+    sc, ref, edf, pole, t_pole = course
+    cfg = ReplanConfig(maxeval=30)
+    for mode in ("htp", "non_hg"):
+        res = replan(ref, ref, edf, t_pole - 2.0, mode, guidance_beside(ref, pole, t_pole), cfg)
+        assert res.iterations == res.evaluations
+        assert 1 <= res.improving_steps <= res.iterations <= cfg.maxeval * res.attempts
