@@ -16,26 +16,14 @@ Finished, timeout and out of bounds end the mission (``done``); nothing is judge
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
 
 import numpy as np
 
+from common.messages import EventKind  # one enum for the referee and the wire: its values are the contract strings
 from common.scenario import Scenario
 from services.sim.world import GATE_ID0, OBSTACLE_ID0, World
 
 __all__ = ["EventKind", "RefereeEvent", "Referee"]
-
-
-class EventKind(Enum):
-    """Referee event kinds; the values are the contract strings of ``htp/<ns>/sim/event``."""
-
-    GATE_PASSED = "gate_passed"
-    GATE_MISSED = "gate_missed"
-    COLLISION = "collision"
-    FINISHED = "finished"
-    TIMEOUT = "timeout"
-    OUT_OF_BOUNDS = "out_of_bounds"
-
 
 TERMINAL = frozenset({EventKind.FINISHED, EventKind.TIMEOUT, EventKind.OUT_OF_BOUNDS})
 
