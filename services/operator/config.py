@@ -65,6 +65,10 @@ class PilotConfig:
     #                                     too late for a click to help; the person no longer clicks beside it
     look_ahead_gate_frac: float = 0.6   # of the image width: a gate this wide is about to be passed;
     #                                     attention moves on to the next one (0 = wait for the referee)
+    gate_passing_s: float = 0.5         # s: a gate judged nearer than speed x this (distance from its
+    #                                     apparent size, fx x typical_gate_size_m / span_px) is being passed,
+    #                                     like a near obstacle: attention moves on (0 = off)
+    typical_gate_size_m: float = 2.0    # m, outer size of a gate (1.6 m opening + 0.2 m frame each side)
     drop_stale_clicks: bool = True   # a click still pending for a gate just passed is withdrawn
     #                                  (the person sees the gate is behind; they do not click through it)
 
@@ -83,7 +87,7 @@ class PilotConfig:
             raise ValueError("min_gate_pixels and min_opening_pixels must be >= 1")
         for name in ("clearance_frac", "near_obstacle_frac", "obstacle_in_way_frac", "obstacle_gap_widths",
                      "center_band_frac", "obstacle_clearance_m", "expected_min_depth_m", "obstacle_passing_s",
-                     "look_ahead_gate_frac"):
+                     "look_ahead_gate_frac", "gate_passing_s", "typical_gate_size_m"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be >= 0, got {value!r}")

@@ -369,7 +369,7 @@ class SyntheticPilot:
         (default: the frame's time); maybe decide a click; return the clicks due by ``t``."""
         t = float(frame.t if t is None else t)
         self._perceive_motion(frame)
-        if not self.finished and self._being_passed(frame.object_ids):
+        if not self.finished and (self._being_passed(frame.object_ids) or self._gate_near(frame)):
             self.set_next_gate(self.next_gate + 1)
         if not self.finished and t >= self._next_decision:
             aim = gate_aim(frame.object_ids, self.next_gate, self.config, self._last_gate_x, self._avoid_side,
@@ -388,6 +388,25 @@ class SyntheticPilot:
             return False
         cols = np.flatnonzero((np.asarray(ids) == GATE_ID_BASE + self.next_gate).any(axis=0))
         return cols.size > 0 and (cols[-1] - cols[0] + 1) >= frac * np.shape(ids)[1]
+
+    def _gate_near(self, frame) -> bool:
+        """Whether the next gate looks nearer than speed x ``gate_passing_s``: its distance
+        judged from its larger apparent span (rows or columns, px) as fx x
+        ``typical_gate_size_m`` / span.  A gate seen obliquely or cut by the image edge
+        looks smaller, hence farther, so the judgement errs towards still aiming at it.
+        A click aimed at so near a gate lands as guidance after the reaction delay, when the
+        drone is at the gate, and pulls it sideways towards the frame; a person by then looks
+        on to the next gate.  The last gate is kept (nothing to look on to)."""
+        c = self.config
+        if c.gate_passing_s <= 0 or not self.speed or (self.n_gates is not None
+                                                         and self.next_gate >= self.n_gates - 1):
+            return False
+        mask = np.asarray(frame.object_ids) == GATE_ID_BASE + self.next_gate
+        if mask.sum() < c.min_gate_pixels:
+            return False
+        cols, rows = np.flatnonzero(mask.any(axis=0)), np.flatnonzero(mask.any(axis=1))
+        span = max(cols[-1] - cols[0] + 1, rows[-1] - rows[0] + 1)
+        return self._fx(frame) * c.typical_gate_size_m / span < self.speed * c.gate_passing_s
 
     def _perceive_motion(self, frame) -> None:
         """The speed a person watching the frames perceives: camera travel between the last

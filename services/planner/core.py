@@ -36,7 +36,7 @@ from common.bspline import UniformBSpline
 from common.reference import build_reference
 from common.scenario import Scenario
 from services.planner.config import PlannerConfig
-from services.planner.optimizer import Mode, ReplanResult, ReplanStatus, replan
+from services.planner.optimizer import Mode, ReplanResult, ReplanStatus, field_bias, replan
 
 EMPTY_COSTS = {"hg": 0.0, "col": 0.0, "ref": 0.0, "smooth": 0.0, "fea": 0.0, "total": 0.0}
 
@@ -243,7 +243,8 @@ class PlannerCore:
         t_far = float(t[min(int(np.searchsorted(length, self.config.sensing_range)), t.size - 1)])
         n = int(math.ceil(self.config.sensing_range / self.config.check_spacing)) + 1
         d, _ = edf.query(traj(np.linspace(t_now, t_far, n)))
-        return bool(np.min(d) < self.config.replan.epsilon + self.config.replan.check_margin)
+        bias = field_bias(edf) if self.config.replan.voxel_bias else 0.0   # m, as the hard check
+        return bool(np.min(d) < self.config.replan.epsilon + self.config.replan.check_margin + bias)
 
     def auto_replan(self, t_now: float | None = None) -> ReplanOutcome | None:
         """Replan if :meth:`check_obstacle` fires (at most every ``auto_replan_interval_s``).

@@ -156,6 +156,12 @@ class ReplanConfig:
     fallback: bool = True            # infeasible: return the clearest attempt if it beats the current
     #                                  trajectory's clearance by fallback_gain (ReplanResult.fallback)
     fallback_gain: float = 0.01      # m, least clearance gain of a best-effort fallback
+    voxel_bias: bool = True          # treat the field as half a voxel nearer than it says: the EDF
+    #                                  measures between voxel centres, so a surface inside a voxel can
+    #                                  be up to resolution/2 nearer along an axis (more diagonally)
+    #                                  than the interpolated distance.  Applied as resolution/2 added
+    #                                  to every threshold (cost, scan, hard check), which is the same
+    #                                  as subtracting it from every distance (_FieldQuery.bias)
 
     def __post_init__(self):
         object.__setattr__(self, "algorithm", Algorithm(self.algorithm))
@@ -427,13 +433,29 @@ def _objective_py(x, h, b, c, basis, offset, m, pool, slot_map, slot_lo, slot_de
 _objective_kernel = _njit(_objective_py)
 
 
+def field_bias(edf) -> float:
+    """Half the voxel edge (m) of a gridded distance field (``edf.layout.resolution`` or
+    ``edf.resolution``), 0 for a field without one: the distance measured between voxel
+    centres can overstate the distance to a surface by up to this much along an axis."""
+    res = getattr(getattr(edf, "layout", None), "resolution", None)
+    if res is None:
+        res = getattr(edf, "resolution", None)
+    try:
+        res = float(res)
+    except (TypeError, ValueError):
+        return 0.0
+    return 0.5 * res if math.isfinite(res) and res > 0 else 0.0
+
+
 class _FieldQuery:
     """``query(points) -> (dist, grad)`` through the compiled kernel when the field is a
     TiledEdf (and numba is available), else through ``edf.query``."""
 
-    def __init__(self, edf, use_kernel: bool = True):
+    def __init__(self, edf, use_kernel: bool = True, voxel_bias: bool = False):
         self.edf = edf
         self.arrays = _tiled_arrays(edf) if (use_kernel and numba is not None) else None
+        #: m, how much nearer a surface may be than the field says (ReplanConfig.voxel_bias)
+        self.bias = field_bias(edf) if voxel_bias else 0.0
 
     @property
     def compiled(self) -> bool:
@@ -597,7 +619,7 @@ def _plan_horizon(traj: UniformBSpline, field, t_now: float, guidance: np.ndarra
         raise ValueError(f"replan: time {t_now:.6g} s is too close to the trajectory's end "
                          f"({traj.t_end:.6g} s) to free {config.min_free} control points")
     t_s = traj.t0 + s * traj.dt
-    eps_cost = config.epsilon + config.epsilon_margin
+    eps_cost = config.epsilon + config.epsilon_margin + getattr(field, "bias", 0.0)
     targets = [t_s + (config.min_guidance_lead + config.rejoin_spacings) * traj.dt]
     distance = None if guidance is None else float(np.linalg.norm(guidance - traj(t_now)))
     t_hg, t_col = _scan_ahead(traj, field, t_now, t_s, t_s + max(config.lookahead_s, (config.max_free + 3) * traj.dt),
@@ -677,7 +699,7 @@ class _Objective:
         self.field = field
         self.edf = field.edf
         self.w = weights
-        self.eps = config.epsilon + config.epsilon_margin
+        self.eps = config.epsilon + config.epsilon_margin + field.bias
         self.v_lim2 = (config.feasibility_fraction * config.max_speed) ** 2
         self.a_lim2 = (config.feasibility_fraction * config.max_accel) ** 2
         self.evaluations = 0
@@ -839,7 +861,7 @@ def _detour_start(problem: _Problem, field, config: ReplanConfig, box: float,
     x0 = problem.x0
     pos = problem.basis[:m] @ x0 + problem.offset[:m]
     d, _ = field(pos)
-    eps = config.epsilon + config.epsilon_margin
+    eps = config.epsilon + config.epsilon_margin + getattr(field, "bias", 0.0)
     hit = d < eps
     if not hit.any():
         return x0
@@ -954,7 +976,7 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     the trajectory, trajectory and reference on different knots)."""
     t_wall = time.perf_counter()
     mode, guidance = _check_inputs(traj, reference, edf, t_now, mode, guidance)
-    edf = _FieldQuery(edf, config.use_compiled)
+    edf = _FieldQuery(edf, config.use_compiled, config.voxel_bias)
     weights = config.weights
     box = config.box
     iterations = evaluations = improving = 0
@@ -969,7 +991,7 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     problem = _build_problem(traj, reference, plan, mode, guidance, config, weights)
     hint = guidance if (mode is Mode.HTP and guidance is not None) else None
     best = None   # (clearance, trajectory, costs) of the clearest failed attempt
-    threshold = config.epsilon + config.check_margin   # m, the hard check
+    threshold = config.epsilon + config.check_margin + edf.bias   # m, the hard check
     for attempt in range(config.max_retries + 1):
         attempts = attempt + 1
         t0 = time.perf_counter()

@@ -13,11 +13,11 @@ def htp_flight():
 
 
 @pytest.mark.xfail(strict=False, reason=(
-    "integration of all cores: on 2026-12-12 01:45 UTC HTP flights of short_course_changed pass 3/3 gates "
-    "in 10 of 10 seeds (0-9) and without any collision in 7 of 10 (seed 0 is among the 3): the others graze "
-    "gate 2's bar (clearance 0.18-0.19 m < vehicle radius 0.2 m) after the swerve around the pole, or the "
-    "pole itself -- the bar is mapped only 2.5 m (0.4-0.5 s) ahead, too late to swerve at 10 m/s^2; "
-    "BENCHMARKS.md, 'Flights'"))
+    "integration of all cores, load-dependent (the optimizer's wall time is charged as latency): on "
+    "2026-12-12 02:00-02:10 UTC HTP flights of short_course_changed passed 3/3 gates in 10 of 10 seeds (0-9) "
+    "in every run, collision-free in 10/10 at load ~4 but 8/10 at load ~7 (seeds 1, 6 grazed a gate frame at "
+    "0.19-0.197 m < vehicle radius 0.2 m after late obstacle replans came back infeasible); seed 0 was clean "
+    "in every run; BENCHMARKS.md, 'Flights'"))
 def test_htp_flight_of_the_changed_short_course_passes_every_gate_without_collision(htp_flight):
     r = htp_flight
     assert r["deployment"] == "lockstep" and r["mode"] == "htp" and r["pilot"] == "synthetic"

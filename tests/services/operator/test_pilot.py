@@ -259,3 +259,25 @@ def test_attention_moves_to_the_next_gate_when_the_current_one_fills_the_view():
     last = SyntheticPilot(0, PilotConfig(look_ahead_gate_frac=0.6), n_gates=1)
     last.observe(Frame(0.0, 0, ids))
     assert last.next_gate == 0                   # the last gate is never skipped
+
+
+def test_attention_moves_on_from_a_gate_judged_nearer_than_speed_x_gate_passing_s():
+    """Distance judged as fx x gate size / apparent span: a gate spanning 40 px of a 90 deg,
+    160 px view is fx 80 x 2 m / 40 px = 4 m away -- being passed at 10 m/s with 0.5 s
+    (5 m), not at 6 m/s (3 m); off by default; the last gate is kept."""
+    ids = np.ones((H, W), np.int32)
+    ring(ids, 0, 40, 100, 40, 5)                 # oblique / at the edge: well under 60 % of the width
+    cfg = PilotConfig(gate_passing_s=0.5, typical_gate_size_m=2.0)
+    for speed, moved_on in ((10.0, True), (6.0, False)):
+        pilot = SyntheticPilot(0, cfg, n_gates=3)
+        pilot.speed = speed
+        pilot.observe(Frame(0.0, 0, ids))
+        assert pilot.next_gate == (1 if moved_on else 0)
+    off = SyntheticPilot(0, PilotConfig(gate_passing_s=0.0), n_gates=3)
+    off.speed = 10.0
+    off.observe(Frame(0.0, 0, ids))
+    assert off.next_gate == 0
+    last = SyntheticPilot(0, cfg, n_gates=1)
+    last.speed = 10.0
+    last.observe(Frame(0.0, 0, ids))
+    assert last.next_gate == 0

@@ -280,3 +280,18 @@ def test_iterations_are_nlopt_evaluations_and_improving_steps_a_subset(course):
         res = replan(ref, ref, edf, t_pole - 2.0, mode, guidance_beside(ref, pole, t_pole), cfg)
         assert res.iterations == res.evaluations
         assert 1 <= res.improving_steps <= res.iterations <= cfg.maxeval * res.attempts
+
+
+def test_the_voxel_bias_is_half_the_fields_resolution_and_zero_without_a_grid():
+    """The EDF measures between voxel centres: the planner treats surfaces as resolution/2 nearer."""
+    from types import SimpleNamespace
+
+    from services.planner.optimizer import field_bias
+
+    for res in (0.05, 0.1):
+        grid = SimpleNamespace(layout=SimpleNamespace(resolution=res), query=None)
+        assert field_bias(grid) == pytest.approx(res / 2)
+        assert _FieldQuery(grid, use_kernel=False, voxel_bias=True).bias == pytest.approx(res / 2)
+        assert _FieldQuery(grid, use_kernel=False, voxel_bias=False).bias == 0.0
+    assert field_bias(SimpleNamespace(query=None)) == 0.0           # an analytic field: exact
+    assert ReplanConfig().voxel_bias
