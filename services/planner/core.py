@@ -23,6 +23,13 @@ latest state's time plus the expected latency -- ``min_latency_s`` plus
 ``latency_safety`` x the running mean optimization time -- so the vehicle is still on
 the unchanged part of the trajectory when the new one arrives; the optimizer then
 starts the change at the first knot after that, C4-continuous.
+
+Re-timing (:meth:`retime`): the reference is indexed by mission time.  A planner that
+(re)starts while the vehicle is not where the current trajectory says (it held position
+after its last trajectory ran out, say) re-times: the reference is shifted in time so the
+course point nearest the vehicle lies a little ahead, and the new trajectory holds the
+vehicle's position, then speeds up smoothly along the course onto the shifted reference
+(within the speed / acceleration limits).
 """
 from __future__ import annotations
 
@@ -32,7 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.bspline import UniformBSpline
+from common.bspline import UniformBSpline, collocation_matrix
 from common.reference import build_reference
 from common.scenario import Scenario
 from services.planner.config import PlannerConfig
@@ -169,6 +176,62 @@ class PlannerCore:
         t_now = self._state.t if self._state is not None else self.reference.t0
         earliest = t_now + self.expected_latency_s()
         return earliest if t_request is None else max(float(t_request), earliest)
+
+    # ------------------------------------------------------------------ re-timing
+    def is_off_trajectory(self, t: float, p, v, tol_m: float = 0.5, tol_v: float = 1.0) -> bool:
+        """Whether a vehicle at time ``t`` s, position ``p`` (3,) m, velocity ``v`` (3,) m/s
+        is not where the current trajectory says: outside its domain, more than ``tol_m`` m
+        away, or its velocity more than ``tol_v`` m/s off (e.g. holding)."""
+        traj = self._trajectory
+        if not (traj.t0 <= t <= traj.t_end):
+            return True
+        return bool(np.linalg.norm(traj(t) - np.asarray(p, float)) > tol_m
+                    or np.linalg.norm(traj(t, 1) - np.asarray(v, float)) > tol_v)
+
+    def retime(self, t: float, p, v=None, hold_s: float = 0.3, tol_m: float = 0.5) -> bool:
+        """Re-time the reference and the trajectory to a vehicle at ``t`` s, ``p`` (3,) m
+        (world), velocity ``v`` (3,) m/s (default zero), if it is off the current
+        trajectory (:meth:`is_off_trajectory`).  Returns whether it re-timed.
+
+        The course point nearest ``p`` (over the whole reference, searched from its start)
+        at reference time tau; the new trajectory H(x) holds ``p`` until ``t + hold_s``,
+        then over a ramp of T s follows the course with a path speed rising smoothly from 0
+        (quintic smoothstep S) while the offset p - R(tau) fades out:
+        ``H(x) = R(tau + T * I(u)) + (p - R(tau)) * (1 - S(u))``, u = (x - t_a) / T, I the
+        integral of S.  After the ramp H is the reference shifted by ``s = t_a + T/2 - tau``:
+        its control points are the reference's, unchanged, on the shifted knot grid (extended
+        at the front to cover ``t``); the ones before are a least-squares fit of H.  T grows
+        until H keeps within 0.9 x the speed and acceleration limits.  The new H is both the
+        reference and the current trajectory (the version counts it)."""
+        p = np.asarray(p, dtype=float)
+        v = np.zeros(3) if v is None else np.asarray(v, dtype=float)
+        if not (math.isfinite(t) and p.shape == (3,) and v.shape == (3,) and np.all(np.isfinite(p))
+                and np.all(np.isfinite(v))):
+            raise ValueError(f"retime: need finite t, p (3,), v (3,), got {t!r}, {p!r}, {v!r}")
+        if not self.is_off_trajectory(t, p, v, tol_m):
+            return False
+        ref, cfg = self.reference, self.config.replan
+        with self._lock:
+            ts = np.linspace(ref.t0, ref.t_end, max(2001, int(ref.duration / 0.005)))
+            tau = float(ts[int(np.argmin(np.linalg.norm(ref(ts) - p, axis=1)))])
+            offset = p - ref(tau)
+            t_a = float(t) + hold_s
+            v_ref = float(np.max(np.linalg.norm(ref(ts, 1), axis=1)))
+            ramp = max(1.0, 2.0 * v_ref / cfg.max_accel)
+            traj = None
+            for _ in range(8):
+                traj = _ramp_onto(ref, tau, offset, t_a, ramp, t_cover=float(t) - 1.0)
+                x = np.linspace(traj.t0, min(traj.t_end, t_a + ramp + ref.dt), 400)
+                if (np.max(np.linalg.norm(traj(x, 1), axis=1)) <= 0.9 * cfg.max_speed
+                        and np.max(np.linalg.norm(traj(x, 2), axis=1)) <= 0.9 * cfg.max_accel):
+                    break
+                ramp *= 1.5
+            with self._data_lock:
+                self.reference = traj
+                self._trajectory = traj
+                self._version += 1
+            self._last_auto_t = -math.inf
+        return True
 
     # ------------------------------------------------------------------ replanning
     def handle_replan(self, mode: str | Mode, guidance=None, t_request: float | None = None,
@@ -317,3 +380,41 @@ class PlannerCore:
             except ValueError:
                 pass
         return (time.perf_counter() - w0) * 1e3
+
+
+def _smoothstep(u: np.ndarray) -> np.ndarray:
+    """Quintic smoothstep S(u) on [0, 1] (clamped outside): S' = S'' = 0 at both ends."""
+    u = np.clip(u, 0.0, 1.0)
+    return u ** 3 * (10.0 - 15.0 * u + 6.0 * u ** 2)
+
+
+def _smoothstep_integral(u: np.ndarray) -> np.ndarray:
+    """Integral of S from 0 to u (u >= 0; 1/2 + (u - 1) beyond 1), dimensionless."""
+    uc = np.clip(u, 0.0, 1.0)
+    return uc ** 4 * (2.5 - 3.0 * uc + uc ** 2) + np.maximum(u - 1.0, 0.0)
+
+
+def _ramp_onto(ref: UniformBSpline, tau: float, offset: np.ndarray, t_a: float, ramp: float,
+               t_cover: float) -> UniformBSpline:
+    """The hold-then-ramp trajectory of :meth:`PlannerCore.retime`: reference ``ref``,
+    nearest reference time ``tau`` s, ``offset`` (3,) m = vehicle - ref(tau), ramp start
+    ``t_a`` s and length ``ramp`` s, domain start at or before ``t_cover`` s."""
+    d, dt, n = ref.degree, ref.dt, ref.n_ctrl
+    shift = t_a + 0.5 * ramp - tau
+    t0_shift = ref.t0 + shift
+    j = max(0, int(math.ceil((t0_shift - t_cover) / dt)))          # control points prepended
+    t0_new = t0_shift - j * dt
+    n_new = n + j
+    # control point i acts on [t0_new + (i - d) dt, t0_new + (i + 1) dt]: fixed once it acts after the ramp
+    i_fix = min(n_new, max(d + 1, int(math.ceil((t_a + ramp - t0_new) / dt)) + d))
+    ctrl = np.vstack([np.repeat(ref.ctrl[:1], j, axis=0), ref.ctrl])
+    t_hi = min(t0_new + (n_new - d) * dt, t0_new + (i_fix + 1) * dt)
+    x = np.linspace(t0_new, t_hi, 6 * (i_fix + 2))
+    u = (x - t_a) / ramp
+    sigma = np.clip(tau + ramp * _smoothstep_integral(u), ref.t0, ref.t_end)
+    target = ref(sigma) + offset[None, :] * (1.0 - _smoothstep(u))[:, None]
+    b = collocation_matrix(x, t0_new, dt, n_new, d)
+    rhs = target - b[:, i_fix:] @ ctrl[i_fix:]
+    free, *_ = np.linalg.lstsq(b[:, :i_fix], rhs, rcond=None)
+    ctrl[:i_fix] = free
+    return UniformBSpline(t0_new, dt, ctrl, d)

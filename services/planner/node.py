@@ -2,6 +2,11 @@
 
 - builds the reference from the prior map (in the core) and publishes it as the first
   trajectory (``reason = initial``), again every second until the vehicle's state shows up;
+- (re)started mid-flight: when the first state shows the vehicle off the trajectory
+  (e.g. holding after its last trajectory ran out), the core re-times the reference and
+  the re-timed trajectory is published (``initial``) and re-sent (same seq) every
+  ``CONFIRM_PERIOD_S`` until the vehicle's states show it tracking it (a publication
+  sent before the router routes it to the sim is lost otherwise);
 - subscribes ``sim/state``, ``map/edf/**`` (after a snapshot get on start) and
   ``operator/guidance``;
 - serves ``planner/replan``: a request is validated on the zenoh thread (malformed ->
@@ -39,6 +44,9 @@ log = logging.getLogger("htp.planner")
 
 # Extension key: a get answers the last published trajectory (a restarted sim asks for it).
 CURRENT_KEY = "planner/current"
+CONFIRM_PERIOD_S = 0.5     # wall s between re-sends of a re-timed trajectory not yet tracked
+CONFIRM_TRIES = 40         # re-sends at most
+CONFIRM_TOL_M = 0.3        # m: a state this close to the trajectory, after it was sent, confirms it
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -80,6 +88,8 @@ class PlannerNode:
         self.log_seq = 0
         self.current: msgs.TrajectoryMsg | None = None   # the last published trajectory
         self.last_tile_stamp = 0
+        self.retime_checked = False
+        self.confirm: dict | None = None   # a re-timed trajectory awaiting the vehicle's tracking
         from common.edf import TiledEdf
 
         self.edf = TiledEdf()          # the planner's map; follows the mapper's layout (first tile)
@@ -197,6 +207,10 @@ class PlannerNode:
                 if not self.have_state.is_set() and time.monotonic() >= next_initial:
                     self.publish_trajectory(msgs.TrajectoryReason.INITIAL)
                     next_initial = time.monotonic() + 1.0
+                if self.have_state.is_set() and not self.retime_checked:
+                    self._retime_on_first_state()
+                if self.confirm is not None:
+                    self._confirm_tracking()
                 if job is not None:
                     self._serve(job)
                 elif time.monotonic() >= next_check and self.have_state.is_set() and self.have_map:
@@ -214,6 +228,41 @@ class PlannerNode:
                         job.query.drop()
                     except Exception:
                         pass
+
+    def _retime_on_first_state(self) -> None:
+        """First state: re-time the core if the vehicle is off its trajectory, publish."""
+        self.retime_checked = True
+        state = self.state
+        if state is None or not hasattr(self.core, "retime"):
+            return
+        if self.core.retime(float(state.t), state.p, state.v):
+            log.info("vehicle off the trajectory at t=%.2f s (p %s): reference re-timed", state.t,
+                     np.round(state.p, 2))
+            self.metrics.count("retimed")
+            self.publish_trajectory(msgs.TrajectoryReason.INITIAL)
+            # checked once the re-timed trajectory moves (the hold before it proves nothing)
+            self.confirm = {"t": float(state.t) + 1.0, "next": time.monotonic() + CONFIRM_PERIOD_S, "tries": 0}
+
+    def _confirm_tracking(self) -> None:
+        """Re-send the current trajectory (same seq: the sim takes it again, unchanged)
+        until a state after it was sent lies on it."""
+        state, cur, c = self.state, self.current, self.confirm
+        traj = self.core.trajectory
+        if state is not None and state.t > c["t"] and traj.t0 <= state.t <= traj.t_end \
+                and np.linalg.norm(traj(float(state.t)) - state.p) < CONFIRM_TOL_M \
+                and np.linalg.norm(traj(float(state.t), 1) - state.v) < 1.0:
+            log.info("re-timed trajectory tracked at t=%.2f s", state.t)
+            self.confirm = None
+            return
+        if time.monotonic() >= c["next"] and cur is not None:
+            if c["tries"] >= CONFIRM_TRIES:
+                log.warning("the vehicle does not track the re-timed trajectory; giving up re-sending")
+                self.confirm = None
+                return
+            c["tries"] += 1
+            c["next"] = time.monotonic() + CONFIRM_PERIOD_S
+            self.pub_traj.send(cur)
+            self.metrics.count("trajectory_resends")
 
     def _serve(self, job: _Job) -> None:
         req = job.request

@@ -116,9 +116,6 @@ def test_trajectory_running_out_brakes_and_holds_without_collision(live_system):
     assert "collision" not in events and "out_of_bounds" not in events, events
 
 
-@pytest.mark.xfail(reason="known gap (planner): after a restart the planner re-publishes the time-indexed "
-                          "reference from t = 0; once the vehicle has held position past that timeline, every "
-                          "replan is infeasible and the vehicle stays put until the mission timeout", strict=False)
 def test_planner_restarted_after_a_hold_resumes_the_mission(live_system):
     system = live_system(scenario=SHORT)
     assert system.wait_sim_time(1.0, 60.0), system.logs()

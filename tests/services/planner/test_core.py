@@ -172,3 +172,51 @@ def test_node_interface(scenario, pole_edf):
     assert not core.needs_replan()  # rate-limited
     out = core.replan("htp", None, t=None)
     assert out.ok and core.trajectory is out.trajectory
+
+
+def _path_distance(spline, points, n=20001):
+    """Distance m of each point (M, 3) to the sampled curve of ``spline``."""
+    curve = spline(np.linspace(spline.t0, spline.t_end, n))
+    return np.min(np.linalg.norm(points[:, None, :] - curve[None, :, :], axis=2), axis=1)
+
+
+def test_retime_a_vehicle_holding_halfway_starts_there_and_rejoins_the_reference_ahead(scenario, pole_edf):
+    core = PlannerCore(scenario)
+    ref0 = core.reference
+    t_mid = 0.5 * (ref0.t0 + ref0.t_end)
+    p = ref0(t_mid) + np.array([0.2, -0.3, 0.1])      # held a little off the course
+    t_now = t_mid + 6.0                               # long after the reference passed there
+    assert core.retime(t_now, p, np.zeros(3))
+    traj = core.trajectory
+    assert core.reference is traj and core.version == 1
+    # starts at the vehicle, at rest
+    assert traj.t0 <= t_now < traj.t_end
+    assert np.linalg.norm(traj(t_now) - p) < 0.02
+    assert np.linalg.norm(traj(t_now, 1)) < 0.05
+    # within the limits all along
+    x = np.linspace(t_now, traj.t_end, 6000)
+    assert np.linalg.norm(traj(x, 1), axis=1).max() <= core.config.replan.max_speed
+    assert np.linalg.norm(traj(x, 2), axis=1).max() <= core.config.replan.max_accel
+    # moves on along the course (forwards) and, later, is the reference shifted in time
+    shift = traj.t_end - ref0.t_end
+    assert shift > 0
+    late = np.linspace(traj.t_end - 0.5 * (ref0.t_end - t_mid), traj.t_end, 200)
+    np.testing.assert_allclose(traj(late), ref0(late - shift), atol=1e-6)
+    assert late[0] - shift > t_mid                    # the rejoined part lies ahead of where it held
+    # in between it stays near the course (the offset fades out)
+    mid = np.linspace(t_now, late[0], 300)
+    assert _path_distance(ref0, traj(mid)).max() < 0.5
+    # the re-timed timeline is replannable: a replan from the held state succeeds
+    core.set_state(t_now, p, np.zeros(3))
+    core.set_edf(pole_edf)
+    out = core.handle_replan("non_hg", None)
+    assert out.ok and out.t_start >= t_now
+
+
+def test_retime_on_the_trajectory_changes_nothing(scenario):
+    core = PlannerCore(scenario)
+    t = 0.4 * core.reference.t_end
+    assert not core.retime(t, core.trajectory(t), core.trajectory(t, 1))
+    assert core.trajectory is core.reference and core.version == 0
+    with pytest.raises(ValueError):
+        core.retime(float("nan"), np.zeros(3))
