@@ -198,7 +198,8 @@ class PlannerCore:
         then over a ramp of T s follows the course with a path speed rising smoothly from 0
         (quintic smoothstep S) while the offset p - R(tau) fades out:
         ``H(x) = R(tau + T * I(u)) + (p - R(tau)) * (1 - S(u))``, u = (x - t_a) / T, I the
-        integral of S.  After the ramp H is the reference shifted by ``s = t_a + T/2 - tau``:
+        integral of S.  A moving vehicle's velocity ``v`` fades out over the ramp too
+        (``+ v T phi((x - t) / T)``, phi(w) = w (1 - S(w)): H'(t) = v).  After the ramp H is the reference shifted by ``s = t_a + T/2 - tau``:
         its control points are the reference's, unchanged, on the shifted knot grid (extended
         at the front to cover ``t``); the ones before are a least-squares fit of H.  T grows
         until H keeps within 0.9 x the speed and acceleration limits.  The new H is both the
@@ -220,7 +221,7 @@ class PlannerCore:
             ramp = max(1.0, 2.0 * v_ref / cfg.max_accel)
             traj = None
             for _ in range(8):
-                traj = _ramp_onto(ref, tau, offset, t_a, ramp, t_cover=float(t) - 1.0)
+                traj = _ramp_onto(ref, tau, offset, t_a, ramp, t_cover=float(t) - 1.0, t_now=float(t), v=v)
                 x = np.linspace(traj.t0, min(traj.t_end, t_a + ramp + ref.dt), 400)
                 if (np.max(np.linalg.norm(traj(x, 1), axis=1)) <= 0.9 * cfg.max_speed
                         and np.max(np.linalg.norm(traj(x, 2), axis=1)) <= 0.9 * cfg.max_accel):
@@ -395,10 +396,11 @@ def _smoothstep_integral(u: np.ndarray) -> np.ndarray:
 
 
 def _ramp_onto(ref: UniformBSpline, tau: float, offset: np.ndarray, t_a: float, ramp: float,
-               t_cover: float) -> UniformBSpline:
+               t_cover: float, t_now: float, v: np.ndarray) -> UniformBSpline:
     """The hold-then-ramp trajectory of :meth:`PlannerCore.retime`: reference ``ref``,
     nearest reference time ``tau`` s, ``offset`` (3,) m = vehicle - ref(tau), ramp start
-    ``t_a`` s and length ``ramp`` s, domain start at or before ``t_cover`` s."""
+    ``t_a`` s and length ``ramp`` s, domain start at or before ``t_cover`` s, the vehicle's
+    velocity ``v`` (3,) m/s at ``t_now`` s (fading out over the ramp)."""
     d, dt, n = ref.degree, ref.dt, ref.n_ctrl
     shift = t_a + 0.5 * ramp - tau
     t0_shift = ref.t0 + shift
@@ -412,7 +414,9 @@ def _ramp_onto(ref: UniformBSpline, tau: float, offset: np.ndarray, t_a: float, 
     x = np.linspace(t0_new, t_hi, 6 * (i_fix + 2))
     u = (x - t_a) / ramp
     sigma = np.clip(tau + ramp * _smoothstep_integral(u), ref.t0, ref.t_end)
-    target = ref(sigma) + offset[None, :] * (1.0 - _smoothstep(u))[:, None]
+    w = (x - t_now) / ramp
+    phi = np.where(w < 0.0, w, w * (1.0 - _smoothstep(w)))      # phi(0) = 0, phi'(0) = 1, 0 after 1
+    target = ref(sigma) + offset[None, :] * (1.0 - _smoothstep(u))[:, None] + ramp * phi[:, None] * v[None, :]
     b = collocation_matrix(x, t0_new, dt, n_new, d)
     rhs = target - b[:, i_fix:] @ ctrl[i_fix:]
     free, *_ = np.linalg.lstsq(b[:, :i_fix], rhs, rcond=None)

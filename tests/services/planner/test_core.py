@@ -220,3 +220,17 @@ def test_retime_on_the_trajectory_changes_nothing(scenario):
     assert core.trajectory is core.reference and core.version == 0
     with pytest.raises(ValueError):
         core.retime(float("nan"), np.zeros(3))
+
+
+def test_retime_a_moving_vehicle_keeps_its_velocity_at_the_start(scenario):
+    core = PlannerCore(scenario)
+    ref0 = core.reference
+    t_q = 0.3 * ref0.t_end
+    p, v = ref0(t_q) + np.array([0.0, 0.6, 0.0]), 0.5 * ref0(t_q, 1)   # beside the course, slower
+    t_now = t_q + 3.0
+    assert core.retime(t_now, p, v)
+    traj = core.trajectory
+    assert np.linalg.norm(traj(t_now) - p) < 0.02
+    assert np.linalg.norm(traj(t_now, 1) - v) < 0.1
+    x = np.linspace(t_now, traj.t_end, 6000)
+    assert np.linalg.norm(traj(x, 2), axis=1).max() <= core.config.replan.max_accel
