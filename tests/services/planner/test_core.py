@@ -12,30 +12,14 @@ from services.planner.core import PlannerCore
 from services.planner.optimizer import ReplanStatus
 
 
-def pole_field(center_xy, radius, lo, hi, resolution=0.05, d_max=1.0):
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    shape = np.ceil((hi - lo) / resolution).astype(int)
-    axes = [lo[i] + (np.arange(shape[i]) + 0.5) * resolution for i in range(3)]
-    x, y = np.meshgrid(axes[0], axes[1], indexing="ij")
-    d2 = np.clip(np.hypot(x - center_xy[0], y - center_xy[1]) - radius, 0.0, d_max)
-    return TiledEdf.from_dense(np.repeat(d2[:, :, None], shape[2], axis=2), origin=lo, resolution=resolution,
-                               d_max=d_max)
-
-
 @pytest.fixture(scope="module")
 def scenario():
     return load_scenario("short_course_changed")
 
 
 @pytest.fixture(scope="module")
-def pole_edf(scenario):
-    pole = scenario.obstacles[0]
-    return pole_field(pole.center[:2], pole.radius, pole.center - [3.0, 3.0, 2.5], pole.center + [3.0, 3.0, 1.5])
-
-
-def pole_time(core, scenario):
-    t = np.linspace(core.reference.t0, core.reference.t_end, 20001)
-    return float(t[np.argmin(np.linalg.norm(core.reference(t)[:, :2] - scenario.obstacles[0].center[:2], axis=1))])
+def pole_edf(scenario, pole_field):
+    return pole_field(scenario.obstacles[0])
 
 
 def put_vehicle_at(core, t):
@@ -77,10 +61,10 @@ def test_busy_while_another_replan_runs(scenario, pole_edf):
         core._lock.release()
 
 
-def test_replan_avoids_the_pole_and_starts_after_now(scenario, pole_edf):
+def test_replan_avoids_the_pole_and_starts_after_now(scenario, pole_edf, time_nearest):
     core = PlannerCore(scenario)
     core.set_edf(pole_edf)
-    t_pole = pole_time(core, scenario)
+    t_pole = time_nearest(core.reference, scenario.obstacles[0].center)
     t_now = t_pole - 2.0
     put_vehicle_at(core, t_now)
     out = core.handle_replan("non_hg", None)
@@ -93,20 +77,20 @@ def test_replan_avoids_the_pole_and_starts_after_now(scenario, pole_edf):
     np.testing.assert_allclose(core.trajectory(t), core.reference(t), atol=1e-9)
 
 
-def test_check_obstacle_sees_only_the_sensing_range(scenario, pole_edf):
+def test_check_obstacle_sees_only_the_sensing_range(scenario, pole_edf, time_nearest):
     core = PlannerCore(scenario)
     core.set_edf(pole_edf)
-    t_pole = pole_time(core, scenario)
+    t_pole = time_nearest(core.reference, scenario.obstacles[0].center)
     speed = np.linalg.norm(core.reference(t_pole, 1))
     assert core.check_obstacle(t_pole - 1.5 / speed)       # pole 1.5 m ahead
     assert not core.check_obstacle(t_pole - 4.0 / speed)   # 4 m ahead: beyond 2.5 m
     assert not core.check_obstacle(t_pole + 2.0 / speed)   # passed
 
 
-def test_auto_replan_resolves_the_obstacle(scenario, pole_edf):
+def test_auto_replan_resolves_the_obstacle(scenario, pole_edf, time_nearest):
     core = PlannerCore(scenario, PlannerConfig(sensing_range=8.0))
     core.set_edf(pole_edf)
-    t_pole = pole_time(core, scenario)
+    t_pole = time_nearest(core.reference, scenario.obstacles[0].center)
     speed = np.linalg.norm(core.reference(t_pole, 1))
     t_now = t_pole - 7.0 / speed  # pole 7 m ahead: inside the (widened) sensing range
     put_vehicle_at(core, t_now)
@@ -116,9 +100,9 @@ def test_auto_replan_resolves_the_obstacle(scenario, pole_edf):
     assert core.auto_replan(t_now + 0.5) is None  # nothing left to avoid
 
 
-def test_infeasible_keeps_the_trajectory(scenario):
+def test_infeasible_keeps_the_trajectory(scenario, time_nearest):
     core = PlannerCore(scenario, PlannerConfig(replan=PlannerConfig().replan.__class__(max_retries=0, maxeval=30)))
-    t_pole = pole_time(core, scenario)
+    t_pole = time_nearest(core.reference, scenario.obstacles[0].center)
     lo, hi = core.reference(t_pole) - [4.0, 4.0, 3.0], core.reference(t_pole) + [4.0, 4.0, 3.0]
     wall = TiledEdf.from_dense(np.zeros(np.ceil((hi - lo) / 0.05).astype(int), np.float32), origin=lo, d_max=1.0)
     core.set_edf(wall)
@@ -153,7 +137,7 @@ def test_bad_requests_raise(scenario, pole_edf):
         PlannerConfig(knot_refinement=0)
 
 
-def test_node_interface(scenario, pole_edf):
+def test_node_interface(scenario, pole_edf, time_nearest):
     """The names the planner node and the lockstep runner use."""
     from types import SimpleNamespace
 
@@ -161,7 +145,7 @@ def test_node_interface(scenario, pole_edf):
 
     core = PlannerCore(scenario, PlannerConfig(sensing_range=8.0))
     assert core.warm_up() > 0 and core.version == 0
-    t_pole = pole_time(core, scenario)
+    t_pole = time_nearest(core.reference, scenario.obstacles[0].center)
     speed = np.linalg.norm(core.reference(t_pole, 1))
     t_now = t_pole - 7.0 / speed
     core.on_state(SimpleNamespace(t=t_now, p=core.reference(t_now), v=core.reference(t_now, 1)))

@@ -13,26 +13,12 @@ from services.planner.optimizer import (Algorithm, Fallback, Mode, ReplanConfig,
 EPS = 0.25
 
 
-def pole_field(center_xy, radius, lo, hi, resolution=0.05, d_max=1.0):
-    """TiledEdf of a vertical pole (solid: distance 0 inside) over the box [lo, hi]."""
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    shape = np.ceil((hi - lo) / resolution).astype(int)
-    axes = [lo[i] + (np.arange(shape[i]) + 0.5) * resolution for i in range(3)]
-    x, y = np.meshgrid(axes[0], axes[1], indexing="ij")
-    d2 = np.clip(np.hypot(x - center_xy[0], y - center_xy[1]) - radius, 0.0, d_max)
-    dist = np.repeat(d2[:, :, None], shape[2], axis=2)
-    return TiledEdf.from_dense(dist, origin=lo, resolution=resolution, d_max=d_max)
-
-
 @pytest.fixture(scope="module")
-def course():
+def course(pole_field, time_nearest):
     sc = load_scenario("short_course_changed")
     ref = build_reference(sc).refine(2)  # the planner works on the reference refined x2
     pole = sc.obstacles[0]
-    edf = pole_field(pole.center[:2], pole.radius, pole.center - [3.0, 3.0, 2.5], pole.center + [3.0, 3.0, 1.5])
-    t = np.linspace(ref.t0, ref.t_end, 20001)
-    t_pole = float(t[np.argmin(np.linalg.norm(ref(t)[:, :2] - pole.center[:2], axis=1))])
-    return sc, ref, edf, pole, t_pole
+    return sc, ref, pole_field(pole), pole, time_nearest(ref, pole.center)
 
 
 @pytest.fixture(scope="module")
@@ -234,22 +220,20 @@ def test_config_validation():
 # --------------------------------------------------------------- infeasible: fallback
 
 
-def _fine_course():
+@pytest.fixture(scope="module")
+def fine_course(pole_field, time_nearest):
     sc = load_scenario("short_course_changed")
     ref = build_reference(sc).refine(4)
     pole = sc.obstacles[0]
-    edf = pole_field(pole.center[:2], pole.radius, pole.center - [3.0, 3.0, 2.5], pole.center + [3.0, 3.0, 1.5])
-    t = np.linspace(ref.t0, ref.t_end, 20001)
-    t_pole = float(t[np.argmin(np.linalg.norm(ref(t)[:, :2] - pole.center[:2], axis=1))])
-    return ref, edf, t_pole
+    return ref, pole_field(pole), time_nearest(ref, pole.center)
 
 
 def _clearance(traj, edf, t_a, t_b):
     return float(edf.query(traj(np.linspace(t_a, t_b, 4000)))[0].min())
 
 
-def test_too_late_to_clear_the_pole_flies_the_clearest_attempt():
-    ref, edf, t_pole = _fine_course()
+def test_too_late_to_clear_the_pole_flies_the_clearest_attempt(fine_course):
+    ref, edf, t_pole = fine_course
     # 0.65 s before the pole: the rigid start leaves too little time to clear epsilon
     cfg = ReplanConfig(max_free=14, max_retries=1)
     res = replan(ref, ref, edf, t_pole - 0.65, "non_hg", None, cfg)
@@ -264,8 +248,8 @@ def test_too_late_to_clear_the_pole_flies_the_clearest_attempt():
     np.testing.assert_allclose(res.trajectory(t), ref(t), atol=1e-9)
 
 
-def test_without_fallback_the_input_stays():
-    ref, edf, t_pole = _fine_course()
+def test_without_fallback_the_input_stays(fine_course):
+    ref, edf, t_pole = fine_course
     res = replan(ref, ref, edf, t_pole - 0.45, "non_hg", None, ReplanConfig(max_free=14, max_retries=1, fallback=False))
     assert res.status is ReplanStatus.INFEASIBLE and res.fallback is Fallback.NONE
     assert res.trajectory is ref and not res.applies
