@@ -94,16 +94,23 @@ def _coasting_trajectory(state: msgs.State, horizon_s: float, dt: float = 0.25) 
     return fit_uniform(times, points, t0=t0, dt=dt, n_ctrl=n_ctrl, degree=5)
 
 
-def test_trajectory_running_out_brakes_and_holds_without_collision(live_system):
-    system = live_system(scenario=SHORT)
+def _kill_planner_and_coast(system, horizon_s: float = 1.0):
+    """Kill the planner 1 s into the flight and hand the sim a short coasting trajectory
+    (as the planner's last one) that runs out ``horizon_s`` later; returns it."""
     assert system.wait_sim_time(1.0, 60.0), system.logs()
     system.kill("planner")
     state = system.observed.last_state()
-    short = _coasting_trajectory(state, horizon_s=1.0)
+    short = _coasting_trajectory(state, horizon_s=horizon_s)
     with system.observed.lock:
         seq = max(m.seq for _, m in system.observed.trajectories) + 1000
-    pub = system.bus.publisher(msgs.TrajectoryMsg, reliable_block=True)
-    pub.send(msgs.TrajectoryMsg(t=float(state.t), seq=seq, trajectory=short))
+    system.bus.publisher(msgs.TrajectoryMsg, reliable_block=True).send(
+        msgs.TrajectoryMsg(t=float(state.t), seq=seq, trajectory=short))
+    return short
+
+
+def test_trajectory_running_out_brakes_and_holds_without_collision(live_system):
+    system = live_system(scenario=SHORT)
+    short = _kill_planner_and_coast(system)
     assert system.wait_sim_time(short.t_end + 4.0, 30.0), system.logs("sim")
     with system.observed.lock:
         held = [s for s in system.observed.states if s.t >= short.t_end + 3.0]
@@ -118,14 +125,7 @@ def test_trajectory_running_out_brakes_and_holds_without_collision(live_system):
 
 def test_planner_restarted_after_a_hold_resumes_the_mission(live_system):
     system = live_system(scenario=SHORT)
-    assert system.wait_sim_time(1.0, 60.0), system.logs()
-    system.kill("planner")
-    state = system.observed.last_state()
-    short = _coasting_trajectory(state, horizon_s=1.0)
-    with system.observed.lock:
-        seq = max(m.seq for _, m in system.observed.trajectories) + 1000
-    system.bus.publisher(msgs.TrajectoryMsg, reliable_block=True).send(
-        msgs.TrajectoryMsg(t=float(state.t), seq=seq, trajectory=short))
+    short = _kill_planner_and_coast(system)
     assert system.wait_sim_time(short.t_end + 2.0, 30.0), system.logs("sim")
     system.restart("planner")
     assert system.wait_until(lambda: "planner" in system.alive(), 60.0), system.logs("planner")
