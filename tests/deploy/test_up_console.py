@@ -3,7 +3,6 @@ loopback, stable across operator restarts), the URL printed is the operator's ow
 with the console pilot the sim waits for the page's start."""
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -50,54 +49,33 @@ def test_console_url_is_the_operators_own_from_the_current_run(tmp_path):
 
 
 @pytest.mark.timeout(180)
-def test_up_with_the_console_pilot_prints_the_operator_url_and_the_sim_waits_for_start(tmp_path):
-    ep = tr.loopback_endpoint()
-    ns = f"upc{os.getpid() % 10000}"
-    logs = tmp_path / "logs"
-    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--scenario",
-                             "services/sim/scenarios/short_course_changed.toml", "--pilot", "console",
-                             "--router", ep, "--ns", ns, "--logs", str(logs), "--console-port", "0"],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
-    lines = []
-    try:
-        deadline = time.monotonic() + 150
-        while time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if "Ctrl-C stops everything" in line:
-                break
-        out = "".join(lines)
-        assert "all services alive" in out, out
-        url = out.split("htp up: console at ", 1)[1].split()[0]
-        operator_log = (logs / "operator.log").read_text()
-        assert f"htp operator console: {url}" in operator_log
-        assert url.startswith("http://127.0.0.1:") and not url.startswith("http://127.0.0.1:0/")
-        assert "the mission starts from the page" in out
-        # the sim clock is held at zero (state and FPV keep coming) until the page's start
-        from common import messages as m
+def test_up_with_the_console_pilot_prints_the_operator_url_and_the_sim_waits_for_start(htp_up):
+    run = htp_up("console", until=("Ctrl-C stops everything",), ns_prefix="upc")
+    proc, ep, ns, logs, out = run.proc, run.ep, run.ns, run.logs, run.out
+    assert "all services alive" in out, out
+    url = out.split("htp up: console at ", 1)[1].split()[0]
+    operator_log = (logs / "operator.log").read_text()
+    assert f"htp operator console: {url}" in operator_log
+    assert url.startswith("http://127.0.0.1:") and not url.startswith("http://127.0.0.1:0/")
+    assert "the mission starts from the page" in out
+    # the sim clock is held at zero (state and FPV keep coming) until the page's start
+    from common import messages as m
 
-        with tr.Bus.open(tr.TransportConfig(mode="client", connect=(ep,), ns=ns), "probe") as probe:
-            states = []
-            probe.subscribe(m.State, lambda msg, k, n: states.append(msg.t))
-            deadline = time.monotonic() + 30
-            while time.monotonic() < deadline and len(states) < 5:
-                time.sleep(0.05)
-            time.sleep(0.5)
-            assert len(states) >= 5 and set(states) == {0.0}, states[-5:]
-            cmd = probe.publisher(m.Command, reliable_block=True)
-            assert cmd.wait_for_subscribers(5)
-            cmd.send(m.Command(t=0.0, seq=0, name=m.CommandName.START))
-            deadline = time.monotonic() + 20
-            while time.monotonic() < deadline and states[-1] <= 0.2:
-                time.sleep(0.05)
-            assert states[-1] > 0.2
-        proc.send_signal(signal.SIGINT)
-        rest, _ = proc.communicate(timeout=60)
-        assert proc.returncode == 0, rest
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+    with tr.Bus.open(tr.TransportConfig(mode="client", connect=(ep,), ns=ns), "probe") as probe:
+        states = []
+        probe.subscribe(m.State, lambda msg, k, n: states.append(msg.t))
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and len(states) < 5:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        assert len(states) >= 5 and set(states) == {0.0}, states[-5:]
+        cmd = probe.publisher(m.Command, reliable_block=True)
+        assert cmd.wait_for_subscribers(5)
+        cmd.send(m.Command(t=0.0, seq=0, name=m.CommandName.START))
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and states[-1] <= 0.2:
+            time.sleep(0.05)
+        assert states[-1] > 0.2
+    proc.send_signal(signal.SIGINT)
+    rest, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0, rest
