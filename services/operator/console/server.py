@@ -167,6 +167,9 @@ class ConsoleServer:
         self._lock = threading.Lock()  # guards _latest and _counters across threads
         self._latest: dict[str, object] = {}  # stream -> encoded message (bytes for frames, str for JSON)
         self._latest_frame_seq: int | None = None
+        # Streams with a wake-up already scheduled on the loop: publishers from many threads
+        # coalesce into one callback per stream instead of flooding the loop's queue.
+        self._pending_marks: set[str] = set()
         self._counters: collections.Counter = collections.Counter()
         self._rejected: collections.Counter = collections.Counter()
 
@@ -303,12 +306,19 @@ class ConsoleServer:
         loop = self._loop
         if loop is None:
             return
+        with self._lock:
+            if stream in self._pending_marks:
+                return  # a wake-up is already queued; it will send the newest value
+            self._pending_marks.add(stream)
         try:
             loop.call_soon_threadsafe(self._mark_all, stream)
         except RuntimeError:  # loop closing: the next connection gets the latest value anyway
-            pass
+            with self._lock:
+                self._pending_marks.discard(stream)
 
     def _mark_all(self, stream: str) -> None:
+        with self._lock:
+            self._pending_marks.discard(stream)
         for client in self._clients.values():
             client.mark(stream)
 
@@ -326,6 +336,8 @@ class ConsoleServer:
                 log.exception("console server loop failed")
         finally:
             self._loop = None
+            with self._lock:
+                self._pending_marks.clear()  # callbacks queued on the closed loop never run
             loop.close()
 
     async def _serve(self) -> None:

@@ -366,3 +366,27 @@ def test_a_connection_that_keeps_breaking_the_rules_is_closed_and_others_are_not
         assert srv.stats()["rejected"]["malformed_json"] == 6
     finally:
         srv.stop()
+
+
+def test_a_burst_of_publishes_queues_one_wake_up_per_stream_on_the_loop(server):
+    """Publishers on other threads must not flood the event loop: while the loop is busy,
+    10,000 publishes of one stream leave a single wake-up queued, which sends the newest."""
+    marks = []
+    original = server._mark_all
+    server._mark_all = lambda stream: (marks.append(stream), original(stream))
+    gate = threading.Event()
+    server._loop.call_soon_threadsafe(gate.wait, 5.0)  # hold the loop
+    for seq in range(10_000):
+        server.publish_status({"t": seq * 0.1})
+        server.publish_frame(b"\xff\xd8" + bytes(20), frame_meta(seq))
+    gate.set()
+
+    async def newest():
+        async with aiohttp.ClientSession() as http:
+            async with http.ws_connect(ws_url(server)) as ws:
+                got = await receive_until(ws, is_json("status"))
+                return json.loads(got[-1].data)
+
+    status = run(newest())
+    assert sorted(marks) == ["frame", "status"]
+    assert status["t"] == pytest.approx(9999 * 0.1)
