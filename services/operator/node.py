@@ -20,9 +20,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import queue
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--console-no-token", action="store_true",
                         help="serve the console without a token (refused unless bound to loopback)")
     parser.add_argument("--replan-timeout", type=float, default=2.0, help="s to wait for a replan reply")
+    parser.add_argument("--command-repeat", type=float, default=1.0,
+                        help="s between re-sends of the last start / pause command, so a sim that subscribes "
+                             "late (or restarts) still gets it (0 = send once)")
     parser.add_argument("--query-non-hg", action="store_true",
                         help="in non_hg mode still send each click as a replan request (without guidance)")
     parser.add_argument("--session-out", type=Path, default=None, help="write the session log (JSON) here at exit")
@@ -224,6 +229,12 @@ def run(args, shutdown: Shutdown | None = None) -> int:
     from services.operator.config import OperatorConfig
     from services.operator.core import ClickStatus, OperatorCore
 
+    for name in ("replan_timeout", "command_repeat"):
+        value = getattr(args, name, 0.0)
+        if not (math.isfinite(value) and value >= 0):
+            print(f"htp operator: --{name.replace('_', '-')} must be a finite number of seconds >= 0, got {value!r}",
+                  file=sys.stderr, flush=True)
+            return 2
     token = None
     if args.pilot == "console" or args.console:
         try:
@@ -261,6 +272,10 @@ def run(args, shutdown: Shutdown | None = None) -> int:
         pub_cmd = bus.publisher(msgs.Command, reliable_block=True)
         command_seq = [0]
         command_lock = threading.Lock()
+        # The last start / pause, latched: re-sent every --command-repeat s (same seq: the same
+        # command), because a put reaches only the subscribers matched at that moment -- a sim
+        # that starts or restarts after the button press would otherwise never hear it.
+        latched = {"command": None, "next_s": math.inf}
         fpv, state = _Latest(), _Latest()
         events: queue.Queue = queue.Queue()
         console_clicks: queue.Queue = queue.Queue()
@@ -297,8 +312,12 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                 latest_state, _ = state.get()
                 with command_lock:
                     seq, command_seq[0] = command_seq[0], command_seq[0] + 1
-                pub_cmd.send(msgs.Command(t=0.0 if latest_state is None else latest_state.t, seq=seq,
-                                          name=msgs.CommandName(name)))
+                command = msgs.Command(t=0.0 if latest_state is None else latest_state.t, seq=seq,
+                                       name=msgs.CommandName(name))
+                pub_cmd.send(command)
+                with command_lock:
+                    latched["command"] = command
+                    latched["next_s"] = time.monotonic() + args.command_repeat if args.command_repeat > 0 else math.inf
                 metrics.count(f"commands/{name}")
                 if feed is not None:   # start: "running" again once the sim clock moves
                     feed.set_mission("paused" if name == "pause" else None)
@@ -399,6 +418,12 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                     console_seq += 1
                 for click in clicks:
                     send_click(click)
+                with command_lock:
+                    repeat = latched["command"] if time.monotonic() >= latched["next_s"] else None
+                    if repeat is not None:
+                        latched["next_s"] = time.monotonic() + args.command_repeat
+                if repeat is not None:
+                    pub_cmd.send(repeat)
                 if feed is not None:
                     feed.tick()
         finally:

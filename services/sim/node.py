@@ -112,7 +112,10 @@ class _Control:
             was, self._paused = self._paused, msg.name is msgs.CommandName.PAUSE
         if was != self._paused:
             self.changed.set()
-        log.info("command %s (seq %d): clock %s", msg.name.value, msg.seq, "held" if self._paused else "running")
+            log.info("command %s (seq %d): clock %s", msg.name.value, msg.seq, "held" if self._paused else "running")
+        else:   # the operator re-sends its last command (latched); nothing changes
+            log.debug("command %s (seq %d) again: clock stays %s", msg.name.value, msg.seq,
+                      "held" if self._paused else "running")
 
 
 def _take_current(reply, inbox: "_Inbox", limits) -> None:

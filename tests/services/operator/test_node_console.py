@@ -146,3 +146,34 @@ def test_console_port_in_use_exits_cleanly(capsys):
         assert operator_node.run(args, shutdown=tr.Shutdown(install=False)) == 2
     err = capsys.readouterr().err
     assert "cannot serve" in err and "Traceback" not in err
+
+
+def test_the_last_command_is_resent_so_a_late_subscriber_still_gets_it(console_operator):
+    """A put reaches only the subscribers matched when it is sent: a sim that starts after the
+    button press must still learn that the mission was started (the operator re-sends it)."""
+    client, port = console_operator
+    asyncio.run(_press(port, ["pause", "start"]))
+    late = []
+    lock = threading.Lock()
+
+    def keep(msg, key, ns):
+        with lock:
+            late.append(msg)
+
+    time.sleep(0.2)
+    client.subscribe(m.Command, keep)   # subscribes after both presses
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and len(late) < 2:
+        time.sleep(0.05)
+    with lock:
+        got = list(late)
+    assert len(got) >= 2, "the latched command was not re-sent"
+    assert {c.name for c in got} == {m.CommandName.START}, "only the last command is re-sent"
+    assert {c.seq for c in got} == {1}, "a re-send is the same command, not a new one"
+
+
+@pytest.mark.parametrize("flag", ["--command-repeat", "--replan-timeout"])
+def test_negative_or_non_finite_periods_are_refused(flag, capsys):
+    for bad in ("-1", "nan"):
+        assert operator_node.run(_args(flag, bad)) == 2
+        assert flag in capsys.readouterr().err
