@@ -10,7 +10,10 @@ the process deployment, called directly in sim-time order:
 - FPV frames (when due, only when a pilot watches) -> the pilot -> clicks (at their due
   sim time) -> ``OperatorCore`` -> guidance + replan request -> ``PlannerCore.replan``
   (mode ``htp``); mode ``non_hg`` has no clicks: the planner replans only on obstacles;
-- the planner's own check (``needs_replan``) every ``check_period_s`` of sim time.
+- the planner's own check (``needs_replan``) every ``check_period_s`` of sim time; its
+  safety stop (a braking trajectory when no replan avoids a known contact) and the resume
+  after it are logged with reasons ``brake`` / ``resume`` and counted (``counters``:
+  ``brakes``, ``brakes_late``, ``resumes``).
 
 Optimization time is real: a replan started at sim time t takes its *measured* wall time
 w, and its trajectory reaches the vehicle at t + w (the vehicle keeps flying the old one
@@ -382,7 +385,14 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
                 next_check = t + config.check_period_s
                 outcome, used = planner.auto(t)
                 if outcome is not None:
-                    record(t, "obstacle", outcome, used, None, None)
+                    # the planner's safety stop and its resume are obstacle replans with their own trigger
+                    trigger = str(getattr(outcome, "trigger", "obstacle"))
+                    reason = trigger if trigger in ("brake", "resume") else "obstacle"
+                    if reason != "obstacle":
+                        flight.count(f"{reason}s")
+                        if getattr(getattr(outcome, "brake", None), "late", False):
+                            flight.count("brakes_late")
+                    record(t, reason, outcome, used, None, None)
         spent["planner"] += time.perf_counter() - w_pl
         if progress is not None and t >= next_progress:
             progress(t)

@@ -21,7 +21,15 @@ class PlannerConfig:
     pole on the reference is sensed 2.5 m (0.4-0.6 s) ahead and the click beside it lands
     about 0.7 s before it; at a x2 grid (0.36 s on short_course) the rigid start leaves
     too little of that to swerve within the 10 m/s^2 limit, at x4 (0.18 s) it suffices.
-    ``replan.max_free`` is raised with it so the horizon keeps its length in seconds."""
+    ``replan.max_free`` is raised with it so the horizon keeps its length in seconds.
+
+    ``brake*`` / ``resume*``: the safety stop (PlannerCore, "Braking").  An obstacle
+    replan that finds no collision-free span leaves the vehicle on a trajectory known to
+    come closer than ``brake_clearance`` to an obstacle; when that contact is within the
+    stopping distance (plus ``brake_margin_s`` of travel) the planner switches to the same
+    path slowed to a stop, and resumes once the vehicle has (nearly) stopped.  Flights
+    (BENCHMARKS.md) grazed at 0.17-0.20 m after such infeasible streaks, ~0.5 s before the
+    contact, at 4-6 m/s with the 2.5 m sensing range."""
 
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     replan: ReplanConfig = field(default_factory=lambda: ReplanConfig(max_free=14))
@@ -33,17 +41,55 @@ class PlannerConfig:
     latency_safety: float = 2.0       # x the running mean optimization time is added to that
     guidance_ttl_s: float = 1.0       # s a guidance point stays in force for automatic replans (t_pred)
     auto_replan_interval_s: float = 0.1  # s between automatic replans of an unresolved obstacle
+    brake: bool = True                # stop short of a known collision when no replan avoids it
+    brake_clearance: float = 0.35     # m (+ the voxel bias): a trajectory nearer than this to an obstacle
+    #                                   is a known collision: the hard check's epsilon + check_margin --
+    #                                   flights planned 0.30-0.34 m past a gate bar and flew 0.19 m
+    brake_contact: float = 0.25       # m (+ bias): nearer than this the vehicle (radius 0.2 m) touches
+    brake_hopeless: bool = False      # brake also when even the emergency stop ends past the touch:
+    #                                   measured (6 m/s, 2.5 m range) it only parks the vehicle in
+    #                                   the contact, which then counts again as it leaves
+    brake_decel_fraction: float = 0.9  # x max_accel, the stop's deceleration (the feasibility fraction);
+    #                                   (a stop that cannot end before the contact: the emergency factor)
+    brake_emergency_factor: float = 1.3  # x max_accel, deceleration and peak of a stop that cannot end
+    #                                   before the contact: max_accel is the planning limit, the thrust
+    #                                   (thrust-to-weight ~3) allows ~2.8 g sideways; slower is better
+    brake_onset_s: float = 0.15       # s over which the deceleration rises from 0 (and falls back at
+    #                                   the stop): adds v0 x onset / 2 to the distance; on the x4 grid
+    #                                   (0.15-0.18 s knots) a shorter onset overshoots the deceleration
+    #                                   by 20-30 % in the fit, this one by 5-10 % (then scaled down)
+    brake_margin_s: float = 0.25      # s of travel added to the stopping distance when deciding to
+    #                                   brake: the next chance is one check period (0.1 s) plus a
+    #                                   replan's latency away, and the vehicle lags its trajectory
+    brake_backoff_m: float = 0.15     # m, the stop aims this far before the first point the hard
+    #                                   check objects to (epsilon + check_margin), for tracking error
+    resume_speed: float = 0.3         # m/s: a braked vehicle slower than this resumes
+    resume_timeout_s: float = 1.0     # s after the planned stop it resumes anyway
+    resume_hold_s: float = 0.3        # s the resume holds position before it ramps up (retime)
+    max_brakes_per_site: int = 2      # brakes whose stops lie within brake_site_radius of each other;
+    #                                   beyond, it flies on (a loop guard); each resume there ramps up
+    #                                   1.5x slower than the one before
+    brake_site_radius: float = 1.0    # m
 
     def __post_init__(self):
         object.__setattr__(self, "mode", Mode(self.mode))
         if isinstance(self.knot_refinement, bool) or not isinstance(self.knot_refinement, int) \
                 or self.knot_refinement < 1:
             raise ValueError(f"PlannerConfig.knot_refinement must be an integer >= 1, got {self.knot_refinement!r}")
-        for name in ("sensing_range", "check_spacing", "latency_safety", "guidance_ttl_s"):
+        for name in ("sensing_range", "check_spacing", "latency_safety", "guidance_ttl_s", "brake_clearance",
+                     "brake_decel_fraction", "resume_speed", "brake_site_radius", "brake_emergency_factor",
+                     "brake_contact"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"PlannerConfig.{name} must be a positive number, got {v!r}")
-        for name in ("min_latency_s", "auto_replan_interval_s"):
+        if self.brake_decel_fraction > 1.0 or self.brake_emergency_factor < 1.0:
+            raise ValueError("PlannerConfig: brake_decel_fraction must be in (0, 1] and brake_emergency_factor >= 1, "
+                             f"got {self.brake_decel_fraction!r}, {self.brake_emergency_factor!r}")
+        if isinstance(self.max_brakes_per_site, bool) or not isinstance(self.max_brakes_per_site, int) \
+                or self.max_brakes_per_site < 0:
+            raise ValueError(f"PlannerConfig.max_brakes_per_site must be an integer >= 0, got {self.max_brakes_per_site!r}")
+        for name in ("min_latency_s", "auto_replan_interval_s", "brake_onset_s", "brake_margin_s", "brake_backoff_m",
+                     "resume_timeout_s", "resume_hold_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"PlannerConfig.{name} must be a number >= 0, got {v!r}")

@@ -30,11 +30,33 @@ after its last trajectory ran out, say) re-times: the reference is shifted in ti
 course point nearest the vehicle lies a little ahead, and the new trajectory holds the
 vehicle's position, then speeds up smoothly along the course onto the shifted reference
 (within the speed / acceleration limits).
+
+Braking (:meth:`auto_replan`, ``PlannerConfig.brake*``): the sensing range is short (2.5
+m, 0.4-0.6 s at 4-6 m/s), and an obstacle replan can find no collision-free span within
+its local horizon.  The vehicle must then not fly on at full speed into a contact it
+knows of.  When an obstacle replan comes back ``infeasible`` and the trajectory it leaves
+(the unchanged one, or the best-effort fallback) comes closer than ``brake_clearance`` to
+an obstacle within the stopping distance plus ``brake_margin_s`` of travel, the planner
+switches to a braking trajectory: the same path, slowed to a stop (:func:`stop_warp`,
+:func:`brake_trajectory`; C3 at the switch, within the acceleration limit) that ends
+``brake_backoff_m`` before the first point the hard check objects to -- or as early as
+the full limit allows when that point is too near (a slower graze; ``BrakeInfo.late``).
+The outcome's status stays ``infeasible`` (DESIGN.md); it carries the trajectory
+(``applies``), ``trigger`` "brake" and a ``brake`` record.  While braking the planner
+answers requests ``busy`` (their guidance is kept for the resume) while its obstacle
+replans go on (from the lower speed a swerve may fit; they rejoin the stop, and never
+brake again); once the vehicle is slower than
+``resume_speed`` (or ``resume_timeout_s`` after the planned stop) it resumes: it re-times
+onto the course from where it stands (hold, then ramp up, as :meth:`retime`) and runs
+the obstacle replan at once from standstill, where a detour has room (``trigger``
+"resume").  At most ``max_brakes_per_site`` brakes stop within ``brake_site_radius`` of
+each other; each resume there ramps up 1.5x slower.
 """
 from __future__ import annotations
 
 import math
 import threading
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -58,13 +80,41 @@ class PlannerState:
 
 
 @dataclass(frozen=True, eq=False)
+class BrakeInfo:
+    """A braking trajectory the planner switched to (module docstring, "Braking"): the
+    stop's deceleration ``decel`` m/s^2 and the trajectory's peak acceleration
+    ``peak_accel`` m/s^2; it leaves the old trajectory at ``t_switch`` s and stands still
+    from ``t_stop`` s at ``p_stop`` (3,) m (world), which the old one passed at
+    ``sigma_stop`` s; ``v0`` m/s at the switch; path lengths from the switch to the stop
+    (``stop_m``) and to the first contact (``contact_m``, distance < brake_contact; inf: none seen), m;
+    ``clearance`` m at the stop point (field distance less the voxel bias); ``late``: the
+    stop is past the point the hard check objects to (it could not stop before);
+    ``site_brakes``: brakes at this site, this one included."""
+
+    t_switch: float
+    t_stop: float
+    p_stop: np.ndarray
+    sigma_stop: float
+    v0: float
+    decel: float
+    peak_accel: float
+    stop_m: float
+    contact_m: float
+    clearance: float
+    late: bool
+    site_brakes: int
+
+
+@dataclass(frozen=True, eq=False)
 class ReplanOutcome:
     """What a replan produced, shaped like the replan reply (DESIGN.md).  ``trajectory`` is
     the new whole trajectory when ``status`` is OK, else None; ``version`` counts accepted
     trajectories; ``t_start`` s is when the change begins; ``message`` explains a non-ok
     status; ``result`` is the optimizer's full result (None when it did not run).  An
     ``infeasible`` outcome with a best-effort fallback carries that trajectory
-    (``fallback`` "best_effort"; ``applies`` is then True)."""
+    (``fallback`` "best_effort"; ``applies`` is then True).  A braking outcome is
+    ``infeasible`` with trigger "brake", the braking trajectory and ``brake`` (BrakeInfo);
+    a resume has trigger "resume" and always carries a trajectory."""
 
     status: ReplanStatus
     trajectory: UniformBSpline | None = None
@@ -80,6 +130,7 @@ class ReplanOutcome:
     message: str = ""
     result: ReplanResult | None = None
     fallback: str = "none"
+    brake: BrakeInfo | None = None
 
     @property
     def ok(self) -> bool:
@@ -119,6 +170,15 @@ class PlannerCore:
         self._guidance: tuple[float, np.ndarray] | None = None  # (time given, point)
         self._last_auto_t = -math.inf
         self.history: list[ReplanOutcome] = []
+        self._brake: BrakeInfo | None = None           # set while braking (until the resume)
+        self._brake_sites: list[list] = []              # [stop point (3,), brakes there]
+        self.brakes = 0                                 # braking trajectories switched to
+        self.resumes = 0
+
+    @property
+    def braking(self) -> BrakeInfo | None:
+        """The brake in force (the vehicle stops, then resumes), or None."""
+        return self._brake
 
     # ------------------------------------------------------------------ inputs
     @property
@@ -211,28 +271,38 @@ class PlannerCore:
             raise ValueError(f"retime: need finite t, p (3,), v (3,), got {t!r}, {p!r}, {v!r}")
         if not self.is_off_trajectory(t, p, v, tol_m):
             return False
-        ref, cfg = self.reference, self.config.replan
         with self._lock:
-            ts = np.linspace(ref.t0, ref.t_end, max(2001, int(ref.duration / 0.005)))
-            tau = float(ts[int(np.argmin(np.linalg.norm(ref(ts) - p, axis=1)))])
-            offset = p - ref(tau)
-            t_a = float(t) + hold_s
-            v_ref = float(np.max(np.linalg.norm(ref(ts, 1), axis=1)))
-            ramp = max(1.0, 2.0 * v_ref / cfg.max_accel)
-            traj = None
-            for _ in range(8):
-                traj = _ramp_onto(ref, tau, offset, t_a, ramp, t_cover=float(t) - 1.0, t_now=float(t), v=v)
-                x = np.linspace(traj.t0, min(traj.t_end, t_a + ramp + ref.dt), 400)
-                if (np.max(np.linalg.norm(traj(x, 1), axis=1)) <= 0.9 * cfg.max_speed
-                        and np.max(np.linalg.norm(traj(x, 2), axis=1)) <= 0.9 * cfg.max_accel):
-                    break
-                ramp *= 1.5
+            traj = self._ramp_from(float(t), p, v, hold_s)
             with self._data_lock:
                 self.reference = traj
                 self._trajectory = traj
                 self._version += 1
             self._last_auto_t = -math.inf
         return True
+
+    def _ramp_from(self, t: float, p: np.ndarray, v: np.ndarray, hold_s: float,
+                   window: tuple[float, float] | None = None, ramp_scale: float = 1.0) -> UniformBSpline:
+        """The hold-then-ramp trajectory of :meth:`retime` for a vehicle at ``t`` s, ``p``
+        (3,) m, ``v`` (3,) m/s; the nearest course point is searched in the reference time
+        ``window`` (s, default: all of it); the ramp is at least ``ramp_scale`` x the
+        default length."""
+        ref, cfg = self.reference, self.config.replan
+        lo, hi = (ref.t0, ref.t_end) if window is None else (max(ref.t0, window[0]), min(ref.t_end, window[1]))
+        ts = np.linspace(lo, hi, max(2001, int((hi - lo) / 0.005)))
+        tau = float(ts[int(np.argmin(np.linalg.norm(ref(ts) - p, axis=1)))])
+        offset = p - ref(tau)
+        t_a = t + hold_s
+        v_ref = float(np.max(np.linalg.norm(ref(np.linspace(ref.t0, ref.t_end, 2001), 1), axis=1)))
+        ramp = max(1.0, 2.0 * v_ref / cfg.max_accel) * ramp_scale
+        traj = None
+        for _ in range(8):
+            traj = _ramp_onto(ref, tau, offset, t_a, ramp, t_cover=t - 1.0, t_now=t, v=v)
+            x = np.linspace(max(traj.t0, t), min(traj.t_end, t_a + ramp + ref.dt), 400)   # flown from t on
+            if (np.max(np.linalg.norm(traj(x, 1), axis=1)) <= 0.9 * cfg.max_speed
+                    and np.max(np.linalg.norm(traj(x, 2), axis=1)) <= 0.9 * cfg.max_accel):
+                break
+            ramp *= 1.5
+        return traj
 
     # ------------------------------------------------------------------ replanning
     def handle_replan(self, mode: str | Mode, guidance=None, t_request: float | None = None,
@@ -254,6 +324,11 @@ class PlannerCore:
             return ReplanOutcome(ReplanStatus.NO_STATE, mode=mode, trigger=trigger, message="no vehicle state yet")
         if not _has_map(self._edf):
             return ReplanOutcome(ReplanStatus.NO_MAP, mode=mode, trigger=trigger, message="no distance field yet")
+        if self._brake is not None and trigger != "obstacle":
+            if guidance is not None:      # kept for the resume's replan
+                self._guidance = (self._state.t, guidance)
+            return ReplanOutcome(ReplanStatus.BUSY, mode=mode, trigger=trigger, version=self._version,
+                                 message="braking before an obstacle: replans resume once the vehicle has stopped")
         if not self._lock.acquire(blocking=False):
             return ReplanOutcome(ReplanStatus.BUSY, mode=mode, trigger=trigger, message="a replan is running")
         try:
@@ -264,6 +339,8 @@ class PlannerCore:
             self._lock.release()
 
     def _replan_locked(self, mode: Mode, guidance, t_request, trigger: str) -> ReplanOutcome:
+        w_entry = time.perf_counter()
+        t_entry = self._state.t if self._state is not None else self.reference.t0
         with self._data_lock:
             traj, edf = self._trajectory, self._edf
         t_start = self.start_time(t_request)
@@ -278,16 +355,168 @@ class PlannerCore:
         # running mean of the optimization time, s (sets the start-time margin)
         self._mean_opt_s += (result.opt_ms / 1e3 - self._mean_opt_s) / min(self._n_opt, 20)
         applies = result.applies
+        if (trigger == "obstacle" and self.config.brake and self._brake is None
+                and result.status is ReplanStatus.INFEASIBLE):
+            left = result.trajectory if applies else traj      # what the vehicle would fly on
+            brake = self._plan_brake(left, edf, t_entry, w_entry)
+            if isinstance(brake, tuple):
+                spline, info, segment = brake
+                with self._data_lock:
+                    self._trajectory = spline
+                    self._version += 1
+                    self._brake = info
+                self.brakes += 1
+                message = (f"{result.message}; brake: {'late, ' if info.late else ''}stop {info.stop_m:.2f} m "
+                           f"ahead at {info.decel:.1f} m/s^2 (peak {info.peak_accel:.1f}) from {info.v0:.2f} m/s, "
+                           f"contact {info.contact_m:.2f} m ahead, clearance at the stop {info.clearance:.3f} m")
+                out = ReplanOutcome(result.status, spline, segment, result.iterations, result.evaluations,
+                                    (time.perf_counter() - w_entry) * 1e3, dict(result.costs), info.t_switch,
+                                    self._version, mode, "brake", message, result,
+                                    fallback=result.fallback.value, brake=info)
+                self.history.append(out)
+                return out
+            result_message = f"{result.message}; no brake: {brake}"
+        else:
+            result_message = result.message
         if applies:
             with self._data_lock:
                 self._trajectory = result.trajectory
                 self._version += 1
         out = ReplanOutcome(result.status, result.trajectory if applies else None, result.segment,
                             result.iterations, result.evaluations, result.opt_ms, dict(result.costs),
-                            result.t_start, self._version, mode, trigger, result.message, result,
+                            result.t_start, self._version, mode, trigger, result_message, result,
                             fallback=result.fallback.value)
         self.history.append(out)
         return out
+
+    # ------------------------------------------------------------------ braking
+    def _plan_brake(self, traj: UniformBSpline, edf, t_entry: float, w_entry: float):
+        """The braking trajectory for ``traj`` (module docstring, "Braking"), as
+        (spline, BrakeInfo, (first, last) changed control point), or a string saying why
+        there is none.  ``t_entry`` s / ``w_entry`` (perf_counter s): the state's time and
+        the wall clock when the replan began (the switch waits for this computation)."""
+        cfg, lim = self.config, self.config.replan
+        t_now = self._state.t if self._state is not None else t_entry
+        # the vehicle flies the old trajectory until the new one arrives: after the replan's
+        # wall time so far (a lockstep runner charges it), the minimum latency and ~10 ms for this
+        t_switch = max(t_now + cfg.min_latency_s, t_entry + (time.perf_counter() - w_entry) + cfg.min_latency_s + 0.01)
+        if not traj.t0 <= t_switch < traj.t_end - traj.dt:
+            return "too close to the end of the trajectory"
+        v0 = float(np.linalg.norm(traj(t_switch, 1)))
+        if v0 < cfg.resume_speed:
+            return f"slow already ({v0:.2f} m/s)"
+        a_nom = cfg.brake_decel_fraction * lim.max_accel
+        bias = field_bias(edf) if lim.voxel_bias else 0.0
+        # the path ahead: far enough for the stop at the nominal deceleration plus the margin
+        x_rel, sigma_rel = stop_warp(v0, a_nom, cfg.brake_onset_s)
+        reach = v0 * v0 / (2.0 * a_nom) + v0 * (cfg.brake_onset_s + cfg.brake_margin_s) + cfg.brake_backoff_m + 0.5
+        t_hi = min(traj.t_end, t_switch + max(3.0 * float(sigma_rel[-1]), 1.0))
+        t = np.linspace(t_switch, t_hi, max(50, int(math.ceil(reach / (0.5 * lim.check_spacing)))))
+        speed = np.linalg.norm(traj(t, 1), axis=1)
+        length = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(t))])
+        inside = length <= reach
+        dist, _ = edf.query(traj(t[inside]))
+        dist = np.asarray(dist, dtype=float) - bias
+        hits = np.flatnonzero(dist < cfg.brake_clearance)
+        if hits.size == 0:
+            return f"nothing closer than {cfg.brake_clearance} m within {reach:.2f} m ahead"
+        touch = np.flatnonzero(dist < cfg.brake_contact)
+        contact_m = float(length[int(touch[0])]) if touch.size else math.inf      # m to the first touch
+        if contact_m < v0 * cfg.brake_onset_s:
+            return f"in contact already ({contact_m:.2f} m ahead): too late to brake"
+        objected = np.flatnonzero(dist < lim.epsilon + lim.check_margin)
+        i_goal = int(objected[0]) if objected.size and objected[0] <= hits[0] else int(hits[0])
+        goal_m = float(length[i_goal]) - cfg.brake_backoff_m
+        stop_nom = float(np.interp(t_switch + sigma_rel[-1], t, length))
+        if goal_m > stop_nom + v0 * cfg.brake_margin_s:
+            return (f"{length[int(hits[0])]:.2f} m to the first point closer than {cfg.brake_clearance} m, beyond the "
+                    f"stopping distance {stop_nom:.2f} m + margin: the next replan may still clear it")
+        late = stop_nom > goal_m
+        if late and not cfg.brake_hopeless:
+            _, sigma_e = stop_warp(v0, cfg.brake_emergency_factor * lim.max_accel, cfg.brake_onset_s)
+            stop_e = float(np.interp(t_switch + sigma_e[-1], t, length))
+            if stop_e > contact_m:
+                return (f"hopeless: even the emergency stop ({stop_e:.2f} m) ends past the contact ({contact_m:.2f} m "
+                        f"ahead); braking would only park the vehicle in it")
+        site = next((s for s in self._brake_sites
+                     if np.linalg.norm(s[0] - traj(min(t_switch + sigma_rel[-1], traj.t_end))) <= cfg.brake_site_radius),
+                    None)
+        if site is not None and site[1] >= cfg.max_brakes_per_site:
+            return f"{site[1]} brakes at this site already (max_brakes_per_site)"
+        decel = lim.max_accel * (cfg.brake_emergency_factor if late else cfg.brake_decel_fraction)
+        # the limit on the braking trajectory's acceleration; what the old trajectory already
+        # demands at the switch (a swerve of a fallback, say) stays allowed: the brake cannot undo it
+        x_old = np.linspace(t_switch, min(traj.t_end, t_switch + cfg.brake_onset_s + traj.dt), 40)
+        allowed = max(lim.max_accel, float(np.max(np.linalg.norm(traj(x_old, 2), axis=1))))
+        if late:
+            allowed *= cfg.brake_emergency_factor
+        spline = t_stop = sigma_stop = peak = None
+        for _ in range(4):     # the fit overshoots the warp's deceleration a little: scale it down
+            spline, t_stop, sigma_stop = brake_trajectory(traj, t_switch, decel, cfg.brake_onset_s)
+            x = np.linspace(t_switch, min(spline.t_end, t_stop + spline.dt), 200)
+            peak = float(np.max(np.linalg.norm(spline(x, 2), axis=1)))
+            if peak <= 1.02 * allowed:
+                break
+            decel *= allowed / peak
+        p_stop = np.asarray(spline(t_stop), dtype=float)
+        d_stop, _ = edf.query(p_stop[None, :])
+        if site is None:
+            site = [p_stop, 0]
+            self._brake_sites.append(site)
+        site[1] += 1
+        info = BrakeInfo(t_switch=t_switch, t_stop=t_stop, p_stop=p_stop, sigma_stop=sigma_stop, v0=v0, decel=decel,
+                         peak_accel=peak, stop_m=float(np.interp(sigma_stop, t, length)), contact_m=contact_m, clearance=float(d_stop[0]) - bias, late=late,
+                         site_brakes=int(site[1]))
+        k = int(traj.segment_of(t_switch))
+        return spline, info, (k, min(traj.n_ctrl - 1, int(math.ceil((t_stop - traj.t0) / traj.dt)) + 1))
+
+    def _resume_if_stopped(self, t_now: float) -> ReplanOutcome | None:
+        """Braking: once the vehicle is slower than ``resume_speed`` (or ``resume_timeout_s``
+        after the planned stop), re-time onto the course from where it stands and run the
+        obstacle replan from there.  None while it still brakes (or another replan runs)."""
+        cfg, brake, state = self.config, self._brake, self._state
+        if brake is None or state is None:
+            return None
+        if float(np.linalg.norm(state.v)) > cfg.resume_speed and t_now < brake.t_stop + cfg.resume_timeout_s:
+            return None
+        if not self._lock.acquire(blocking=False):
+            return None
+        try:
+            w0 = time.perf_counter()
+            scale = 1.5 ** max(0, brake.site_brakes - 1)
+            window = (brake.sigma_stop - 2.0, brake.sigma_stop + 1.0)
+            ramp = self._ramp_from(float(state.t), state.p, state.v, cfg.resume_hold_s, window, scale)
+            with self._data_lock:
+                self.reference = ramp
+                self._trajectory = ramp
+                self._version += 1
+                self._brake = None
+            self.resumes += 1
+            self._last_auto_t = t_now
+            retime_ms = (time.perf_counter() - w0) * 1e3
+            if not (_has_map(self._edf) and self.check_obstacle(t_now)):
+                out = ReplanOutcome(ReplanStatus.OK, ramp, None, 0, 0, retime_ms, dict(EMPTY_COSTS), float(state.t),
+                                    self._version, self.config.mode, "resume",
+                                    f"resumed after the brake (ramp scale {scale:.2f}); the way ahead is clear")
+                self.history.append(out)
+                return out
+            guidance = None
+            if self.config.mode is Mode.HTP and self._guidance is not None:
+                t_given, point = self._guidance
+                ahead = ramp(min(ramp.t_end, float(state.t) + cfg.resume_hold_s + 0.5), 1)
+                if t_now - t_given <= cfg.guidance_ttl_s and (point - state.p) @ ahead > 0:
+                    guidance = point
+            inner = self._replan_locked(self.config.mode, guidance, None, "resume")
+            traj = inner.trajectory if inner.applies else ramp
+            out = ReplanOutcome(inner.status, traj, inner.segment, inner.iterations, inner.evaluations,
+                                (time.perf_counter() - w0) * 1e3, inner.costs, inner.t_start, self._version,
+                                inner.mode, "resume", f"resumed after the brake (ramp scale {scale:.2f}); "
+                                f"obstacle replan from standstill: {inner.status.value} {inner.message}".rstrip(),
+                                inner.result, fallback=inner.fallback)
+            self.history[-1] = out
+            return out
+        finally:
+            self._lock.release()
 
     def check_obstacle(self, t_now: float | None = None) -> bool:
         """Whether the upcoming trajectory within ``sensing_range`` m of path from ``t_now``
@@ -315,6 +544,12 @@ class PlannerCore:
         In HTP mode a guidance point given within ``guidance_ttl_s`` that is still ahead of
         the vehicle is kept.  Returns the outcome, or None when nothing was needed."""
         t_now = (self._state.t if self._state is not None else None) if t_now is None else float(t_now)
+        if t_now is not None and self._brake is not None:
+            resumed = self._resume_if_stopped(t_now)
+            if resumed is not None:
+                return resumed
+            # still braking: obstacle replans go on (they rejoin the stop; no second brake) --
+            # from the lower speed a swerve may fit where it did not before
         if t_now is None or t_now - self._last_auto_t < self.config.auto_replan_interval_s:
             return None
         if not self.check_obstacle(t_now):
@@ -412,14 +647,83 @@ def _ramp_onto(ref: UniformBSpline, tau: float, offset: np.ndarray, t_a: float, 
     i_fix = min(n_new, max(d + 1, int(math.ceil((t_a + ramp - t0_new) / dt)) + d))
     ctrl = np.vstack([np.repeat(ref.ctrl[:1], j, axis=0), ref.ctrl])
     t_hi = min(t0_new + (n_new - d) * dt, t0_new + (i_fix + 1) * dt)
-    x = np.linspace(t0_new, t_hi, 6 * (i_fix + 2))
+    # only the control points acting from t_cover on are fitted (those before shape times
+    # nobody flies; fitting the whole prefix of a long course took ~1 s of lstsq)
+    i_lo = min(max(0, int(math.floor((t_cover - t0_new) / dt)) - 1), max(0, i_fix - d - 1))
+    x_lo = t0_new + i_lo * dt
+    x = np.linspace(x_lo, t_hi, 6 * (i_fix - i_lo + 2))
     u = (x - t_a) / ramp
     sigma = np.clip(tau + ramp * _smoothstep_integral(u), ref.t0, ref.t_end)
     w = (x - t_now) / ramp
     phi = np.where(w < 0.0, w, w * (1.0 - _smoothstep(w)))      # phi(0) = 0, phi'(0) = 1, 0 after 1
     target = ref(sigma) + offset[None, :] * (1.0 - _smoothstep(u))[:, None] + ramp * phi[:, None] * v[None, :]
     b = collocation_matrix(x, t0_new, dt, n_new, d)
-    rhs = target - b[:, i_fix:] @ ctrl[i_fix:]
-    free, *_ = np.linalg.lstsq(b[:, :i_fix], rhs, rcond=None)
-    ctrl[:i_fix] = free
+    rhs = target - b[:, i_fix:] @ ctrl[i_fix:] - b[:, :i_lo] @ ctrl[:i_lo]
+    free, *_ = np.linalg.lstsq(b[:, i_lo:i_fix], rhs, rcond=None)
+    ctrl[i_lo:i_fix] = free
     return UniformBSpline(t0_new, dt, ctrl, d)
+
+
+def stop_warp(v0: float, decel: float, onset_s: float, step_s: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """The time warp of a smooth stop along a path flown at ``v0`` m/s.
+
+    Returns (x (M,) s, sigma (M,) s): after x s of braking the path has advanced by sigma
+    s of its own time; sigma' falls from 1 to 0 (the stop) at x[-1].  Deceleration
+    a = ``decel`` m/s^2 (in path time: sigma'' = -a/v0 g(x)), where g rises from 0 to 1
+    over ``onset_s`` s (quintic smoothstep), stays 1 and falls back to 0 over ``onset_s``
+    s before the stop: sigma' = 1 - a/v0 G, G = integral of g, so sigma' = 1, sigma'' =
+    sigma''' = 0 at the switch (the warped path is C3 to the unwarped one there) and
+    sigma' = sigma'' = 0 at the stop.  Stop time T = v0/a + onset (onset cut to v0/a at
+    low speed); distance ~ v0^2 / (2a) + v0 onset / 2."""
+    if not (math.isfinite(v0) and v0 >= 0 and math.isfinite(decel) and decel > 0 and onset_s >= 0):
+        raise ValueError(f"stop_warp: need v0 >= 0, decel > 0, onset >= 0, got {v0!r}, {decel!r}, {onset_s!r}")
+    if v0 < 1e-6:
+        return np.zeros(1), np.zeros(1)
+    tau = max(min(float(onset_s), v0 / decel), 1e-6)
+    t_stop = v0 / decel + tau
+    x = np.linspace(0.0, t_stop, max(3, int(math.ceil(t_stop / step_s)) + 1))
+    g_int = np.where(x <= 0.5 * t_stop, tau * _smoothstep_integral(x / tau),
+                     (t_stop - tau) - tau * _smoothstep_integral(np.maximum(t_stop - x, 0.0) / tau))
+    w = np.clip(1.0 - decel / v0 * g_int, 0.0, 1.0)
+    sigma = np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * np.diff(x))])
+    return x, sigma
+
+
+def brake_trajectory(traj: UniformBSpline, t_switch: float, decel: float, onset_s: float,
+                     samples_per_segment: int = 20) -> tuple[UniformBSpline, float, float]:
+    """``traj``'s path slowed to a stop from ``t_switch`` s (see :func:`stop_warp`; the
+    speed there sets v0), on ``traj``'s knot grid.  Returns (brake trajectory, t_stop s it
+    stands still from, sigma_stop s: the time ``traj`` passes the stop point).
+
+    The target B(x) = traj(sigma(x)) is fitted by least squares on the control points
+    acting after ``t_switch`` (those before are kept), with B and its first three
+    derivatives equal to ``traj``'s at ``t_switch`` (C3 at the switch; the spline is C4
+    everywhere); the control points acting only after the stop are the stop point, so
+    the brake trajectory holds it to the end of the domain."""
+    d, dt, n = traj.degree, traj.dt, traj.n_ctrl
+    if not traj.t0 <= t_switch < traj.t_end:
+        raise ValueError(f"brake_trajectory: switch time {t_switch!r} s outside [{traj.t0}, {traj.t_end})")
+    v0 = float(np.linalg.norm(traj(t_switch, 1)))
+    x_rel, sigma_rel = stop_warp(v0, decel, onset_s)
+    sigma_stop = min(t_switch + float(sigma_rel[-1]), traj.t_end)
+    t_stop = t_switch + float(x_rel[-1])
+    p_stop = traj(sigma_stop)
+    k = int(traj.segment_of(t_switch))
+    i_fix = min(n, int(math.ceil((t_stop - traj.t0) / dt)) + 2)     # ctrl[i_fix:] = the stop point
+    ctrl = traj.ctrl.copy()
+    ctrl[i_fix:] = p_stop
+    t_hi = min(traj.t_end, traj.t0 + i_fix * dt)
+    x = np.linspace(t_switch, t_hi, max(8, int(math.ceil((t_hi - t_switch) / dt * samples_per_segment)) + 1))
+    sigma = np.minimum(t_switch + np.interp(x - t_switch, x_rel, sigma_rel), sigma_stop)
+    target = traj(sigma)
+    free = slice(k, i_fix)
+    a = traj.basis_rows(x)
+    rhs = target - a[:, i_fix:] @ ctrl[i_fix:]
+    e = np.vstack([traj.basis_rows([t_switch], nu) for nu in range(4)])     # (4, n)
+    f = np.stack([traj(t_switch, nu) for nu in range(4)]) - e[:, i_fix:] @ ctrl[i_fix:]
+    af, ef = a[:, free], e[:, free]
+    nf = af.shape[1]
+    kkt = np.block([[af.T @ af + 1e-9 * np.eye(nf), ef.T], [ef, np.zeros((4, 4))]])
+    sol, *_ = np.linalg.lstsq(kkt, np.vstack([af.T @ rhs, f]), rcond=None)
+    ctrl[free] = sol[:nf]
+    return UniformBSpline(traj.t0, dt, ctrl, d), t_stop, sigma_stop

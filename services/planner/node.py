@@ -218,7 +218,10 @@ class PlannerNode:
                     trigger_ns = time.time_ns()
                     outcome = self.core.auto_replan()
                     if outcome is not None:
-                        self._record(outcome, "obstacle", None, trigger_ns, None)
+                        # the safety stop and its resume publish as obstacle trajectories, log their trigger
+                        trigger = getattr(outcome, "trigger", "obstacle")
+                        self._record(outcome, "obstacle", None, trigger_ns, None,
+                                     log_reason=trigger if trigger in ("brake", "resume") else "obstacle")
             except Exception:
                 self.metrics.count("worker_errors")
                 log.exception("planner worker step failed (the service keeps running)")
@@ -289,15 +292,17 @@ class PlannerNode:
         job.query.drop()
         self.metrics.latency("planner_serve", (time.time_ns() - t_serve_ns) / 1e6)
 
-    def _record(self, result, reason: str, request_seq, trigger_ns, guidance) -> int | None:
-        """Publish the new trajectory (if any) and the replan's log entry."""
+    def _record(self, result, reason: str, request_seq, trigger_ns, guidance, log_reason: str | None = None) -> int | None:
+        """Publish the new trajectory (if any) and the replan's log entry (its reason
+        ``log_reason``, default ``reason``: "brake" / "resume" for the core's safety stop)."""
         status = _status(result)
+        log_reason = reason if log_reason is None else log_reason
         traj_seq = None
         if status == "ok" or getattr(result, "applies", False):   # ok, or the core's fallback
             traj_seq = self.publish_trajectory(msgs.TrajectoryReason(reason), request_seq, trigger_ns)
-        self.metrics.count(f"replans_{reason}_{status}")
+        self.metrics.count(f"replans_{log_reason}_{status}")
         self.pub_log.send(msgs.PlannerLog(
-            t=0.0 if self.state is None else self.state.t, seq=self.log_seq, reason=reason, status=status,
+            t=0.0 if self.state is None else self.state.t, seq=self.log_seq, reason=log_reason, status=status,
             request_seq=request_seq, trajectory_seq=traj_seq, opt_ms=float(result.opt_ms),
             iterations=int(result.iterations), evaluations=int(result.evaluations),
             segment=None if result.segment is None else tuple(int(i) for i in result.segment),
