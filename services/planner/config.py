@@ -65,6 +65,9 @@ class PlannerConfig:
     #                                   check objects to (epsilon + check_margin), for tracking error
     resume_speed: float = 0.3         # m/s: a braked vehicle slower than this resumes
     resume_timeout_s: float = 1.0     # s after the planned stop it resumes anyway
+    resume_patience_s: float = 1.0    # s after the planned stop a resume whose replan from standstill
+    #                                   finds no collision-free way waits, holding (the map fills in,
+    #                                   guidance may come), before it goes on with the best it has
     resume_hold_s: float = 0.3        # s the resume holds position before it ramps up (retime)
     max_brakes_per_site: int = 2      # brakes whose stops lie within brake_site_radius of each other;
     #                                   beyond, it flies on (a loop guard); each resume there ramps up
@@ -89,7 +92,7 @@ class PlannerConfig:
                 or self.max_brakes_per_site < 0:
             raise ValueError(f"PlannerConfig.max_brakes_per_site must be an integer >= 0, got {self.max_brakes_per_site!r}")
         for name in ("min_latency_s", "auto_replan_interval_s", "brake_onset_s", "brake_margin_s", "brake_backoff_m",
-                     "resume_timeout_s", "resume_hold_s"):
+                     "resume_timeout_s", "resume_hold_s", "resume_patience_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"PlannerConfig.{name} must be a number >= 0, got {v!r}")

@@ -171,6 +171,8 @@ class PlannerCore:
         self._last_auto_t = -math.inf
         self.history: list[ReplanOutcome] = []
         self._brake: BrakeInfo | None = None           # set while braking (until the resume)
+        self._resume_until = -math.inf                  # s: the resume ramp is up to speed then
+        self._braked_from: UniformBSpline | None = None  # the trajectory the brake slowed down
         self._brake_sites: list[list] = []              # [stop point (3,), brakes there]
         self.brakes = 0                                 # braking trajectories switched to
         self.resumes = 0
@@ -272,7 +274,7 @@ class PlannerCore:
         if not self.is_off_trajectory(t, p, v, tol_m):
             return False
         with self._lock:
-            traj = self._ramp_from(float(t), p, v, hold_s)
+            traj, _, _ = self._ramp_from(float(t), p, v, hold_s)
             with self._data_lock:
                 self.reference = traj
                 self._trajectory = traj
@@ -281,28 +283,42 @@ class PlannerCore:
         return True
 
     def _ramp_from(self, t: float, p: np.ndarray, v: np.ndarray, hold_s: float,
-                   window: tuple[float, float] | None = None, ramp_scale: float = 1.0) -> UniformBSpline:
+                   base: UniformBSpline | None = None, tau: float | None = None,
+                   ramp_scale: float = 1.0) -> tuple[UniformBSpline, UniformBSpline, float]:
         """The hold-then-ramp trajectory of :meth:`retime` for a vehicle at ``t`` s, ``p``
-        (3,) m, ``v`` (3,) m/s; the nearest course point is searched in the reference time
-        ``window`` (s, default: all of it); the ramp is at least ``ramp_scale`` x the
-        default length."""
+        (3,) m, ``v`` (3,) m/s: (trajectory, the reference shifted to it, time s its ramp
+        ends).  It ramps onto ``base`` (default: the reference; same knot grid) from its
+        time ``tau`` s (default: where the reference passes nearest ``p``); the ramp is at
+        least ``ramp_scale`` x the default length and grows until the trajectory keeps
+        within 0.9 x the limits (or what ``base`` itself demands there, if more)."""
         ref, cfg = self.reference, self.config.replan
-        lo, hi = (ref.t0, ref.t_end) if window is None else (max(ref.t0, window[0]), min(ref.t_end, window[1]))
-        ts = np.linspace(lo, hi, max(2001, int((hi - lo) / 0.005)))
-        tau = float(ts[int(np.argmin(np.linalg.norm(ref(ts) - p, axis=1)))])
-        offset = p - ref(tau)
+        base = ref if base is None else base
+        if tau is None:
+            ts = np.linspace(ref.t0, ref.t_end, max(2001, int(ref.duration / 0.005)))
+            tau = float(ts[int(np.argmin(np.linalg.norm(ref(ts) - p, axis=1)))])
+        tau = min(max(float(tau), base.t0), base.t_end)
+        offset = p - base(tau)
         t_a = t + hold_s
         v_ref = float(np.max(np.linalg.norm(ref(np.linspace(ref.t0, ref.t_end, 2001), 1), axis=1)))
         ramp = max(1.0, 2.0 * v_ref / cfg.max_accel) * ramp_scale
+        ahead = np.linspace(tau, min(base.t_end, tau + 4.0), 200)
+        v_lim = max(0.9 * cfg.max_speed, 1.02 * float(np.max(np.linalg.norm(base(ahead, 1), axis=1))))
+        a_lim = max(0.9 * cfg.max_accel, 1.02 * float(np.max(np.linalg.norm(base(ahead, 2), axis=1))))
         traj = None
         for _ in range(8):
-            traj = _ramp_onto(ref, tau, offset, t_a, ramp, t_cover=t - 1.0, t_now=t, v=v)
+            traj = _ramp_onto(base, tau, offset, t_a, ramp, t_cover=t - 1.0, t_now=t, v=v)
             x = np.linspace(max(traj.t0, t), min(traj.t_end, t_a + ramp + ref.dt), 400)   # flown from t on
-            if (np.max(np.linalg.norm(traj(x, 1), axis=1)) <= 0.9 * cfg.max_speed
-                    and np.max(np.linalg.norm(traj(x, 2), axis=1)) <= 0.9 * cfg.max_accel):
+            if (np.max(np.linalg.norm(traj(x, 1), axis=1)) <= v_lim
+                    and np.max(np.linalg.norm(traj(x, 2), axis=1)) <= a_lim):
                 break
             ramp *= 1.5
-        return traj
+        if base is ref:
+            shifted = traj
+        else:   # the reference on the same shifted grid (_ramp_onto prepends copies of the first point)
+            j = traj.n_ctrl - ref.n_ctrl
+            shifted = UniformBSpline(traj.t0, ref.dt, np.vstack([np.repeat(ref.ctrl[:1], j, axis=0), ref.ctrl]),
+                                     ref.degree)
+        return traj, shifted, t_a + ramp
 
     # ------------------------------------------------------------------ replanning
     def handle_replan(self, mode: str | Mode, guidance=None, t_request: float | None = None,
@@ -324,11 +340,10 @@ class PlannerCore:
             return ReplanOutcome(ReplanStatus.NO_STATE, mode=mode, trigger=trigger, message="no vehicle state yet")
         if not _has_map(self._edf):
             return ReplanOutcome(ReplanStatus.NO_MAP, mode=mode, trigger=trigger, message="no distance field yet")
-        if self._brake is not None and trigger != "obstacle":
-            if guidance is not None:      # kept for the resume's replan
-                self._guidance = (self._state.t, guidance)
+        if trigger != "obstacle" and (self._brake is not None or self._state.t < self._resume_until):
             return ReplanOutcome(ReplanStatus.BUSY, mode=mode, trigger=trigger, version=self._version,
-                                 message="braking before an obstacle: replans resume once the vehicle has stopped")
+                                 message="braking before an obstacle, or resuming after it: requests are taken "
+                                         "again once the vehicle is back up to speed")
         if not self._lock.acquire(blocking=False):
             return ReplanOutcome(ReplanStatus.BUSY, mode=mode, trigger=trigger, message="a replan is running")
         try:
@@ -365,6 +380,7 @@ class PlannerCore:
                     self._trajectory = spline
                     self._version += 1
                     self._brake = info
+                    self._braked_from = left
                 self.brakes += 1
                 message = (f"{result.message}; brake: {'late, ' if info.late else ''}stop {info.stop_m:.2f} m "
                            f"ahead at {info.decel:.1f} m/s^2 (peak {info.peak_accel:.1f}) from {info.v0:.2f} m/s, "
@@ -431,33 +447,27 @@ class PlannerCore:
         if goal_m > stop_nom + v0 * cfg.brake_margin_s:
             return (f"{length[int(hits[0])]:.2f} m to the first point closer than {cfg.brake_clearance} m, beyond the "
                     f"stopping distance {stop_nom:.2f} m + margin: the next replan may still clear it")
+        # the limit on the braking trajectory's acceleration; what the old trajectory already
+        # demands at the switch (a swerve of a fallback, say) stays allowed: the brake cannot undo it
+        x_old = np.linspace(t_switch, min(traj.t_end, t_switch + cfg.brake_onset_s + traj.dt), 40)
+        allowed = max(lim.max_accel, float(np.max(np.linalg.norm(traj(x_old, 2), axis=1))))
         late = stop_nom > goal_m
-        if late and not cfg.brake_hopeless:
-            _, sigma_e = stop_warp(v0, cfg.brake_emergency_factor * lim.max_accel, cfg.brake_onset_s)
-            stop_e = float(np.interp(t_switch + sigma_e[-1], t, length))
-            if stop_e > contact_m:
-                return (f"hopeless: even the emergency stop ({stop_e:.2f} m) ends past the contact ({contact_m:.2f} m "
+        if not late:
+            spline, t_stop, sigma_stop, peak, decel = _fit_brake(traj, t_switch, a_nom, allowed, cfg.brake_onset_s)
+            late = float(np.interp(sigma_stop, t, length)) > goal_m     # the fit's scaling made it late
+        if late:
+            spline, t_stop, sigma_stop, peak, decel = _fit_brake(
+                traj, t_switch, cfg.brake_emergency_factor * lim.max_accel, cfg.brake_emergency_factor * allowed,
+                cfg.brake_onset_s)
+            stop_m = float(np.interp(sigma_stop, t, length))
+            if stop_m > contact_m and not cfg.brake_hopeless:
+                return (f"hopeless: even the emergency stop ({stop_m:.2f} m) ends past the contact ({contact_m:.2f} m "
                         f"ahead); braking would only park the vehicle in it")
         site = next((s for s in self._brake_sites
                      if np.linalg.norm(s[0] - traj(min(t_switch + sigma_rel[-1], traj.t_end))) <= cfg.brake_site_radius),
                     None)
         if site is not None and site[1] >= cfg.max_brakes_per_site:
             return f"{site[1]} brakes at this site already (max_brakes_per_site)"
-        decel = lim.max_accel * (cfg.brake_emergency_factor if late else cfg.brake_decel_fraction)
-        # the limit on the braking trajectory's acceleration; what the old trajectory already
-        # demands at the switch (a swerve of a fallback, say) stays allowed: the brake cannot undo it
-        x_old = np.linspace(t_switch, min(traj.t_end, t_switch + cfg.brake_onset_s + traj.dt), 40)
-        allowed = max(lim.max_accel, float(np.max(np.linalg.norm(traj(x_old, 2), axis=1))))
-        if late:
-            allowed *= cfg.brake_emergency_factor
-        spline = t_stop = sigma_stop = peak = None
-        for _ in range(4):     # the fit overshoots the warp's deceleration a little: scale it down
-            spline, t_stop, sigma_stop = brake_trajectory(traj, t_switch, decel, cfg.brake_onset_s)
-            x = np.linspace(t_switch, min(spline.t_end, t_stop + spline.dt), 200)
-            peak = float(np.max(np.linalg.norm(spline(x, 2), axis=1)))
-            if peak <= 1.02 * allowed:
-                break
-            decel *= allowed / peak
         p_stop = np.asarray(spline(t_stop), dtype=float)
         d_stop, _ = edf.query(p_stop[None, :])
         if site is None:
@@ -465,8 +475,8 @@ class PlannerCore:
             self._brake_sites.append(site)
         site[1] += 1
         info = BrakeInfo(t_switch=t_switch, t_stop=t_stop, p_stop=p_stop, sigma_stop=sigma_stop, v0=v0, decel=decel,
-                         peak_accel=peak, stop_m=float(np.interp(sigma_stop, t, length)), contact_m=contact_m, clearance=float(d_stop[0]) - bias, late=late,
-                         site_brakes=int(site[1]))
+                         peak_accel=peak, stop_m=float(np.interp(sigma_stop, t, length)), contact_m=contact_m,
+                         clearance=float(d_stop[0]) - bias, late=late, site_brakes=int(site[1]))
         k = int(traj.segment_of(t_switch))
         return spline, info, (k, min(traj.n_ctrl - 1, int(math.ceil((t_stop - traj.t0) / traj.dt)) + 1))
 
@@ -484,39 +494,55 @@ class PlannerCore:
         try:
             w0 = time.perf_counter()
             scale = 1.5 ** max(0, brake.site_brakes - 1)
-            window = (brake.sigma_stop - 2.0, brake.sigma_stop + 1.0)
-            ramp = self._ramp_from(float(state.t), state.p, state.v, cfg.resume_hold_s, window, scale)
+            # onto the path it braked on (with the detour the last replans found), from the stop
+            ramp, shifted, t_up = self._ramp_from(float(state.t), state.p, state.v, cfg.resume_hold_s,
+                                                  self._braked_from, brake.sigma_stop, scale)
             with self._data_lock:
-                self.reference = ramp
+                saved = (self.reference, self._trajectory, self._version, len(self.history))
+                self.reference = shifted
                 self._trajectory = ramp
                 self._version += 1
-                self._brake = None
-            self.resumes += 1
-            self._last_auto_t = t_now
             retime_ms = (time.perf_counter() - w0) * 1e3
             if not (_has_map(self._edf) and self.check_obstacle(t_now)):
                 out = ReplanOutcome(ReplanStatus.OK, ramp, None, 0, 0, retime_ms, dict(EMPTY_COSTS), float(state.t),
                                     self._version, self.config.mode, "resume",
                                     f"resumed after the brake (ramp scale {scale:.2f}); the way ahead is clear")
-                self.history.append(out)
-                return out
-            guidance = None
-            if self.config.mode is Mode.HTP and self._guidance is not None:
-                t_given, point = self._guidance
-                ahead = ramp(min(ramp.t_end, float(state.t) + cfg.resume_hold_s + 0.5), 1)
-                if t_now - t_given <= cfg.guidance_ttl_s and (point - state.p) @ ahead > 0:
-                    guidance = point
-            inner = self._replan_locked(self.config.mode, guidance, None, "resume")
+                return self._resumed(out, t_now, t_up)
+            # no guidance from standstill: its depth (speed x t_pred) means nothing there
+            inner = self._replan_locked(self.config.mode, None, None, "resume")
             traj = inner.trajectory if inner.applies else ramp
+            if not inner.ok and t_now < brake.t_stop + cfg.resume_patience_s:
+                # no collision-free way on from standstill yet: keep holding (the map fills in,
+                # guidance may come) and try again at the next check
+                with self._data_lock:
+                    self.reference, self._trajectory, self._version = saved[:3]
+                del self.history[saved[3]:]
+                return None
+            if not np.all(self.scenario.contains(traj(np.linspace(t_now, min(traj.t_end, t_now + 4.0), 80)),
+                                                 margin=-self.config.replan.epsilon)):
+                traj = ramp      # a best effort that leaves the world box is worse than the course
+                with self._data_lock:
+                    self._trajectory = ramp
             out = ReplanOutcome(inner.status, traj, inner.segment, inner.iterations, inner.evaluations,
                                 (time.perf_counter() - w0) * 1e3, inner.costs, inner.t_start, self._version,
                                 inner.mode, "resume", f"resumed after the brake (ramp scale {scale:.2f}); "
                                 f"obstacle replan from standstill: {inner.status.value} {inner.message}".rstrip(),
                                 inner.result, fallback=inner.fallback)
-            self.history[-1] = out
-            return out
+            del self.history[saved[3]:]
+            return self._resumed(out, t_now, t_up)
         finally:
             self._lock.release()
+
+    def _resumed(self, out: ReplanOutcome, t_now: float, t_up: float) -> ReplanOutcome:
+        """Book a resume: the brake is over; guidance is taken again from ``t_up`` s."""
+        with self._data_lock:
+            self._brake = None
+            self._resume_until = t_up
+            self._guidance = None
+        self.resumes += 1
+        self._last_auto_t = t_now
+        self.history.append(out)
+        return out
 
     def check_obstacle(self, t_now: float | None = None) -> bool:
         """Whether the upcoming trajectory within ``sensing_range`` m of path from ``t_now``
@@ -546,7 +572,7 @@ class PlannerCore:
         t_now = (self._state.t if self._state is not None else None) if t_now is None else float(t_now)
         if t_now is not None and self._brake is not None:
             resumed = self._resume_if_stopped(t_now)
-            if resumed is not None:
+            if resumed is not None or t_now >= self._brake.t_stop:
                 return resumed
             # still braking: obstacle replans go on (they rejoin the stop; no second brake) --
             # from the lower speed a swerve may fit where it did not before
@@ -727,3 +753,20 @@ def brake_trajectory(traj: UniformBSpline, t_switch: float, decel: float, onset_
     sol, *_ = np.linalg.lstsq(kkt, np.vstack([af.T @ rhs, f]), rcond=None)
     ctrl[free] = sol[:nf]
     return UniformBSpline(traj.t0, dt, ctrl, d), t_stop, sigma_stop
+
+
+def _fit_brake(traj: UniformBSpline, t_switch: float, decel: float, allowed: float, onset_s: float,
+               tries: int = 4) -> tuple[UniformBSpline, float, float, float, float]:
+    """:func:`brake_trajectory` at ``decel`` m/s^2, scaled down (up to ``tries`` fits) until
+    the fitted trajectory's peak acceleration is within ``allowed`` m/s^2 (+2 %): the
+    spline fit overshoots the warp's deceleration by 5-30 %.  Returns (spline, t_stop s,
+    sigma_stop s, peak acceleration m/s^2, the deceleration used m/s^2)."""
+    spline = t_stop = sigma_stop = peak = None
+    for _ in range(tries):
+        spline, t_stop, sigma_stop = brake_trajectory(traj, t_switch, decel, onset_s)
+        x = np.linspace(t_switch, min(spline.t_end, t_stop + spline.dt), 200)
+        peak = float(np.max(np.linalg.norm(spline(x, 2), axis=1)))
+        if peak <= 1.02 * allowed:
+            break
+        decel *= allowed / peak
+    return spline, t_stop, sigma_stop, peak, decel
