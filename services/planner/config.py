@@ -27,7 +27,7 @@ class PlannerConfig:
     replan that finds no collision-free span leaves the vehicle on a trajectory known to
     come closer than ``brake_clearance`` to an obstacle; when that contact is within the
     stopping distance (plus ``brake_margin_s`` of travel) the planner switches to the same
-    path slowed to a stop, and resumes once the vehicle has (nearly) stopped.  Flights
+    path slowed to a stop, and resumes once the vehicle has (nearly) stopped.  Soccer flights
     (BENCHMARKS.md) grazed at 0.17-0.20 m after such infeasible streaks, ~0.5 s before the
     contact, at 4-6 m/s with the 2.5 m sensing range."""
 
@@ -49,8 +49,7 @@ class PlannerConfig:
     brake_hopeless: bool = False      # brake also when even the emergency stop ends past the touch:
     #                                   measured (6 m/s, 2.5 m range) it only parks the vehicle in
     #                                   the contact, which then counts again as it leaves
-    brake_decel_fraction: float = 0.9  # x max_accel, the stop's deceleration (the feasibility fraction);
-    #                                   (a stop that cannot end before the contact: the emergency factor)
+    brake_decel_fraction: float = 0.9  # x max_accel, the stop's deceleration (the feasibility fraction)
     brake_emergency_factor: float = 1.3  # x max_accel, deceleration and peak of a stop that cannot end
     #                                   before the contact: max_accel is the planning limit, the thrust
     #                                   (thrust-to-weight ~3) allows ~2.8 g sideways; slower is better
@@ -66,8 +65,8 @@ class PlannerConfig:
     resume_speed: float = 0.3         # m/s: a braked vehicle slower than this resumes
     resume_timeout_s: float = 1.0     # s after the planned stop it resumes anyway
     resume_patience_s: float = 1.0    # s after the planned stop a resume whose replan from standstill
-    #                                   finds no collision-free way waits, holding (the map fills in,
-    #                                   guidance may come), before it goes on with the best it has
+    #                                   finds no collision-free way waits, holding (the map fills in),
+    #                                   before it goes on with the best it has
     resume_hold_s: float = 0.3        # s the resume holds position before it ramps up (retime)
     max_brakes_per_site: int = 2      # brakes whose stops lie within brake_site_radius of each other;
     #                                   beyond, it flies on (a loop guard); each resume there ramps up

@@ -39,18 +39,24 @@ knows of.  When an obstacle replan comes back ``infeasible`` and the trajectory 
 an obstacle within the stopping distance plus ``brake_margin_s`` of travel, the planner
 switches to a braking trajectory: the same path, slowed to a stop (:func:`stop_warp`,
 :func:`brake_trajectory`; C3 at the switch, within the acceleration limit) that ends
-``brake_backoff_m`` before the first point the hard check objects to -- or as early as
-the full limit allows when that point is too near (a slower graze; ``BrakeInfo.late``).
-The outcome's status stays ``infeasible`` (DESIGN.md); it carries the trajectory
-(``applies``), ``trigger`` "brake" and a ``brake`` record.  While braking the planner
-answers requests ``busy`` (their guidance is kept for the resume) while its obstacle
-replans go on (from the lower speed a swerve may fit; they rejoin the stop, and never
-brake again); once the vehicle is slower than
-``resume_speed`` (or ``resume_timeout_s`` after the planned stop) it resumes: it re-times
-onto the course from where it stands (hold, then ramp up, as :meth:`retime`) and runs
-the obstacle replan at once from standstill, where a detour has room (``trigger``
-"resume").  At most ``max_brakes_per_site`` brakes stop within ``brake_site_radius`` of
-each other; each resume there ramps up 1.5x slower.
+``brake_backoff_m`` before the first point the hard check objects to.  When that point
+is too near, the stop uses ``brake_emergency_factor`` x the limit (``BrakeInfo.late``);
+when even that stop would end past the first touch (``brake_contact``) it does not brake
+(``brake_hopeless``: measured, it only parks the vehicle in the contact).  The outcome's
+status stays ``infeasible`` (DESIGN.md); it carries the trajectory (``applies``),
+``trigger`` "brake" and a ``brake`` record.  While braking, requests are answered
+``busy`` and obstacle replans go on until the planned stop (from the lower speed a swerve
+may fit; they rejoin the stop and never brake again).  Once the vehicle is slower than
+``resume_speed`` (or ``resume_timeout_s`` after the planned stop) it resumes: it holds,
+then ramps up (as :meth:`retime`) onto the path it braked on, from the stop point, with
+the reference shifted by the time lost, and runs the obstacle replan at once from
+standstill, where a detour has room (``trigger`` "resume").  If that finds no
+collision-free way, it keeps holding and tries again at the next check, for up to
+``resume_patience_s``.  Until the ramp is back up to speed requests are answered
+``busy`` and guidance is not used: the operator cuts its ray at speed x t_pred (at least
+2.5 m), which from standstill held the vehicle to 0.3-3 m/s for seconds (measured).
+At most ``max_brakes_per_site`` brakes stop within ``brake_site_radius`` of each other;
+each resume there ramps up 1.5x slower.
 """
 from __future__ import annotations
 

@@ -37,6 +37,16 @@ def test_a_new_trajectory_takes_effect_only_after_its_measured_optimization_time
         assert x["applied_t"] == pytest.approx(x["t"] + x["opt_ms"] / 1e3, abs=1e-9)
 
 
+def test_the_planners_safety_stops_are_logged_and_counted(htp_flight):
+    log = htp_flight["replan_log"]
+    counters = htp_flight["counters"]
+    brakes = [x for x in log if x["reason"] == "brake"]
+    assert counters.get("brakes", 0) == len(brakes)
+    assert counters.get("resumes", 0) == sum(x["reason"] == "resume" for x in log) <= len(brakes)
+    # a brake is an infeasible replan that still hands the vehicle a (braking) trajectory
+    assert all(x["status"] == "infeasible" and x["applied_t"] is not None for x in brakes)
+
+
 def test_clicks_are_cast_from_the_frames_they_were_made_on(htp_flight):
     session = htp_flight["session"]
     assert session["clicks"] and all(c["frame_seq"] is not None for c in session["clicks"])
@@ -57,7 +67,7 @@ def test_non_hg_has_no_person_in_the_loop():
     r = run_lockstep("short_course_changed", "non_hg", "synthetic", seed=0,
                      config=LockstepConfig(max_time_s=4.0))
     assert r["pilot"] == "none" and r["clicks"] == 0
-    assert set(r["replans_by_reason"]) <= {"obstacle"}
+    assert set(r["replans_by_reason"]) <= {"obstacle", "brake", "resume"}   # the planner's own replans only
     assert r["latency_ms"]["click_to_reply"]["p50"] is None
 
 

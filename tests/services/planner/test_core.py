@@ -111,6 +111,7 @@ def test_infeasible_keeps_the_trajectory(scenario, time_nearest):
     out = core.handle_replan("non_hg", None)
     assert out.status is ReplanStatus.INFEASIBLE and out.trajectory is None
     assert core.trajectory is before and core.version == 0
+    assert core.braking is None and core.brakes == 0     # a request never brakes: only obstacle replans do
 
 
 def test_near_the_end_is_infeasible_not_an_exception(scenario, pole_edf):
