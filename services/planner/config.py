@@ -89,7 +89,8 @@ class PlannerConfig:
                              f"got {self.brake_decel_fraction!r}, {self.brake_emergency_factor!r}")
         if isinstance(self.max_brakes_per_site, bool) or not isinstance(self.max_brakes_per_site, int) \
                 or self.max_brakes_per_site < 0:
-            raise ValueError(f"PlannerConfig.max_brakes_per_site must be an integer >= 0, got {self.max_brakes_per_site!r}")
+            raise ValueError("PlannerConfig.max_brakes_per_site must be an integer >= 0, "
+                             f"got {self.max_brakes_per_site!r}")
         for name in ("min_latency_s", "auto_replan_interval_s", "brake_onset_s", "brake_margin_s", "brake_backoff_m",
                      "resume_timeout_s", "resume_hold_s", "resume_patience_s"):
             v = getattr(self, name)

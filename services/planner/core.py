@@ -92,7 +92,8 @@ class BrakeInfo:
     ``peak_accel`` m/s^2; it leaves the old trajectory at ``t_switch`` s and stands still
     from ``t_stop`` s at ``p_stop`` (3,) m (world), which the old one passed at
     ``sigma_stop`` s; ``v0`` m/s at the switch; path lengths from the switch to the stop
-    (``stop_m``) and to the first contact (``contact_m``, distance < brake_contact; inf: none seen), m;
+    (``stop_m``) and to the first touch (``contact_m``, distance < brake_contact; inf:
+    none seen), m;
     ``clearance`` m at the stop point (field distance less the voxel bias); ``late``: the
     stop is past the point the hard check objects to (it could not stop before);
     ``site_brakes``: brakes at this site, this one included."""
@@ -469,9 +470,8 @@ class PlannerCore:
             if stop_m > contact_m and not cfg.brake_hopeless:
                 return (f"hopeless: even the emergency stop ({stop_m:.2f} m) ends past the contact ({contact_m:.2f} m "
                         f"ahead); braking would only park the vehicle in it")
-        site = next((s for s in self._brake_sites
-                     if np.linalg.norm(s[0] - traj(min(t_switch + sigma_rel[-1], traj.t_end))) <= cfg.brake_site_radius),
-                    None)
+        p_nominal = traj(min(t_switch + sigma_rel[-1], traj.t_end))
+        site = next((s for s in self._brake_sites if np.linalg.norm(s[0] - p_nominal) <= cfg.brake_site_radius), None)
         if site is not None and site[1] >= cfg.max_brakes_per_site:
             return f"{site[1]} brakes at this site already (max_brakes_per_site)"
         p_stop = np.asarray(spline(t_stop), dtype=float)

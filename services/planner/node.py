@@ -292,7 +292,8 @@ class PlannerNode:
         job.query.drop()
         self.metrics.latency("planner_serve", (time.time_ns() - t_serve_ns) / 1e6)
 
-    def _record(self, result, reason: str, request_seq, trigger_ns, guidance, log_reason: str | None = None) -> int | None:
+    def _record(self, result, reason: str, request_seq, trigger_ns, guidance,
+                log_reason: str | None = None) -> int | None:
         """Publish the new trajectory (if any) and the replan's log entry (its reason
         ``log_reason``, default ``reason``: "brake" / "resume" for the core's safety stop)."""
         status = _status(result)

@@ -17,7 +17,10 @@ def htp_flight():
     "2026-12-12 02:00-02:10 UTC HTP flights of short_course_changed passed 3/3 gates in 10 of 10 seeds (0-9) "
     "in every run, collision-free in 10/10 at load ~4 but 8/10 at load ~7 (seeds 1, 6 grazed a gate frame at "
     "0.19-0.197 m < vehicle radius 0.2 m after late obstacle replans came back infeasible); seed 0 was clean "
-    "in every run; BENCHMARKS.md, 'Flights'"))
+    "in every run; BENCHMARKS.md, 'Flights'.  With the planner's safety stop (brake when no replan avoids a "
+    "known contact), 2026-12-12 03:13-03:17 UTC at load ~2: seeds 0-9 all 3/3 gates, collision-free 9/10 in two "
+    "runs (brake off, same load: 8/10); the remaining grazes (0.19 m) came after feasible replans or during a "
+    "late brake"))
 def test_htp_flight_of_the_changed_short_course_passes_every_gate_without_collision(htp_flight):
     r = htp_flight
     assert r["deployment"] == "lockstep" and r["mode"] == "htp" and r["pilot"] == "synthetic"
