@@ -17,7 +17,10 @@ def htp_flight():
     "2026-12-12 02:00-02:10 UTC HTP flights of short_course_changed passed 3/3 gates in 10 of 10 seeds (0-9) "
     "in every run, collision-free in 10/10 at load ~4 but 8/10 at load ~7 (seeds 1, 6 grazed a gate frame at "
     "0.19-0.197 m < vehicle radius 0.2 m after late obstacle replans came back infeasible); seed 0 was clean "
-    "in every run; BENCHMARKS.md, 'Flights'"))
+    "in every run; BENCHMARKS.md, 'Flights'.  With the planner's safety stop (brake when no replan avoids a "
+    "known contact), 2026-12-12 03:13-03:17 UTC at load ~2: seeds 0-9 all 3/3 gates, collision-free 9/10 in two "
+    "runs (brake off, same load: 8/10); the remaining grazes (0.19 m) came after feasible replans or during a "
+    "late brake"))
 def test_htp_flight_of_the_changed_short_course_passes_every_gate_without_collision(htp_flight):
     r = htp_flight
     assert r["deployment"] == "lockstep" and r["mode"] == "htp" and r["pilot"] == "synthetic"
@@ -35,6 +38,16 @@ def test_a_new_trajectory_takes_effect_only_after_its_measured_optimization_time
     assert applied
     for x in applied:
         assert x["applied_t"] == pytest.approx(x["t"] + x["opt_ms"] / 1e3, abs=1e-9)
+
+
+def test_the_planners_safety_stops_are_logged_and_counted(htp_flight):
+    log = htp_flight["replan_log"]
+    counters = htp_flight["counters"]
+    brakes = [x for x in log if x["reason"] == "brake"]
+    assert counters.get("brakes", 0) == len(brakes)
+    assert counters.get("resumes", 0) == sum(x["reason"] == "resume" for x in log) <= len(brakes)
+    # a brake is an infeasible replan that still hands the vehicle a (braking) trajectory
+    assert all(x["status"] == "infeasible" and x["applied_t"] is not None for x in brakes)
 
 
 def test_clicks_are_cast_from_the_frames_they_were_made_on(htp_flight):
@@ -57,7 +70,7 @@ def test_non_hg_has_no_person_in_the_loop():
     r = run_lockstep("short_course_changed", "non_hg", "synthetic", seed=0,
                      config=LockstepConfig(max_time_s=4.0))
     assert r["pilot"] == "none" and r["clicks"] == 0
-    assert set(r["replans_by_reason"]) <= {"obstacle"}
+    assert set(r["replans_by_reason"]) <= {"obstacle", "brake", "resume"}   # the planner's own replans only
     assert r["latency_ms"]["click_to_reply"]["p50"] is None
 
 
