@@ -139,6 +139,16 @@ class ReplanConfig:
     max_free: int = 8                # and at most (bounds the problem size)
     rejoin_spacings: float = 2.0     # knot spacings of horizon beyond the target time
     min_guidance_lead: float = 2.0   # knot spacings: earliest guidance time after t_s
+    guided_tail: bool = True         # with a guidance point, shift the trajectory after the horizon
+    #                                  across its path by the guidance point's offset from it
+    #                                  (_guided_tail): the span rejoins a course that keeps the
+    #                                  human's correction past the point instead of the old course
+    tail_hold_s: float = 0.25        # s after the horizon's end the shift stays whole (the gate a
+    #                                  click aims at lies up to ~t_pred beyond the point: near t_e)
+    tail_fade_s: float = 1.5         # s over which it then fades out (smoothstep) to the old course
+    tail_max_shift: float = 1.5      # m, largest shift per replan: clicks beside an obstacle near a
+    #                                  wall shifted the course out of the world by 2 m; a moved gate
+    #                                  is reached over two clicks (each shifts the current course)
     lookahead_s: float = 2.5         # s scanned ahead of t_s for collisions when choosing the horizon
     ftol_rel: float = 1e-4           # NLopt relative objective tolerance
     xtol_abs: float = 1e-3           # m, NLopt control-point step tolerance
@@ -177,6 +187,11 @@ class ReplanConfig:
             raise ValueError(f"ReplanConfig.epsilon_margin must be in [0, 1) m, got {self.epsilon_margin!r}")
         if not (1 <= self.min_free <= self.max_free):
             raise ValueError(f"ReplanConfig: need 1 <= min_free <= max_free, got {self.min_free}, {self.max_free}")
+        if not (math.isfinite(self.tail_hold_s) and self.tail_hold_s >= 0
+                and math.isfinite(self.tail_fade_s) and self.tail_fade_s > 0
+                and math.isfinite(self.tail_max_shift) and self.tail_max_shift >= 0):
+            raise ValueError(f"ReplanConfig: tail_hold_s >= 0 s, tail_fade_s > 0 s and tail_max_shift >= 0 m "
+                             f"required, got {self.tail_hold_s!r}, {self.tail_fade_s!r}, {self.tail_max_shift!r}")
         if self.samples_per_segment < 2 or self.maxeval < 1 or self.max_retries < 0:
             raise ValueError("ReplanConfig: samples_per_segment >= 2, maxeval >= 1, max_retries >= 0 required")
 
@@ -644,9 +659,58 @@ def _plan_horizon(traj: UniformBSpline, field, t_now: float, guidance: np.ndarra
     return _Plan(s, a, b, t_s, t_hg, t_e, (t_s, traj.t0 + (seg_b + 1) * traj.dt))
 
 
+def _smoothstep(u: np.ndarray) -> np.ndarray:
+    """Quintic smoothstep on [0, 1] (clamped): 0 -> 1 with zero slope and curvature at both ends."""
+    u = np.clip(u, 0.0, 1.0)
+    return u ** 3 * (10.0 - 15.0 * u + 6.0 * u ** 2)
+
+
+def _guided_tail(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray,
+                 config: ReplanConfig) -> tuple[UniformBSpline, np.ndarray]:
+    """``traj`` with its control points from the first free one (``plan.a``) on shifted by
+    the guidance point's offset from ``traj(t_hg)`` across the path (the component along the
+    velocity there is dropped: it would re-time the course, not move it; at most
+    ``tail_max_shift`` m long).  The shift of a
+    control point follows its Greville time t: it rises from 0 at ``t_s`` to whole at
+    ``t_e`` (quintic smoothstep), stays whole until ``t_e + tail_hold_s``, then fades out
+    over ``tail_fade_s``.  Control points only move, the fixed ones before ``plan.a`` not
+    at all, so the curve stays C4 and equal to ``traj`` up to ``t_s``.  The free points'
+    start and feasible box are centred on the shifted ones; the control points after the
+    horizon (where the span rejoins) are the shifted course.
+
+    Why: the free span must rejoin the control points after the horizon.  Unshifted they
+    are the old course -- for a moved gate the one through its old place -- and the span
+    bent back to it 0.3-0.9 s after the guidance point, before the gate the click aimed at
+    (gate 9 of soccer_field_changed was crossed 1.3-2.5 m off while the clicks landed on
+    its axis).  Shifted, the span rejoins a course through the human's correction, parallel
+    to the old one, and the old course itself only after the fade.
+    Returns the shifted trajectory and the offset (3,) m (the L_ref target at ``t_e`` moves
+    with it)."""
+    k = traj.degree
+    if plan.t_hg is None or plan.a >= traj.n_ctrl:
+        return traj, np.zeros(3)
+    v = traj(plan.t_hg, 1)
+    speed = float(np.linalg.norm(v))
+    offset = guidance - traj(plan.t_hg)
+    if speed > 1e-6:
+        n = v / speed
+        offset = offset - (offset @ n) * n
+    size = float(np.linalg.norm(offset))
+    if size > config.tail_max_shift:
+        offset *= config.tail_max_shift / size
+    idx = np.arange(plan.a, traj.n_ctrl)
+    greville = traj.t0 + (idx - (k - 1) / 2.0) * traj.dt
+    rise = _smoothstep((greville - plan.t_s) / max(plan.t_e - plan.t_s, 1e-9))
+    fade = 1.0 - _smoothstep((greville - (plan.t_e + config.tail_hold_s)) / config.tail_fade_s)
+    weight = np.minimum(rise, fade)
+    return traj.replace_ctrl(plan.a, traj.ctrl[plan.a:] + weight[:, None] * offset[None, :]), offset
+
+
 def _build_problem(traj: UniformBSpline, reference: UniformBSpline, plan: _Plan, mode: Mode,
-                   guidance: np.ndarray | None, config: ReplanConfig, weights: CostWeights) -> _Problem:
-    """Precompute the constant parts of the objective for ``plan``."""
+                   guidance: np.ndarray | None, config: ReplanConfig, weights: CostWeights,
+                   ref_shift: np.ndarray | None = None) -> _Problem:
+    """Precompute the constant parts of the objective for ``plan``; ``ref_shift`` (3,) m
+    moves the L_ref position target at ``t_e`` (the guided tail's offset, _guided_tail)."""
     k = traj.degree
     seg_b = min(plan.b, traj.n_segments - 1)
     w0, w1 = plan.s, seg_b + k            # window: every control point shaping segments s .. seg_b
@@ -672,6 +736,8 @@ def _build_problem(traj: UniformBSpline, reference: UniformBSpline, plan: _Plan,
     rp, op = row(plan.t_e, 0)
     rv, ov = row(plan.t_e, 1)
     ref_target = np.stack([reference(plan.t_e), reference(plan.t_e, 1)])
+    if ref_shift is not None:
+        ref_target[0] += ref_shift
     return _Problem(x0=np.array(ctrl_w[free]), basis=basis, offset=offset, n_samples=m,
                     dt_sample=traj.dt / config.samples_per_segment, quad_a=a_ff, quad_b=quad_b, quad_c=quad_c,
                     hg_row=hg_row, hg_off=hg_off, p_hg=p_hg, ref_rows=np.stack([rp, rv]),
@@ -988,7 +1054,11 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     status = ReplanStatus.INFEASIBLE
     plan = _plan_horizon(traj, edf, t_now, guidance, config)
     segment = (plan.a, plan.b)
-    problem = _build_problem(traj, reference, plan, mode, guidance, config, weights)
+    given = traj
+    ref_shift = None
+    if guidance is not None and config.guided_tail and not config.hg_at_end:
+        traj, ref_shift = _guided_tail(traj, plan, guidance, config)   # both modes: the same problem
+    problem = _build_problem(traj, reference, plan, mode, guidance, config, weights, ref_shift)
     hint = guidance if (mode is Mode.HTP and guidance is not None) else None
     best = None   # (clearance, trajectory, costs) of the clearest failed attempt
     threshold = config.epsilon + config.check_margin + edf.bias   # m, the hard check
@@ -1018,7 +1088,7 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     if status is ReplanStatus.OK:
         message = ""
     else:
-        prior = _min_clearance(traj, edf, plan, config.check_spacing, threshold)
+        prior = _min_clearance(given, edf, plan, config.check_spacing, threshold)
         clearance, out, costs = best
         message = (f"no collision-free span after {attempts} attempts (clearance {clearance:.3f} m < epsilon "
                    f"{config.epsilon} m + margin {config.check_margin} m; current trajectory {prior:.3f} m)")
@@ -1026,7 +1096,7 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
             fallback = Fallback.BEST_EFFORT
             message += ": fallback best_effort, the clearest attempt replaces it"
         else:
-            out, clearance = traj, prior
+            out, clearance = given, prior
             message += ": fallback none, no attempt clears it better; the current trajectory stays"
     return ReplanResult(status=status, trajectory=out, segment=segment, iterations=iterations,
                         evaluations=evaluations, opt_ms=(time.perf_counter() - t_wall) * 1e3,

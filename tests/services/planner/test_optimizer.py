@@ -59,7 +59,10 @@ def test_new_trajectory_is_continuous_with_the_old_at_the_start(course):
         np.testing.assert_allclose(res.trajectory(res.t_start, nu), ref(res.t_start, nu), atol=1e-7)
     a, b = res.segment
     assert a == round((res.t_start - ref.t0) / ref.dt) + ref.degree
-    np.testing.assert_allclose(res.trajectory.ctrl[b + 1:], ref.ctrl[b + 1:])  # rejoins the old trajectory
+    # with a guidance point the course after the horizon is shifted by it, fading out
+    # (ReplanConfig.guided_tail); without the shift the span rejoins the old trajectory at once
+    plain = replan(ref, ref, edf, t_now, "htp", guidance_beside(ref, pole, t_pole), ReplanConfig(guided_tail=False))
+    np.testing.assert_allclose(plain.trajectory.ctrl[plain.segment[1] + 1:], ref.ctrl[plain.segment[1] + 1:])
 
 
 def test_guidance_pulls_the_segment_end_towards_the_guidance_point(course, empty_field):
@@ -279,3 +282,75 @@ def test_the_voxel_bias_is_half_the_fields_resolution_and_zero_without_a_grid():
         assert _FieldQuery(grid, use_kernel=False, voxel_bias=False).bias == 0.0
     assert field_bias(SimpleNamespace(query=None)) == 0.0           # an analytic field: exact
     assert ReplanConfig().voxel_bias
+
+
+# --------------------------------------------------------------- guided tail: a moved gate
+
+
+def _gate_crossing(traj, gate, t_a, t_b):
+    """Where ``traj`` first crosses ``gate``'s plane in its flight direction on [t_a, t_b]:
+    (lateral, vertical) offset from the gate's centre, m; None if it does not."""
+    t = np.linspace(t_a, t_b, 8001)
+    s = (traj(t) - gate.center) @ gate.normal
+    idx = np.flatnonzero((s[:-1] < 0) & (s[1:] >= 0))
+    if not idx.size:
+        return None
+    i = idx[0]
+    p = traj(t[i] + (t[i + 1] - t[i]) * (-s[i]) / (s[i + 1] - s[i]))
+    return np.array([(p - gate.center) @ gate.lateral, p[2] - gate.center[2]])
+
+
+@pytest.fixture(scope="module")
+def moved_gate():
+    """The prior soccer field's reference (the planner's x4 grid) and gate 9 of the changed
+    map (moved 2.5 m across its old place), with the vehicle ``lead`` s before the old gate."""
+    prior = load_scenario("soccer_field")
+    changed = load_scenario("soccer_field_changed")
+    ref = build_reference(prior, total_time_s=35.0).refine(4)
+    gate = changed.gates[8]
+    t = np.linspace(ref.t0, ref.t_end, 40001)
+    s = (ref(t) - gate.center) @ gate.normal
+    old = prior.gates[8]
+    near = np.linalg.norm(ref(t) - old.center, axis=1) < 1.0
+    t_cross = float(t[np.flatnonzero(near & (np.abs(s) == np.abs(s[near]).min()))[0]])
+    return ref, gate, t_cross
+
+
+def _clicks_on_gate(ref, gate, field, t_first, n, gap, config):
+    """``n`` replans ``gap`` s apart from ``t_first``, each a person's click on ``gate``'s
+    centre: guidance on the line of sight from the vehicle (on the current trajectory) to
+    the centre, speed x t_pred (1 s) ahead.  Returns the last result."""
+    traj, res = ref, None
+    for i in range(n):
+        t_now = t_first + i * gap
+        p = traj(t_now)
+        speed = float(np.linalg.norm(traj(t_now, 1)))
+        guidance = p + speed * 1.0 * (gate.center - p) / np.linalg.norm(gate.center - p)
+        res = replan(traj, ref, field, t_now, "htp", guidance, config)
+        assert res.ok, res.message
+        traj = res.trajectory
+    return res
+
+
+@pytest.mark.parametrize("lead", [2.2, 1.8])
+def test_guided_replans_towards_a_moved_gate_go_through_its_opening(moved_gate, empty_field, lead):
+    """Three clicks 0.4 s apart on the moved gate's centre (the synthetic pilot clicks at
+    1-3 Hz).  Rejoining the old course right after each guidance point, the replanned path
+    crosses the gate's plane outside its opening (less the vehicle's 0.2 m radius); with
+    the course after the horizon shifted by the guidance (``guided_tail``), inside it."""
+    ref, gate, t_cross = moved_gate
+    t_now = t_cross - lead
+    half = 0.5 * gate.inner[0] - 0.2
+    old = _gate_crossing(ref, gate, t_now, t_now + 4.0)
+    assert old is not None and np.max(np.abs(old)) > half        # the old course misses it
+    plain = _clicks_on_gate(ref, gate, empty_field, t_now, 3, 0.4, ReplanConfig(max_free=14, guided_tail=False))
+    tail = _clicks_on_gate(ref, gate, empty_field, t_now, 3, 0.4, ReplanConfig(max_free=14))
+    before = _gate_crossing(plain.trajectory, gate, t_now, t_now + 4.0)
+    after = _gate_crossing(tail.trajectory, gate, t_now, t_now + 4.0)
+    assert before is None or np.max(np.abs(before)) > half, before
+    assert after is not None and np.max(np.abs(after)) <= half, after
+    # the shifted course rejoins the old one after the fade: the same trajectory from there on
+    cfg = ReplanConfig()
+    t_back = tail.t_end + cfg.tail_hold_s + cfg.tail_fade_s + 3 * ref.dt
+    later = np.linspace(t_back, min(t_back + 3.0, ref.t_end), 50)
+    np.testing.assert_allclose(tail.trajectory(later), ref(later), atol=1e-9)
