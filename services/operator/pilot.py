@@ -310,6 +310,39 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
     return AimPoint(float(vcol[k] + c0), float(vrow[k] + r0), intent)
 
 
+def _intrinsics(frame) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) px of a frame: its ``camera.K`` or ``K``, else a 90 deg horizontal
+    field of view centred on the image (square pixels)."""
+    for source in (getattr(frame, "camera", None), frame):
+        try:
+            fx, fy, cx, cy = (float(k) for k in source.K)
+            if fx > 0 and fy > 0:
+                return fx, fy, cx, cy
+        except (AttributeError, TypeError, ValueError):
+            continue
+    h, w = np.shape(frame.object_ids)
+    return 0.5 * w, 0.5 * w, 0.5 * w, 0.5 * h
+
+
+def angular_extent(mask: np.ndarray, intrinsics: tuple[float, float, float, float]) -> float:
+    """The larger angular extent (rad) of the pixels ``mask`` (H, W) bool: the angle between
+    the camera rays through the left and right edges of their bounding box (at its middle
+    row), or through its top and bottom edges (at its middle column), whichever is larger.
+    Rays, not pixel counts: the same object spans more pixels off the optical axis."""
+    fx, fy, cx, cy = intrinsics
+    cols, rows = np.flatnonzero(mask.any(axis=0)), np.flatnonzero(mask.any(axis=1))
+    c0, c1 = float(cols[0]), float(cols[-1] + 1)            # pixel edges, px
+    r0, r1 = float(rows[0]), float(rows[-1] + 1)
+    cm, rm = 0.5 * (c0 + c1), 0.5 * (r0 + r1)
+    # camera-frame rays (x right, y down, z forward) through the four edge midpoints
+    pts = np.array([[c0, rm], [c1, rm], [cm, r0], [cm, r1]])
+    rays = np.column_stack([(pts[:, 0] - cx) / fx, (pts[:, 1] - cy) / fy, np.ones(4)])
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    across = float(np.arccos(np.clip(rays[0] @ rays[1], -1.0, 1.0)))
+    up = float(np.arccos(np.clip(rays[2] @ rays[3], -1.0, 1.0)))
+    return max(across, up)
+
+
 class SyntheticPilot:
     """A fresh user in the loop: sees only FPV frames (and their object ids), clicks the
     visible centre of the next gate's opening, or free space beside an obstacle that hides
@@ -391,12 +424,17 @@ class SyntheticPilot:
 
     def _gate_near(self, frame) -> bool:
         """Whether the next gate looks nearer than speed x ``gate_passing_s``: its distance
-        judged from its larger apparent span (rows or columns, px) as fx x
-        ``typical_gate_size_m`` / span.  A gate seen obliquely or cut by the image edge
-        looks smaller, hence farther, so the judgement errs towards still aiming at it.
-        A click aimed at so near a gate lands as guidance after the reaction delay, when the
-        drone is at the gate, and pulls it sideways towards the frame; a person by then looks
-        on to the next gate.  The last gate is kept (nothing to look on to)."""
+        judged from its larger angular extent (:func:`angular_extent`, rad) as
+        ``typical_gate_size_m / (2 tan(extent / 2))``.  Angles, not pixels: a pinhole view
+        stretches what lies off its axis (a gate at the edge of a 90 deg view spans up to
+        twice the pixels it would in the middle), and a person judges distance from how big
+        a thing looks, not from where it sits in the frame -- by pixels, a gate seen at the
+        edge while the drone turns towards it was judged 2.5 m away at 4.6 m and dropped
+        1 s early.  A gate seen obliquely or cut by the image edge looks smaller, hence
+        farther, so the judgement errs towards still aiming at it.  A click aimed at so
+        near a gate lands as guidance after the reaction delay, when the drone is at the
+        gate, and pulls it sideways towards the frame; a person by then looks on to the next
+        gate.  The last gate is kept (nothing to look on to)."""
         c = self.config
         if c.gate_passing_s <= 0 or not self.speed or (self.n_gates is not None
                                                          and self.next_gate >= self.n_gates - 1):
@@ -404,9 +442,9 @@ class SyntheticPilot:
         mask = np.asarray(frame.object_ids) == GATE_ID_BASE + self.next_gate
         if mask.sum() < c.min_gate_pixels:
             return False
-        cols, rows = np.flatnonzero(mask.any(axis=0)), np.flatnonzero(mask.any(axis=1))
-        span = max(cols[-1] - cols[0] + 1, rows[-1] - rows[0] + 1)
-        return self._fx(frame) * c.typical_gate_size_m / span < self.speed * c.gate_passing_s
+        extent = angular_extent(mask, _intrinsics(frame))
+        distance = c.typical_gate_size_m / (2.0 * math.tan(0.5 * min(extent, 3.0)))
+        return distance < self.speed * c.gate_passing_s
 
     def _perceive_motion(self, frame) -> None:
         """The speed a person watching the frames perceives: camera travel between the last
