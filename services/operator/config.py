@@ -69,6 +69,10 @@ class PilotConfig:
     #                                     apparent size, fx x typical_gate_size_m / span_px) is being passed,
     #                                     like a near obstacle: attention moves on (0 = off)
     typical_gate_size_m: float = 2.0    # m, outer size of a gate (1.6 m opening + 0.2 m frame each side)
+    beside_gate_gap_frac: float = 0.5   # an opening seen beside an obstacle in front of it is clicked
+    #                                     into where the click keeps this fraction of both gaps (to the
+    #                                     bars: clearance_frac; to the obstacle: obstacle_gap_widths
+    #                                     thicknesses -- 0.5 x a 0.6 m pole: 0.3 m at the pole); 0 = off
     drop_stale_clicks: bool = True   # a click still pending for a gate just passed is withdrawn
     #                                  (the person sees the gate is behind; they do not click through it)
 
@@ -87,7 +91,7 @@ class PilotConfig:
             raise ValueError("min_gate_pixels and min_opening_pixels must be >= 1")
         for name in ("clearance_frac", "near_obstacle_frac", "obstacle_in_way_frac", "obstacle_gap_widths",
                      "center_band_frac", "obstacle_clearance_m", "expected_min_depth_m", "obstacle_passing_s",
-                     "look_ahead_gate_frac", "gate_passing_s", "typical_gate_size_m"):
+                     "look_ahead_gate_frac", "gate_passing_s", "typical_gate_size_m", "beside_gate_gap_frac"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be >= 0, got {value!r}")

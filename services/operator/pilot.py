@@ -221,7 +221,9 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
     frame bars (and any obstacle in front) enclose.  The aim is the visible opening pixel
     nearest the opening's centre that keeps ``clearance_frac`` of the opening's apparent
     size from the bars (else the most open one) and a gap of ``obstacle_gap_widths`` times
-    their apparent thickness from near obstacles.  When no such pixel exists the near
+    their apparent thickness from near obstacles.  When no such pixel exists but part of
+    the opening is seen beside the obstacle, the click goes into that part where it keeps
+    the most of both gaps (at least ``beside_gate_gap_frac`` of each); else the near
     obstacle stands in the way: the click goes to free space beside it.  A gate cut by
     the image border is aimed at its estimated centre, clipped to the image.  A gate not
     seen gives a click only when a near obstacle fills the way ahead (beside it, on the
@@ -292,6 +294,15 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
         # would lead the drone away from the gate).
         k = int(np.argmax(np.where(ok & (base_ratio >= 1.0), gap_ratio, -np.inf)))
         return AimPoint(float(vcol[k] + c0), float(vrow[k] + r0), ClickIntent.AVOID)
+    if not clear.any() and config.beside_gate_gap_frac > 0 and blobs:
+        # The gate is seen beside the obstacle in front of it (a strip of the opening between
+        # the obstacle and a bar): a person clicks into that strip, where it keeps the most of
+        # both gaps -- not far out beside the obstacle, which leads the drone past the gate
+        # (gate 3 of soccer_field_changed: a pole 2.4 m in front, crossed 1.1-1.9 m off).
+        score = np.minimum(room / max(want, 1e-9), base_ratio)
+        k = int(np.argmax(score))
+        if score[k] >= config.beside_gate_gap_frac:
+            return AimPoint(float(vcol[k] + c0), float(vrow[k] + r0), ClickIntent.AVOID)
     if not clear.any():
         # A near obstacle stands in the way of every open part of the gate: go beside it.
         cy, cx = centre[1] + r0, centre[0] + c0
@@ -324,23 +335,40 @@ def _intrinsics(frame) -> tuple[float, float, float, float]:
     return 0.5 * w, 0.5 * w, 0.5 * w, 0.5 * h
 
 
-def angular_extent(mask: np.ndarray, intrinsics: tuple[float, float, float, float]) -> float:
-    """The larger angular extent (rad) of the pixels ``mask`` (H, W) bool: the angle between
-    the camera rays through the left and right edges of their bounding box (at its middle
-    row), or through its top and bottom edges (at its middle column), whichever is larger.
-    Rays, not pixel counts: the same object spans more pixels off the optical axis."""
+def _ray_angles(a: np.ndarray, b: np.ndarray, intrinsics: tuple[float, float, float, float]) -> np.ndarray:
+    """Angles (rad) between the camera rays through pixel points ``a`` and ``b`` (N, 2) (x, y px)."""
     fx, fy, cx, cy = intrinsics
-    cols, rows = np.flatnonzero(mask.any(axis=0)), np.flatnonzero(mask.any(axis=1))
-    c0, c1 = float(cols[0]), float(cols[-1] + 1)            # pixel edges, px
-    r0, r1 = float(rows[0]), float(rows[-1] + 1)
-    cm, rm = 0.5 * (c0 + c1), 0.5 * (r0 + r1)
-    # camera-frame rays (x right, y down, z forward) through the four edge midpoints
-    pts = np.array([[c0, rm], [c1, rm], [cm, r0], [cm, r1]])
-    rays = np.column_stack([(pts[:, 0] - cx) / fx, (pts[:, 1] - cy) / fy, np.ones(4)])
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-    across = float(np.arccos(np.clip(rays[0] @ rays[1], -1.0, 1.0)))
-    up = float(np.arccos(np.clip(rays[2] @ rays[3], -1.0, 1.0)))
-    return max(across, up)
+
+    def rays(p):
+        r = np.column_stack([(p[:, 0] - cx) / fx, (p[:, 1] - cy) / fy, np.ones(len(p))])
+        return r / np.linalg.norm(r, axis=1, keepdims=True)
+
+    return np.arccos(np.clip(np.sum(rays(a) * rays(b), axis=1), -1.0, 1.0))
+
+
+def angular_extent(mask: np.ndarray, intrinsics: tuple[float, float, float, float]) -> float:
+    """The largest angular extent (rad) of the pixels ``mask`` (H, W) bool along a pixel
+    column or row: for every column the angle between the camera rays through the top
+    edge of its topmost and the bottom edge of its bottommost pixel, likewise for every
+    row from left to right, the largest of them.  Rays, not pixel counts: the same object
+    spans more pixels off the optical axis (a pinhole view stretches it by up to
+    1/cos^2 of the angle); per column and row, not over the bounding box, whose corners a
+    gate seen off-axis (a trapezoid) does not fill."""
+    cols = np.flatnonzero(mask.any(axis=0))
+    rows = np.flatnonzero(mask.any(axis=1))
+    if not cols.size:
+        return 0.0
+    m = mask[:, cols]
+    top = np.argmax(m, axis=0).astype(float)
+    bottom = (mask.shape[0] - np.argmax(m[::-1], axis=0)).astype(float)
+    x = cols + 0.5
+    vertical = _ray_angles(np.column_stack([x, top]), np.column_stack([x, bottom]), intrinsics)
+    m = mask[rows]
+    left = np.argmax(m, axis=1).astype(float)
+    right = (mask.shape[1] - np.argmax(m[:, ::-1], axis=1)).astype(float)
+    y = rows + 0.5
+    horizontal = _ray_angles(np.column_stack([left, y]), np.column_stack([right, y]), intrinsics)
+    return float(max(vertical.max(), horizontal.max()))
 
 
 class SyntheticPilot:

@@ -142,7 +142,11 @@ class ReplanConfig:
     guided_tail: bool = True         # with a guidance point, shift the trajectory after the horizon
     #                                  across its path by the guidance point's offset from it
     #                                  (_guided_tail): the span rejoins a course that keeps the
-    #                                  human's correction past the point instead of the old course
+    #                                  human's correction past the point instead of the old course.
+    #                                  Not when the current trajectory runs into an obstacle within
+    #                                  lookahead_s: a click beside an obstacle on the course says
+    #                                  "around it", not "move the course" (a gate often stands right
+    #                                  behind it: gate 3 of soccer_field_changed)
     tail_hold_s: float = 0.25        # s after the horizon's end the shift stays whole (the gate a
     #                                  click aims at lies up to ~t_pred beyond the point: near t_e)
     tail_fade_s: float = 1.5         # s over which it then fades out (smoothstep) to the old course
@@ -622,6 +626,7 @@ class _Plan:
     t_hg: float | None
     t_e: float
     span: tuple[float, float]
+    collides: bool = False    # the current trajectory comes near an obstacle within the lookahead
 
 
 def _plan_horizon(traj: UniformBSpline, field, t_now: float, guidance: np.ndarray | None,
@@ -656,7 +661,7 @@ def _plan_horizon(traj: UniformBSpline, field, t_now: float, guidance: np.ndarra
         if config.hg_at_end:
             t_e = t_hg
     seg_b = min(b, traj.n_segments - 1)
-    return _Plan(s, a, b, t_s, t_hg, t_e, (t_s, traj.t0 + (seg_b + 1) * traj.dt))
+    return _Plan(s, a, b, t_s, t_hg, t_e, (t_s, traj.t0 + (seg_b + 1) * traj.dt), t_col is not None)
 
 
 def _smoothstep(u: np.ndarray) -> np.ndarray:
@@ -1056,7 +1061,7 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     segment = (plan.a, plan.b)
     given = traj
     ref_shift = None
-    if guidance is not None and config.guided_tail and not config.hg_at_end:
+    if guidance is not None and config.guided_tail and not config.hg_at_end and not plan.collides:
         traj, ref_shift = _guided_tail(traj, plan, guidance, config)   # both modes: the same problem
     problem = _build_problem(traj, reference, plan, mode, guidance, config, weights, ref_shift)
     hint = guidance if (mode is Mode.HTP and guidance is not None) else None

@@ -1,11 +1,13 @@
 """The synthetic pilot: reproducible from its seed, aims through the next gate's opening,
 around obstacles; the replay pilot re-issues recorded clicks at their times."""
 import json
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
+from common.camera import PinholeCamera
 from services.operator.config import PilotConfig
 from services.operator.pilot import ClickIntent, ReplayPilot, SyntheticPilot, gate_aim
 
@@ -102,8 +104,13 @@ def test_an_obstacle_in_the_opening_is_clicked_around():
     aim = gate_aim(ids, 0, cfg)
     assert aim.intent is ClickIntent.AVOID
     assert ids[int(aim.y), int(aim.x)] < 100
-    # on the side of the opening's free part, a gap of obstacle_gap_widths x its width away
-    assert aim.x >= c0 + 15 + cfg.obstacle_gap_widths * 12 - 1 and r0 <= aim.y < r1
+    # into the opening's free part beside the pole, keeping beside_gate_gap_frac of both gaps:
+    # of obstacle_gap_widths x its width from the pole, of clearance_frac x the opening from the bar
+    frac, want = cfg.beside_gate_gap_frac, cfg.clearance_frac * (c1 - c0)
+    assert c0 + 16 + frac * cfg.obstacle_gap_widths * 12 - 1 <= aim.x <= c1 - frac * want and r0 <= aim.y < r1
+    # without that rule the click goes beside the pole with the whole gap
+    wide = gate_aim(ids, 0, PilotConfig(beside_gate_gap_frac=0.0))
+    assert wide.intent is ClickIntent.AVOID and wide.x >= c0 + 15 + cfg.obstacle_gap_widths * 12 - 1
     # a far (thin) obstacle is no reason to leave the opening: the aim stays inside it
     ids2, box, _ = two_gate_frame()
     ids2[box[0]:box[1], box[2] + 2:box[2] + 4] = 200
@@ -281,3 +288,51 @@ def test_attention_moves_on_from_a_gate_judged_nearer_than_speed_x_gate_passing_
     last.speed = 10.0
     last.observe(Frame(0.0, 0, ids))
     assert last.next_gate == 0
+
+
+@dataclass
+class CameraFrame:
+    t: float
+    seq: int
+    object_ids: np.ndarray
+    camera: object
+
+
+def _gate_seen(camera, distance, bearing_deg, size=2.0):
+    """Object ids (H, W) of a camera seeing gate 0 (outer ``size`` m, square, facing the
+    camera) ``distance`` m away, ``bearing_deg`` to the right of the optical axis, level."""
+    b = math.radians(bearing_deg)
+    centre = distance * np.array([math.sin(b), 0.0, math.cos(b)])        # camera frame: x right, y down, z ahead
+    across = np.array([math.cos(b), 0.0, -math.sin(b)])                  # the square's horizontal edge direction
+    s = np.linspace(-0.5, 0.5, 401) * size
+    pts = (centre[None, None, :] + s[:, None, None] * across[None, None, :]
+           + s[None, :, None] * np.array([0.0, 1.0, 0.0])[None, None, :]).reshape(-1, 3)
+    u = camera.fx * pts[:, 0] / pts[:, 2] + camera.cx
+    v = camera.fy * pts[:, 1] / pts[:, 2] + camera.cy
+    ids = np.zeros((camera.height, camera.width), np.int32)
+    inside = (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+    ids[v[inside].astype(int), u[inside].astype(int)] = 100          # a trapezoid seen off-axis
+    return ids
+
+
+def test_a_gate_off_the_optical_axis_is_judged_as_far_as_one_on_it():
+    """A pinhole view stretches what lies off its axis: a gate 4 m away 40 deg to the side
+    spans 1/cos(40 deg) = 1.3 x the pixels (rows) it does straight ahead.  Its angular extent (the angle between the
+    camera rays through its edges) is the same, and so is the distance the pilot judges:
+    at 6 m/s with gate_passing_s 0.5 s (3 m) neither is being passed; 2.5 m away both are."""
+    from services.operator.pilot import angular_extent
+
+    cam = PinholeCamera.from_fov(640, 480, math.radians(90.0))
+    ahead, side = _gate_seen(cam, 4.0, 0.0), _gate_seen(cam, 4.0, 40.0)
+    span = [max(np.ptp(np.flatnonzero(ids.any(axis=a))) + 1 for a in (0, 1)) for ids in (ahead, side)]
+    assert span[1] > 1.25 * span[0]                                       # the pixels disagree ...
+    true = 2.0 * math.atan(1.0 / 4.0)
+    for ids in (ahead, side):                                             # ... the angles do not
+        assert angular_extent(ids == 100, cam.K) == pytest.approx(true, rel=0.05)
+    cfg = PilotConfig(gate_passing_s=0.5, typical_gate_size_m=2.0)
+    for distance, passed in ((4.0, False), (2.5, True)):
+        for bearing in (0.0, 40.0):
+            pilot = SyntheticPilot(0, cfg, n_gates=3)
+            pilot.speed = 6.0
+            pilot.observe(CameraFrame(0.0, 0, _gate_seen(cam, distance, bearing), cam))
+            assert pilot.next_gate == (1 if passed else 0), (distance, bearing)

@@ -59,10 +59,9 @@ def test_new_trajectory_is_continuous_with_the_old_at_the_start(course):
         np.testing.assert_allclose(res.trajectory(res.t_start, nu), ref(res.t_start, nu), atol=1e-7)
     a, b = res.segment
     assert a == round((res.t_start - ref.t0) / ref.dt) + ref.degree
-    # with a guidance point the course after the horizon is shifted by it, fading out
-    # (ReplanConfig.guided_tail); without the shift the span rejoins the old trajectory at once
-    plain = replan(ref, ref, edf, t_now, "htp", guidance_beside(ref, pole, t_pole), ReplanConfig(guided_tail=False))
-    np.testing.assert_allclose(plain.trajectory.ctrl[plain.segment[1] + 1:], ref.ctrl[plain.segment[1] + 1:])
+    # the pole is on the course: a click beside it means "around it", the course after the
+    # horizon is not shifted (ReplanConfig.guided_tail) -- the span rejoins the old trajectory
+    np.testing.assert_allclose(res.trajectory.ctrl[b + 1:], ref.ctrl[b + 1:])
 
 
 def test_guidance_pulls_the_segment_end_towards_the_guidance_point(course, empty_field):
