@@ -16,6 +16,10 @@ may take effect from time ``t_now`` (the caller adds the expected optimization l
   collision of the current trajectory ahead, plus ``rejoin_spacings`` knot spacings;
   the control points after ``b`` stay as they were (the reference, unless an earlier
   replan changed them), which is where the new span rejoins;
+* with a guidance point and a clear course ahead, shifts the control points from ``a``
+  on across the path by the point's offset (at most ``tail_max_shift``), fading back to
+  the old course after the horizon (``_guided_tail``, both modes): the span rejoins a
+  course that keeps the correction past the point instead of bending back before it;
 * minimises ``L_hg + L_col + L_ref + L_smooth + L_fea`` (common.costs) over the free
   points, each bounded to a box of half-width ``box`` m around its initial value (the
   *feasible domain* of paper VI-E);  ``L_hg`` acts at ``t_hg``, ``L_ref`` at the horizon's
@@ -150,9 +154,11 @@ class ReplanConfig:
     tail_hold_s: float = 0.25        # s after the horizon's end the shift stays whole (the gate a
     #                                  click aims at lies up to ~t_pred beyond the point: near t_e)
     tail_fade_s: float = 1.5         # s over which it then fades out (smoothstep) to the old course
-    tail_max_shift: float = 1.5      # m, largest shift per replan: clicks beside an obstacle near a
-    #                                  wall shifted the course out of the world by 2 m; a moved gate
-    #                                  is reached over two clicks (each shifts the current course)
+    tail_max_shift: float = 1.0      # m, largest shift per replan: a larger one (1.5 m) followed
+    #                                  clicks made on rotated gates from the side (their point lies
+    #                                  off the opening, short of it) past the gate and moved the course
+    #                                  out of the world beside a wall; a moved gate is reached over a
+    #                                  few clicks (each shifts the current course)
     lookahead_s: float = 2.5         # s scanned ahead of t_s for collisions when choosing the horizon
     ftol_rel: float = 1e-4           # NLopt relative objective tolerance
     xtol_abs: float = 1e-3           # m, NLopt control-point step tolerance
