@@ -19,7 +19,8 @@ may take effect from time ``t_now`` (the caller adds the expected optimization l
 * with a guidance point and a clear course ahead, shifts the control points from ``a``
   on across the path by the point's offset (at most ``tail_max_shift``), fading back to
   the old course after the horizon (``_guided_tail``, both modes): the span rejoins a
-  course that keeps the correction past the point instead of bending back before it;
+  course that keeps the correction past the point instead of bending back before it (an
+  attempt with the shift that fails the check below is followed by ones without it);
 * minimises ``L_hg + L_col + L_ref + L_smooth + L_fea`` (common.costs) over the free
   points, each bounded to a box of half-width ``box`` m around its initial value (the
   *feasible domain* of paper VI-E);  ``L_hg`` acts at ``t_hg``, ``L_ref`` at the horizon's
@@ -1089,6 +1090,12 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
             break
         if best is None or clearance > best[0]:
             best = (clearance, candidate, costs)
+        if traj is not given:
+            # the shifted course does not clear (an obstacle the scan ahead did not reach, a
+            # gate's frame): the next attempts replan the course as it was, weights unchanged
+            traj = given
+            problem = _build_problem(traj, reference, plan, mode, guidance, config, weights)
+            continue
         # only the collision weight changes between attempts: the problem's matrices stay
         weights = CostWeights(**{**weights.__dict__, "col": weights.col * config.retry_col_factor})
         box *= config.retry_box_factor

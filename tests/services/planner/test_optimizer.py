@@ -353,3 +353,25 @@ def test_guided_replans_towards_a_moved_gate_go_through_its_opening(moved_gate, 
     t_back = tail.t_end + cfg.tail_hold_s + cfg.tail_fade_s + 3 * ref.dt
     later = np.linspace(t_back, min(t_back + 3.0, ref.t_end), 50)
     np.testing.assert_allclose(tail.trajectory(later), ref(later), atol=1e-9)
+
+
+def test_a_shifted_course_that_does_not_clear_is_replanned_unshifted(course, pole_field):
+    """A pole 1 m beside the reference (which clears it) and a click 1 m to that side
+    before it: the course shifted by the click runs into the pole.  The only attempt of a
+    replan without retries flies that shifted problem and fails the check; with retries the
+    next attempt replans the unshifted course and clears the pole."""
+    from dataclasses import replace
+
+    sc, ref, _, pole, t_pole = course
+    v = ref(t_pole, 1)
+    lateral = np.array([-v[1], v[0], 0.0]) / np.linalg.norm(v[:2])
+    beside = replace(pole, center=np.asarray(pole.center, float) + 1.0 * lateral, radius=0.45)
+    edf = pole_field(beside)
+    t_now = t_pole - 2.0
+    assert clearance(ref, edf, t_now, t_pole + 1.5) > EPS + 0.25         # the course ahead is clear
+    guidance = ref(t_pole - 0.8) + 1.0 * lateral
+    once = replan(ref, ref, edf, t_now, "htp", guidance, ReplanConfig(max_retries=0))
+    assert not once.ok
+    res = replan(ref, ref, edf, t_now, "htp", guidance)
+    assert res.ok and res.attempts >= 2, res.message
+    assert clearance(res.trajectory, edf, ref.t0, ref.t_end) >= EPS
