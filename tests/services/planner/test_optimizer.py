@@ -217,6 +217,9 @@ def test_config_validation():
     with pytest.raises(ValueError):
         ReplanConfig(algorithm="newton")
     assert ReplanConfig(algorithm="lbfgs").algorithm is Algorithm.LBFGS
+    for bad in ({"tail_fade_s": 0.0}, {"tail_hold_s": -1.0}, {"tail_max_shift": math.nan}):
+        with pytest.raises(ValueError, match="tail_"):
+            ReplanConfig(**bad)
 
 
 # --------------------------------------------------------------- infeasible: fallback
