@@ -61,8 +61,11 @@ class PilotConfig:
     # The obstacle's distance is judged from its apparent width and a typical size (a pole):
     # D ~ fx x width / thickness_px; the click then also clears it by obstacle_clearance_m at D.
     typical_obstacle_width_m: float = 0.6  # m
-    obstacle_passing_s: float = 0.5     # s: an obstacle judged nearer than speed x this is being passed --
-    #                                     too late for a click to help; the person no longer clicks beside it
+    obstacle_passing_s: float = 0.8     # s: an obstacle judged nearer than speed x this is being passed --
+    #                                     too late for a click to help; the person no longer clicks beside it.
+    #                                     0.5 s was less than the reaction delay plus a little: a click
+    #                                     beside a pole 0.6 s ahead landed when the drone was at it and led
+    #                                     it 2.9 m wide of the gate behind (short_course_changed, gate 2)
     look_ahead_gate_frac: float = 0.6   # of the image width: a gate this wide is about to be passed;
     #                                     attention moves on to the next one (0 = wait for the referee)
     gate_passing_s: float = 0.5         # s: a gate judged nearer than speed x this (distance from its
