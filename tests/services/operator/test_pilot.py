@@ -336,3 +336,18 @@ def test_a_gate_off_the_optical_axis_is_judged_as_far_as_one_on_it():
             pilot.speed = 6.0
             pilot.observe(CameraFrame(0.0, 0, _gate_seen(cam, distance, bearing), cam))
             assert pilot.next_gate == (1 if passed else 0), (distance, bearing)
+
+
+def test_no_beside_click_for_an_obstacle_passed_before_the_click_lands():
+    """A pole 18 px thick in a 160 px, 90 deg view is judged fx 80 x 0.6 m / 18 px = 2.7 m
+    away: at 4.5 m/s the drone is there in 0.6 s, about when a click decided now lands
+    (reaction 0.3-0.6 s).  With the default obstacle_passing_s the pilot no longer clicks
+    beside it; with 0.5 s (2.25 m) it still did."""
+    ids = _pole_frame(col0=70, width=18)
+    clicks = {}
+    for name, cfg in (("default", PilotConfig()), ("0.5 s", PilotConfig(obstacle_passing_s=0.5))):
+        pilot = SyntheticPilot(0, cfg)
+        pilot.speed = 4.5
+        clicks[name] = fly(pilot, ids, t_end=2.0)   # frames without a pose: the speed stays
+    assert clicks["default"] == []
+    assert clicks["0.5 s"] and all(c.intent is ClickIntent.AVOID for c in clicks["0.5 s"])
