@@ -17,10 +17,10 @@ def htp_flight():
     "2026-12-12 02:00-02:10 UTC HTP flights of short_course_changed passed 3/3 gates in 10 of 10 seeds (0-9) "
     "in every run, collision-free in 10/10 at load ~4 but 8/10 at load ~7 (seeds 1, 6 grazed a gate frame at "
     "0.19-0.197 m < vehicle radius 0.2 m after late obstacle replans came back infeasible); seed 0 was clean "
-    "in every run; BENCHMARKS.md, 'Flights'.  With the guided tail (ReplanConfig.guided_tail, branch "
-    "guided-gates, 2026-12-12 03:30-03:45 UTC, load ~2): seed 0 grazed the pole or gate 2 (0.19-0.196 m) in "
-    "3 of 3 runs; seeds 0-5: all gates in 5/6 (a gate-2 miss, 0.99-1.8 m off: a click landing 2.9 m beside the gate was "
-    "followed instead of mostly ignored), collision-free 3/6 -- main at the same time: 6/6 and 3/6"))
+    "in every run; BENCHMARKS.md, 'Flights'.  Branch guided-gates (guided tail, pilot changes), "
+    "2026-12-12 03:52 UTC, load ~0.6: seeds 0-5 passed 3/3 gates in 6/6, collision-free in 4/6 -- seed 0 "
+    "grazed the pole (0.187 m) and gate 2 (0.194 m), seed 1 gate 2 (0.181 m); main at 03:40 UTC: 6/6 and 3/6 "
+    "(seeds 1-3 grazed gates 2 or 3 at 0.191-0.199 m)"))
 def test_htp_flight_of_the_changed_short_course_passes_every_gate_without_collision(htp_flight):
     r = htp_flight
     assert r["deployment"] == "lockstep" and r["mode"] == "htp" and r["pilot"] == "synthetic"
