@@ -61,14 +61,21 @@ class PilotConfig:
     # The obstacle's distance is judged from its apparent width and a typical size (a pole):
     # D ~ fx x width / thickness_px; the click then also clears it by obstacle_clearance_m at D.
     typical_obstacle_width_m: float = 0.6  # m
-    obstacle_passing_s: float = 0.5     # s: an obstacle judged nearer than speed x this is being passed --
-    #                                     too late for a click to help; the person no longer clicks beside it
+    obstacle_passing_s: float = 0.8     # s: an obstacle judged nearer than speed x this is being passed --
+    #                                     too late for a click to help; the person no longer clicks beside it.
+    #                                     0.5 s was less than the reaction delay plus a little: a click
+    #                                     beside a pole 0.6 s ahead landed when the drone was at it and led
+    #                                     it 2.9 m wide of the gate behind (short_course_changed, gate 2)
     look_ahead_gate_frac: float = 0.6   # of the image width: a gate this wide is about to be passed;
     #                                     attention moves on to the next one (0 = wait for the referee)
     gate_passing_s: float = 0.5         # s: a gate judged nearer than speed x this (distance from its
     #                                     apparent size, fx x typical_gate_size_m / span_px) is being passed,
     #                                     like a near obstacle: attention moves on (0 = off)
     typical_gate_size_m: float = 2.0    # m, outer size of a gate (1.6 m opening + 0.2 m frame each side)
+    beside_gate_gap_frac: float = 0.5   # an opening seen beside an obstacle in front of it is clicked
+    #                                     into where the click keeps this fraction of both gaps (to the
+    #                                     bars: clearance_frac; to the obstacle: obstacle_gap_widths
+    #                                     thicknesses -- 0.5 x a 0.6 m pole: 0.3 m at the pole); 0 = off
     drop_stale_clicks: bool = True   # a click still pending for a gate just passed is withdrawn
     #                                  (the person sees the gate is behind; they do not click through it)
 
@@ -87,7 +94,7 @@ class PilotConfig:
             raise ValueError("min_gate_pixels and min_opening_pixels must be >= 1")
         for name in ("clearance_frac", "near_obstacle_frac", "obstacle_in_way_frac", "obstacle_gap_widths",
                      "center_band_frac", "obstacle_clearance_m", "expected_min_depth_m", "obstacle_passing_s",
-                     "look_ahead_gate_frac", "gate_passing_s", "typical_gate_size_m"):
+                     "look_ahead_gate_frac", "gate_passing_s", "typical_gate_size_m", "beside_gate_gap_frac"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be >= 0, got {value!r}")

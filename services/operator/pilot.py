@@ -221,7 +221,9 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
     frame bars (and any obstacle in front) enclose.  The aim is the visible opening pixel
     nearest the opening's centre that keeps ``clearance_frac`` of the opening's apparent
     size from the bars (else the most open one) and a gap of ``obstacle_gap_widths`` times
-    their apparent thickness from near obstacles.  When no such pixel exists the near
+    their apparent thickness from near obstacles.  When no such pixel exists but part of
+    the opening is seen beside the obstacle, the click goes into that part where it keeps
+    the most of both gaps (at least ``beside_gate_gap_frac`` of each); else the near
     obstacle stands in the way: the click goes to free space beside it.  A gate cut by
     the image border is aimed at its estimated centre, clipped to the image.  A gate not
     seen gives a click only when a near obstacle fills the way ahead (beside it, on the
@@ -292,6 +294,15 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
         # would lead the drone away from the gate).
         k = int(np.argmax(np.where(ok & (base_ratio >= 1.0), gap_ratio, -np.inf)))
         return AimPoint(float(vcol[k] + c0), float(vrow[k] + r0), ClickIntent.AVOID)
+    if not clear.any() and config.beside_gate_gap_frac > 0 and blobs:
+        # The gate is seen beside the obstacle in front of it (a strip of the opening between
+        # the obstacle and a bar): a person clicks into that strip, where it keeps the most of
+        # both gaps -- not far out beside the obstacle, which leads the drone past the gate
+        # (gate 3 of soccer_field_changed: a pole 2.4 m in front, crossed 1.1-1.9 m off).
+        score = np.minimum(room / max(want, 1e-9), base_ratio)
+        k = int(np.argmax(score))
+        if score[k] >= config.beside_gate_gap_frac:
+            return AimPoint(float(vcol[k] + c0), float(vrow[k] + r0), ClickIntent.AVOID)
     if not clear.any():
         # A near obstacle stands in the way of every open part of the gate: go beside it.
         cy, cx = centre[1] + r0, centre[0] + c0
@@ -308,6 +319,56 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
     moved = math.sqrt(float(d2[k])) > 0.1 * math.sqrt(opening.sum())
     intent = ClickIntent.AVOID if moved and (blobs or (obstacle[r0:r1, c0:c1] & opening).any()) else ClickIntent.GATE
     return AimPoint(float(vcol[k] + c0), float(vrow[k] + r0), intent)
+
+
+def _intrinsics(frame) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) px of a frame: its ``camera.K`` or ``K``, else a 90 deg horizontal
+    field of view centred on the image (square pixels)."""
+    for source in (getattr(frame, "camera", None), frame):
+        try:
+            fx, fy, cx, cy = (float(k) for k in source.K)
+            if fx > 0 and fy > 0:
+                return fx, fy, cx, cy
+        except (AttributeError, TypeError, ValueError):
+            continue
+    h, w = np.shape(frame.object_ids)
+    return 0.5 * w, 0.5 * w, 0.5 * w, 0.5 * h
+
+
+def _ray_angles(a: np.ndarray, b: np.ndarray, intrinsics: tuple[float, float, float, float]) -> np.ndarray:
+    """Angles (rad) between the camera rays through pixel points ``a`` and ``b`` (N, 2) (x, y px)."""
+    fx, fy, cx, cy = intrinsics
+
+    def rays(p):
+        r = np.column_stack([(p[:, 0] - cx) / fx, (p[:, 1] - cy) / fy, np.ones(len(p))])
+        return r / np.linalg.norm(r, axis=1, keepdims=True)
+
+    return np.arccos(np.clip(np.sum(rays(a) * rays(b), axis=1), -1.0, 1.0))
+
+
+def angular_extent(mask: np.ndarray, intrinsics: tuple[float, float, float, float]) -> float:
+    """The largest angular extent (rad) of the pixels ``mask`` (H, W) bool along a pixel
+    column or row: for every column the angle between the camera rays through the top
+    edge of its topmost and the bottom edge of its bottommost pixel, likewise for every
+    row from left to right, the largest of them.  Rays, not pixel counts: the same object
+    spans more pixels off the optical axis (a pinhole view stretches it by up to
+    1/cos^2 of the angle); per column and row, not over the bounding box, whose corners a
+    gate seen off-axis (a trapezoid) does not fill."""
+    cols = np.flatnonzero(mask.any(axis=0))
+    rows = np.flatnonzero(mask.any(axis=1))
+    if not cols.size:
+        return 0.0
+    m = mask[:, cols]
+    top = np.argmax(m, axis=0).astype(float)
+    bottom = (mask.shape[0] - np.argmax(m[::-1], axis=0)).astype(float)
+    x = cols + 0.5
+    vertical = _ray_angles(np.column_stack([x, top]), np.column_stack([x, bottom]), intrinsics)
+    m = mask[rows]
+    left = np.argmax(m, axis=1).astype(float)
+    right = (mask.shape[1] - np.argmax(m[:, ::-1], axis=1)).astype(float)
+    y = rows + 0.5
+    horizontal = _ray_angles(np.column_stack([left, y]), np.column_stack([right, y]), intrinsics)
+    return float(max(vertical.max(), horizontal.max()))
 
 
 class SyntheticPilot:
@@ -391,12 +452,17 @@ class SyntheticPilot:
 
     def _gate_near(self, frame) -> bool:
         """Whether the next gate looks nearer than speed x ``gate_passing_s``: its distance
-        judged from its larger apparent span (rows or columns, px) as fx x
-        ``typical_gate_size_m`` / span.  A gate seen obliquely or cut by the image edge
-        looks smaller, hence farther, so the judgement errs towards still aiming at it.
-        A click aimed at so near a gate lands as guidance after the reaction delay, when the
-        drone is at the gate, and pulls it sideways towards the frame; a person by then looks
-        on to the next gate.  The last gate is kept (nothing to look on to)."""
+        judged from its larger angular extent (:func:`angular_extent`, rad) as
+        ``typical_gate_size_m / (2 tan(extent / 2))``.  Angles, not pixels: a pinhole view
+        stretches what lies off its axis (a gate at the edge of a 90 deg view spans up to
+        twice the pixels it would in the middle), and a person judges distance from how big
+        a thing looks, not from where it sits in the frame -- by pixels, a gate seen at the
+        edge while the drone turns towards it was judged 2.5 m away at 4.6 m and dropped
+        1 s early.  A gate seen obliquely or cut by the image edge looks smaller, hence
+        farther, so the judgement errs towards still aiming at it.  A click aimed at so
+        near a gate lands as guidance after the reaction delay, when the drone is at the
+        gate, and pulls it sideways towards the frame; a person by then looks on to the next
+        gate.  The last gate is kept (nothing to look on to)."""
         c = self.config
         if c.gate_passing_s <= 0 or not self.speed or (self.n_gates is not None
                                                          and self.next_gate >= self.n_gates - 1):
@@ -404,9 +470,9 @@ class SyntheticPilot:
         mask = np.asarray(frame.object_ids) == GATE_ID_BASE + self.next_gate
         if mask.sum() < c.min_gate_pixels:
             return False
-        cols, rows = np.flatnonzero(mask.any(axis=0)), np.flatnonzero(mask.any(axis=1))
-        span = max(cols[-1] - cols[0] + 1, rows[-1] - rows[0] + 1)
-        return self._fx(frame) * c.typical_gate_size_m / span < self.speed * c.gate_passing_s
+        extent = angular_extent(mask, _intrinsics(frame))
+        distance = c.typical_gate_size_m / (2.0 * math.tan(0.5 * min(extent, 3.0)))
+        return distance < self.speed * c.gate_passing_s
 
     def _perceive_motion(self, frame) -> None:
         """The speed a person watching the frames perceives: camera travel between the last
