@@ -955,7 +955,7 @@ def _detour_start(problem: _Problem, field, config: ReplanConfig, box: float,
     if side_hint is not None:
         toward = side_hint - centre
         directions.sort(key=lambda u: -float(u @ toward))
-    steps = np.arange(0.25, box + 1e-9, 0.25)
+    steps = np.arange(0.25, box + 1e-9, 0.25) if box >= 0.25 else np.array([box])   # m, offsets tried
     probe = pos[hit]
     best = None
     for u in directions:

@@ -378,3 +378,14 @@ def test_a_shifted_course_that_does_not_clear_is_replanned_unshifted(course, pol
     res = replan(ref, ref, edf, t_now, "htp", guidance)
     assert res.ok and res.attempts >= 2, res.message
     assert clearance(res.trajectory, edf, ref.t0, ref.t_end) >= EPS
+
+
+@pytest.mark.parametrize("box", [0.1, 0.2])
+def test_a_feasible_box_narrower_than_a_detour_step_still_replans(course, box):
+    """The detour start tries offsets in 0.25 m steps; a smaller box tries the box itself
+    (it used to fail with an empty reshape)."""
+    sc, ref, edf, pole, t_pole = course
+    res = replan(ref, ref, edf, t_pole - 2.0, "non_hg", None, ReplanConfig(box=box, max_retries=0))
+    assert res.status in (ReplanStatus.OK, ReplanStatus.INFEASIBLE), res.message
+    moved = np.abs(res.trajectory.ctrl - ref.ctrl).max() if res.trajectory is not None else 0.0
+    assert moved <= box + 1e-6   # never beyond the feasible domain
