@@ -200,7 +200,8 @@ def fly_processes(args) -> dict | None:
             exclude = tuple(args.record_exclude if args.record_exclude is not None else ["sim/fpv", "sim/depth"])
             writer = SessionWriter(args.record, {"ns": ns, "scenario": scenario.name, "mode": args.mode,
                                                  "pilot": args.pilot, "seed": str(args.seed),
-                                                 "total_time_s": str(scenario.total_time_s)})
+                                                 "total_time_s": str(scenario.total_time_s),
+                                                 "excluded": ",".join(exclude)})
             Recorder(bus, writer, exclude)
         for name in ("mapper", "planner", "operator", "sim"):
             group.start(by_name[name])

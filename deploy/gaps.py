@@ -165,8 +165,11 @@ def audit_session(path, with_publishers: bool = True) -> dict[str, StreamGaps]:
             except msgs.DecodeError:
                 pass
     result = audit(samples)
+    excluded = excluded_suffixes(path)
     if with_publishers:
         for stream, n in published_counts(metrics).items():
+            if stream.endswith(excluded) and excluded:
+                continue   # left out of the recording on purpose (--exclude): not lost
             if stream in result:
                 result[stream] = replace(result[stream], published=n)
             else:
@@ -174,7 +177,15 @@ def audit_session(path, with_publishers: bool = True) -> dict[str, StreamGaps]:
     return result
 
 
-def table(gaps: dict[str, StreamGaps]) -> str:
+def excluded_suffixes(path) -> tuple[str, ...]:
+    """The key suffixes the recorder was told to leave out (its ``excluded`` metadata:
+    comma-separated; older sessions have none)."""
+    from common.recording import read_metadata
+
+    return tuple(s for s in read_metadata(path).get("excluded", "").split(",") if s)
+
+
+def table(gaps: dict[str, StreamGaps], excluded: tuple[str, ...] = ()) -> str:
     """The audit as a text table: per stream, received, published (publishers' count),
     lost (published - received), seq holes, duplicates, reordered, restarts, hole ranges."""
     rows = [f"{'stream':22s} {'received':>8s} {'published':>9s} {'lost':>5s} {'holes':>6s} {'dup':>4s} "
@@ -187,6 +198,8 @@ def table(gaps: dict[str, StreamGaps]) -> str:
                     f"{g.reordered:5d} {g.restarts:8d}  {ranges}")
     lost_total = sum(g.lost if g.lost is not None else g.missing for g in gaps.values())
     rows.append(f"total lost: {lost_total} (by the publishers' counts where known, else by seq holes)")
+    if excluded:
+        rows.append(f"not recorded on purpose (--exclude): {', '.join(excluded)}")
     return "\n".join(rows)
 
 
@@ -202,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def run(args) -> int:
     gaps = audit_session(args.session)
-    print(table(gaps))
+    print(table(gaps, excluded_suffixes(args.session)))
     return 0 if all(g.lossless for g in gaps.values()) else 1
 
 

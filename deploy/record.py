@@ -59,7 +59,7 @@ class Recorder:
 
 def run(args) -> int:
     tc = transport_config_from_args(args)
-    meta = {"ns": tc.ns, "started_ns": str(time.time_ns())}
+    meta = {"ns": tc.ns, "started_ns": str(time.time_ns()), "excluded": ",".join(args.exclude)}
     for item in args.meta:
         k, _, v = item.partition("=")
         meta[k] = v

@@ -96,3 +96,26 @@ def test_publishers_counts_tell_losses_from_sender_numbering(tmp_path):
     assert click.missing == 3 and click.lost == 0 and click.lossless
     assert tile.published == 20 and tile.lost == 1 and not tile.lossless
     assert result["metrics/operator"].published is None
+
+
+def test_streams_left_out_on_purpose_are_not_counted_as_lost(tmp_path):
+    """A recorder told to --exclude sim/fpv still sees the sim's published count for it in
+    the metrics; the audit must not call those frames lost (and the table says why)."""
+    from common.recording import SessionWriter
+
+    def session(path, meta):
+        with SessionWriter(path, meta) as w:
+            for s in range(10):
+                w.write("htp/g2/sim/state", _payload(s), log_time_ns=10 + s)
+            w.write("htp/g2/metrics/sim", m.encode(m.Metrics(t=1.0, seq=0, service="sim",
+                    counters={"published/sim/state": 10, "published/sim/fpv": 15})), log_time_ns=100)
+
+    session(tmp_path / "excluded.mcap", {"ns": "g2", "excluded": "sim/fpv,sim/depth"})
+    result = gaps.audit_session(tmp_path / "excluded.mcap")
+    assert set(result) == {"sim/state", "metrics/sim"} and all(g.lossless for g in result.values())
+    text = gaps.table(result, gaps.excluded_suffixes(tmp_path / "excluded.mcap"))
+    assert "total lost: 0" in text and "sim/fpv" in text.splitlines()[-1]
+
+    session(tmp_path / "old.mcap", {"ns": "g2"})   # no record of an exclusion: the frames are lost
+    old = gaps.audit_session(tmp_path / "old.mcap")
+    assert old["sim/fpv"].lost == 15 and not old["sim/fpv"].lossless
