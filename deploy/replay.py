@@ -92,6 +92,12 @@ class Comparison:
     def same_status(self) -> bool:
         return self.recorded_status == self.replayed_status
 
+    @property
+    def compared(self) -> bool:
+        """False for a request the recorded planner answered ``busy``: that says it was
+        occupied (another replan, a brake), not what it would plan -- nothing to compare."""
+        return self.recorded_status != "busy"
+
 
 def trajectory_deviation(a, b, samples: int = 400) -> float:
     """Largest distance (m) between two trajectories over their common time span."""
@@ -143,10 +149,17 @@ def offline_comparisons(path: Path, core_factory) -> list[Comparison]:
             recorded = replies.get(msg.seq)
             if recorded is None:
                 continue
+            if recorded.status.value == "busy":
+                out.append(Comparison(msg.seq, None if state is None else state.t, "busy", "-", None, None, None,
+                                      recorded.opt_ms, 0.0))
+                continue
             if state is not None:
                 core.set_state(state.t, state.p, state.v)
             if traj is not None:
-                core.set_trajectory(traj)
+                if core.shares_reference_grid(traj):
+                    core.set_trajectory(traj)
+                else:   # the planner re-timed (a resume after a brake): its reference moved too
+                    core.adopt_retimed(traj)
             # the recorded start time makes the re-run independent of this machine's timing
             t_request = recorded.t_start if recorded.t_start is not None else msg.t
             result = core.handle_replan(msg.mode.value, msg.guidance, t_request)
@@ -186,17 +199,20 @@ def run_offline(args, meta: dict) -> int:
         return offline_core(scenario, args.mode or meta.get("mode", "htp"))
 
     rows = offline_comparisons(args.path, factory)
-    bad = [r for r in rows if not r.same_status or (r.max_deviation_m is not None and r.max_deviation_m > args.tolerance)]
+    bad = [r for r in rows if r.compared and (not r.same_status or (r.max_deviation_m is not None
+                                                                      and r.max_deviation_m > args.tolerance))]
+    compared = sum(r.compared for r in rows)
     print(f"{'seq':>4} {'t':>7} {'recorded':>10} {'replayed':>10} {'dev m':>8} {'rec ms':>8} {'new ms':>8}")
     for r in rows:
         dev = "-" if r.max_deviation_m is None else f"{r.max_deviation_m:.3f}"
         t = "-" if r.t is None else f"{r.t:.2f}"
         print(f"{r.seq:>4} {t:>7} {r.recorded_status:>10} {r.replayed_status:>10} {dev:>8} "
               f"{r.recorded_opt_ms:>8.1f} {r.replayed_opt_ms:>8.1f}")
-    print(f"{len(rows)} requests re-run, {len(rows) - len(bad)} agree, {len(bad)} differ "
-          f"(tolerance {args.tolerance} m)")
+    print(f"{compared} requests re-run, {compared - len(bad)} agree, {len(bad)} differ "
+          f"(tolerance {args.tolerance} m); {len(rows) - compared} recorded 'busy' not compared")
     args.report.parent.mkdir(parents=True, exist_ok=True)
-    args.report.write_text(json.dumps({"session": str(args.path), "requests": len(rows), "differ": len(bad),
+    args.report.write_text(json.dumps({"session": str(args.path), "requests": compared, "differ": len(bad),
+                                       "busy_not_compared": len(rows) - compared,
                                        "tolerance_m": args.tolerance,
                                        "rows": [r.__dict__ for r in rows]}, indent=1, default=str) + "\n")
-    return 0 if not bad and rows else (1 if bad else 2)
+    return 0 if not bad and compared else (1 if bad else 2)

@@ -227,11 +227,30 @@ class PlannerCore:
 
     def set_trajectory(self, trajectory: UniformBSpline) -> None:
         """Replace the current trajectory (same knot grid as the reference), e.g. a replay."""
-        if not (isinstance(trajectory, UniformBSpline) and trajectory.degree == self.reference.degree
-                and math.isclose(trajectory.dt, self.reference.dt) and trajectory.n_ctrl == self.reference.n_ctrl
-                and math.isclose(trajectory.t0, self.reference.t0)):
-            raise ValueError("set_trajectory: the trajectory must share the reference's knots and size")
+        if not self.shares_reference_grid(trajectory):
+            raise ValueError("set_trajectory: the trajectory must share the reference's knots and size "
+                             "(a re-timed one: adopt_retimed)")
         with self._data_lock:
+            self._trajectory = trajectory
+            self._version += 1
+
+    def shares_reference_grid(self, trajectory: UniformBSpline) -> bool:
+        """Whether ``trajectory`` lies on the reference's knot grid (what :meth:`set_trajectory` takes)."""
+        ref = self.reference
+        return (isinstance(trajectory, UniformBSpline) and trajectory.degree == ref.degree
+                and math.isclose(trajectory.dt, ref.dt) and trajectory.n_ctrl == ref.n_ctrl
+                and math.isclose(trajectory.t0, ref.t0))
+
+    def adopt_retimed(self, trajectory: UniformBSpline) -> None:
+        """Take a trajectory on another knot grid as both the reference and the current
+        trajectory, as :meth:`retime` and the resume after a brake leave them (a replay
+        rebuilding a planner from a recording cannot see the shifted reference; the flown
+        trajectory is its best stand-in).  Raises ValueError for another degree or spacing."""
+        if not (isinstance(trajectory, UniformBSpline) and trajectory.degree == self.reference.degree
+                and math.isclose(trajectory.dt, self.reference.dt)):
+            raise ValueError("adopt_retimed: need a B-spline of the reference's degree and knot spacing")
+        with self._data_lock:
+            self.reference = trajectory
             self._trajectory = trajectory
             self._version += 1
 

@@ -42,8 +42,10 @@ def test_offline_rerun_is_deterministic_and_reproduces_the_recording():
     assert first and len(first) == len(second)
     assert [r.replayed_status for r in first] == [r.replayed_status for r in second]
     assert [r.replayed_segment for r in first] == [r.replayed_segment for r in second]
-    same = [r for r in first if r.same_status]
-    assert len(same) >= 0.75 * len(first)
+    compared = [r for r in first if r.compared]
+    assert compared and all(r.replayed_status == "-" for r in first if not r.compared)
+    same = [r for r in compared if r.same_status]
+    assert len(same) >= 0.75 * len(compared)
     # The planner is tuned while sessions stay: a loose bound catches a broken rebuild of the
     # inputs (wrong start time, map, trajectory: metres), not a retuned optimizer (centimetres).
     devs = [r.max_deviation_m for r in same if r.max_deviation_m is not None]
