@@ -219,3 +219,24 @@ def test_retime_a_moving_vehicle_keeps_its_velocity_at_the_start(scenario):
     assert np.linalg.norm(traj(t_now, 1) - v) < 0.1
     x = np.linspace(t_now, traj.t_end, 6000)
     assert np.linalg.norm(traj(x, 2), axis=1).max() <= core.config.replan.max_accel
+
+
+def test_a_replay_adopts_a_re_timed_trajectory_as_reference_and_trajectory(scenario):
+    """A recording holds the flown trajectory after a re-time, not the planner's shifted
+    reference: set_trajectory refuses it, adopt_retimed takes it as both."""
+    flown = PlannerCore(scenario)
+    ref0 = flown.reference
+    t_mid = 0.5 * (ref0.t0 + ref0.t_end)
+    assert flown.retime(t_mid + 4.0, ref0(t_mid), np.zeros(3))
+    retimed = flown.trajectory
+    core = PlannerCore(scenario)
+    assert not core.shares_reference_grid(retimed)
+    with pytest.raises(ValueError, match="adopt_retimed"):
+        core.set_trajectory(retimed)
+    core.adopt_retimed(retimed)
+    assert core.reference is retimed and core.trajectory is retimed and core.version == 1
+    core.set_trajectory(retimed)          # on the adopted grid now
+    from common.bspline import UniformBSpline
+
+    with pytest.raises(ValueError):
+        core.adopt_retimed(UniformBSpline(retimed.t0, 2 * retimed.dt, retimed.ctrl))
