@@ -85,6 +85,11 @@ class Limits:
 
 DEFAULT_LIMITS = Limits()
 
+# m: the slack the services give their scenario's world box when decoding (vehicle
+# positions, depth points, trajectory control points).  The planner holds its own output
+# to it before publishing: a trajectory the sim would drop must never become current.
+WORLD_MARGIN_M = 10.0
+
 # --------------------------------------------------------------------------------------
 # Field readers: each takes the map, the key and the message name for the error text.
 # --------------------------------------------------------------------------------------

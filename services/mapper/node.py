@@ -83,7 +83,7 @@ def run(args, shutdown: Shutdown | None = None) -> int:
         from common.scenario import load_scenario
 
         size = load_scenario(args.scenario).world_size
-        limits = msgs.Limits.for_world(size, margin=10.0)
+        limits = msgs.Limits.for_world(size, margin=msgs.WORLD_MARGIN_M)
         base = replace(base, world_min=(0.0, 0.0, 0.0), world_max=tuple(float(x) for x in size))
     # Wall-clock version base: a restarted mapper's tiles supersede those a running planner holds.
     core = MapperCore(config_from_args(args, base), version_base=time.time_ns() // 1000)

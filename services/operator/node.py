@@ -253,7 +253,7 @@ def run(args, shutdown: Shutdown | None = None) -> int:
         from common.scenario import load_scenario
 
         scenario = load_scenario(args.scenario)
-        limits = msgs.Limits.for_world(scenario.world_size, margin=10.0)
+        limits = msgs.Limits.for_world(scenario.world_size, margin=msgs.WORLD_MARGIN_M)
     n_gates = None if scenario is None else len(scenario.gates)
     # The synthetic pilot thinks in its own process (see PilotProcess); replay is cheap.
     pilot = (PilotProcess(args.pilot, args.seed, n_gates) if args.pilot == "synthetic" and args.pilot_process

@@ -60,6 +60,7 @@ each resume there ramps up 1.5x slower.
 """
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -68,10 +69,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.bspline import UniformBSpline, collocation_matrix
+from common.messages import WORLD_MARGIN_M
 from common.reference import build_reference
 from common.scenario import Scenario
 from services.planner.config import PlannerConfig
 from services.planner.optimizer import Mode, ReplanResult, ReplanStatus, field_bias, replan
+
+log = logging.getLogger("htp.planner")
+
+# A brake switching after this fraction of its knot segment keeps the segment's first
+# control point (see brake_trajectory).  Measured on random stops: from 0.4 on a few fits
+# still left the world box; at 0.2 the fit overshot the deceleration enough to make a
+# test's nominal stop late; 0.3 does neither.
+BRAKE_FREE_PHASE = 0.3
 
 EMPTY_COSTS = {"hg": 0.0, "col": 0.0, "ref": 0.0, "smooth": 0.0, "fea": 0.0, "total": 0.0}
 
@@ -147,6 +157,20 @@ class ReplanOutcome:
     def applies(self) -> bool:
         """Whether ``trajectory`` is the new current trajectory (ok, or a fallback)."""
         return self.trajectory is not None
+
+
+def unflyable(traj: UniformBSpline, scenario: Scenario) -> str | None:
+    """Why ``traj`` must not become the current trajectory, or None: a control point
+    farther than ``WORLD_MARGIN_M`` m outside the world box (the sim drops such a message;
+    a planner that kept it as current would plan on from a trajectory nobody flies).  A
+    UniformBSpline is finite by construction."""
+    ctrl = np.asarray(traj.ctrl, dtype=float)
+    out = ~scenario.contains(ctrl, margin=WORLD_MARGIN_M)
+    if np.any(out):
+        first = np.round(ctrl[np.flatnonzero(out)[0]], 3).tolist()
+        return (f"{int(np.sum(out))} control point(s) more than {WORLD_MARGIN_M:g} m outside the world box, "
+                f"e.g. {first}")
+    return None
 
 
 def _has_map(edf) -> bool:
@@ -301,6 +325,9 @@ class PlannerCore:
             return False
         with self._lock:
             traj, _, _ = self._ramp_from(float(t), p, v, hold_s)
+            if bad := unflyable(traj, self.scenario):
+                log.warning("re-timing at t=%.2f s discarded: %s", float(t), bad)
+                return False
             with self._data_lock:
                 self.reference = traj
                 self._trajectory = traj
@@ -395,11 +422,19 @@ class PlannerCore:
         self._n_opt += 1
         # running mean of the optimization time, s (sets the start-time margin)
         self._mean_opt_s += (result.opt_ms / 1e3 - self._mean_opt_s) / min(self._n_opt, 20)
-        applies = result.applies
+        applies, status, discarded = result.applies, result.status, ""
+        bad = unflyable(result.trajectory, self.scenario) if applies else None
+        if bad:
+            log.warning("%s replan at t=%.2f s: result discarded, %s", trigger, t_start, bad)
+            applies, status, discarded = False, ReplanStatus.INFEASIBLE, f"; result discarded: {bad}"
+        fallback = result.fallback.value if applies else "none"
         if (trigger == "obstacle" and self.config.brake and self._brake is None
-                and result.status is ReplanStatus.INFEASIBLE):
+                and status is ReplanStatus.INFEASIBLE):
             left = result.trajectory if applies else traj      # what the vehicle would fly on
             brake = self._plan_brake(left, edf, t_entry, w_entry)
+            if isinstance(brake, tuple) and (bad := unflyable(brake[0], self.scenario)):
+                log.warning("brake at t=%.2f s discarded: %s", t_start, bad)
+                brake = f"the braking trajectory is unflyable ({bad})"
             if isinstance(brake, tuple):
                 spline, info, segment = brake
                 with self._data_lock:
@@ -408,26 +443,26 @@ class PlannerCore:
                     self._brake = info
                     self._braked_from = left
                 self.brakes += 1
-                message = (f"{result.message}; brake: {'late, ' if info.late else ''}stop {info.stop_m:.2f} m "
+                message = (f"{result.message}{discarded}; brake: {'late, ' if info.late else ''}stop {info.stop_m:.2f} m "
                            f"ahead at {info.decel:.1f} m/s^2 (peak {info.peak_accel:.1f}) from {info.v0:.2f} m/s, "
                            f"contact {info.contact_m:.2f} m ahead, clearance at the stop {info.clearance:.3f} m")
                 out = ReplanOutcome(result.status, spline, segment, result.iterations, result.evaluations,
                                     (time.perf_counter() - w_entry) * 1e3, dict(result.costs), info.t_switch,
                                     self._version, mode, "brake", message, result,
-                                    fallback=result.fallback.value, brake=info)
+                                    fallback=fallback, brake=info)
                 self.history.append(out)
                 return out
-            result_message = f"{result.message}; no brake: {brake}"
+            result_message = f"{result.message}{discarded}; no brake: {brake}"
         else:
-            result_message = result.message
+            result_message = result.message + discarded
         if applies:
             with self._data_lock:
                 self._trajectory = result.trajectory
                 self._version += 1
-        out = ReplanOutcome(result.status, result.trajectory if applies else None, result.segment,
+        out = ReplanOutcome(status, result.trajectory if applies else None, result.segment,
                             result.iterations, result.evaluations, result.opt_ms, dict(result.costs),
                             result.t_start, self._version, mode, trigger, result_message, result,
-                            fallback=result.fallback.value)
+                            fallback=fallback)
         self.history.append(out)
         return out
 
@@ -522,6 +557,9 @@ class PlannerCore:
             # onto the path it braked on (with the detour the last replans found), from the stop
             ramp, shifted, t_up = self._ramp_from(float(state.t), state.p, state.v, cfg.resume_hold_s,
                                                   self._braked_from, brake.sigma_stop, scale)
+            if bad := unflyable(ramp, self.scenario):
+                log.warning("resume at t=%.2f s: ramp discarded (%s); holding", float(state.t), bad)
+                return None
             with self._data_lock:
                 saved = (self.reference, self._trajectory, self._version, len(self.history))
                 self.reference = shifted
@@ -760,23 +798,37 @@ def brake_trajectory(traj: UniformBSpline, t_switch: float, decel: float, onset_
     t_stop = t_switch + float(x_rel[-1])
     p_stop = traj(sigma_stop)
     k = int(traj.segment_of(t_switch))
-    i_fix = min(n, int(math.ceil((t_stop - traj.t0) / dt)) + 2)     # ctrl[i_fix:] = the stop point
+    # ctrl[i_fix:] = the stop point; never one acting at the switch (a short stop forced
+    # them there, and the C3 match then drove the others off by kilometres)
+    # the first free point: the switch segment's first one only while it still acts there
+    # (late in the segment its basis is ~ (1 - u)^5, and left free the fit sent it
+    # kilometres away: measured on 2000 random stops of the short course, 21 % of the
+    # brakes left the world box and bent the trajectory before the switch -- the part the
+    # vehicle flies between receiving the brake and the switch -- by up to metres)
+    first = k if (t_switch - traj.t0) / dt - k < BRAKE_FREE_PHASE else k + 1
+    # ctrl[i_fix:] = the stop point, none acting at the switch but the last one while it
+    # barely does (a short stop pinned them there and the C3 match drove the free ones off)
+    i_fix = min(n, max(int(math.ceil((t_stop - traj.t0) / dt)) + 2, first + d))
     ctrl = traj.ctrl.copy()
     ctrl[i_fix:] = p_stop
     t_hi = min(traj.t_end, traj.t0 + i_fix * dt)
     x = np.linspace(t_switch, t_hi, max(8, int(math.ceil((t_hi - t_switch) / dt * samples_per_segment)) + 1))
     sigma = np.minimum(t_switch + np.interp(x - t_switch, x_rel, sigma_rel), sigma_stop)
     target = traj(sigma)
-    free = slice(k, i_fix)
+    # solved for the change of the free points, with a small ridge on it (weakly acting
+    # points stay where they were)
+    free = slice(first, i_fix)
     a = traj.basis_rows(x)
-    rhs = target - a[:, i_fix:] @ ctrl[i_fix:]
     e = np.vstack([traj.basis_rows([t_switch], nu) for nu in range(4)])     # (4, n)
-    f = np.stack([traj(t_switch, nu) for nu in range(4)]) - e[:, i_fix:] @ ctrl[i_fix:]
+    r = target - a @ ctrl                                                   # what the change must fit
+    g = np.stack([traj(t_switch, nu) for nu in range(4)]) - e @ ctrl        # C3 at the switch
     af, ef = a[:, free], e[:, free]
     nf = af.shape[1]
-    kkt = np.block([[af.T @ af + 1e-9 * np.eye(nf), ef.T], [ef, np.zeros((4, 4))]])
-    sol, *_ = np.linalg.lstsq(kkt, np.vstack([af.T @ rhs, f]), rcond=None)
-    ctrl[free] = sol[:nf]
+    ata = af.T @ af
+    ridge = 1e-6 * float(np.max(np.diag(ata)))
+    kkt = np.block([[ata + ridge * np.eye(nf), ef.T], [ef, np.zeros((4, 4))]])
+    sol, *_ = np.linalg.lstsq(kkt, np.vstack([af.T @ r, g]), rcond=None)
+    ctrl[free] += sol[:nf]
     return UniformBSpline(traj.t0, dt, ctrl, d), t_stop, sigma_stop
 
 
@@ -793,5 +845,7 @@ def _fit_brake(traj: UniformBSpline, t_switch: float, decel: float, allowed: flo
         peak = float(np.max(np.linalg.norm(spline(x, 2), axis=1)))
         if peak <= 1.02 * allowed:
             break
-        decel *= allowed / peak
+        # floored: a fit gone wrong must not shrink the deceleration (and grow the stop's
+        # sample count, t_stop / 1 ms) without bound
+        decel = max(decel * allowed / peak, 0.25 * allowed)
     return spline, t_stop, sigma_stop, peak, decel

@@ -162,7 +162,7 @@ def run(args, shutdown: Shutdown | None = None) -> int:
     tc = transport_config_from_args(args)
     tune_for_latency()
     shutdown = shutdown or Shutdown()
-    limits = msgs.Limits.for_world(scenario.world_size, margin=10.0)
+    limits = msgs.Limits.for_world(scenario.world_size, margin=msgs.WORLD_MARGIN_M)
     with Bus.open(tc, "sim", limits=limits) as bus:
         metrics = MetricsReporter(bus)
         pub_state = bus.publisher(msgs.State, reliable_block=True, express=True)

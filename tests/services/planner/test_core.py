@@ -240,3 +240,41 @@ def test_a_replay_adopts_a_re_timed_trajectory_as_reference_and_trajectory(scena
 
     with pytest.raises(ValueError):
         core.adopt_retimed(UniformBSpline(retimed.t0, 2 * retimed.dt, retimed.ctrl))
+
+
+def test_unflyable_names_control_points_far_outside_the_world(scenario):
+    from services.planner.core import unflyable
+
+    ref = PlannerCore(scenario).reference
+    assert unflyable(ref, scenario) is None
+    far = ref.ctrl.copy()
+    far[7] = [-209.9, 84.4, 2.0]
+    assert "1 control point(s) more than 10 m outside the world box" in unflyable(ref.replace_ctrl(0, far), scenario)
+    near = ref.ctrl.copy()
+    near[7] = [-9.0, 2.0, 2.0]    # outside the box, within the margin: flyable
+    assert unflyable(ref.replace_ctrl(0, near), scenario) is None
+
+
+def test_a_replan_result_outside_the_world_is_discarded_and_the_trajectory_stays(scenario, pole_edf,
+                                                                                 time_nearest, monkeypatch):
+    import dataclasses
+
+    import services.planner.core as core_mod
+
+    real = core_mod.replan
+
+    def diverged(*args, **kwargs):   # an optimizer result the sim would drop (seen once in a flight)
+        res = real(*args, **kwargs)
+        ctrl = res.trajectory.ctrl.copy()
+        ctrl[res.segment[0] + 1] += [-200.0, 80.0, 0.0]
+        return dataclasses.replace(res, trajectory=res.trajectory.replace_ctrl(0, ctrl))
+
+    monkeypatch.setattr(core_mod, "replan", diverged)
+    core = PlannerCore(scenario)
+    core.set_edf(pole_edf)
+    put_vehicle_at(core, time_nearest(core.reference, scenario.obstacles[0].center) - 2.0)
+    before = core.trajectory
+    out = core.handle_replan("htp", core.reference(core.state.t + 1.5))
+    assert out.status is ReplanStatus.INFEASIBLE and out.trajectory is None and out.fallback == "none"
+    assert "result discarded" in out.message and "outside the world box" in out.message
+    assert core.trajectory is before and core.version == 0

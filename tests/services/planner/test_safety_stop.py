@@ -117,6 +117,29 @@ def test_a_blocked_pole_brakes_to_a_stop_before_it(blocked_flight):
     assert pole_clearance(pole, info.p_stop[None]).min() >= RADIUS
 
 
+@pytest.mark.parametrize("name", ["short_course_changed", "soccer_field_changed"])
+def test_brakes_anywhere_in_a_segment_stay_in_the_world_and_leave_the_past_alone(name):
+    # Regression: a switch late in its knot segment (or a stop shorter than a few knots)
+    # once sent a control point kilometres off; the sim dropped the message while the
+    # planner flew on with it, and the trajectory before the switch was bent.
+    from services.planner.core import _fit_brake, unflyable
+
+    sc = load_scenario(name)
+    ref = PlannerCore(sc).reference
+    rng = np.random.default_rng(7)
+    limit = 10.0
+    for _ in range(120):
+        t_switch = float(rng.uniform(ref.t0 + 1.0, ref.t_end - 1.0))
+        decel = limit * float(rng.choice([0.9, 1.3]))
+        brake, t_stop, sigma_stop, _, _ = _fit_brake(ref, t_switch, decel, decel, 0.15)
+        assert unflyable(brake, sc) is None, (t_switch, decel)
+        before = np.linspace(t_switch - 0.06, t_switch, 20)    # flown between receipt and switch
+        assert np.linalg.norm(brake(before) - ref(before), axis=1).max() < 5e-3, (t_switch, decel)
+        for nu in range(4):
+            np.testing.assert_allclose(brake(t_switch, nu), ref(t_switch, nu), atol=1e-6 * 10 ** nu)
+        hold = min(brake.t_end, t_stop + 0.5)
+        assert np.linalg.norm(brake(hold) - ref(sigma_stop)) < 0.02, (t_switch, decel)
+
 def test_requests_while_braking_are_busy(course, time_nearest):
     sc, pole, edf = course
     core = PlannerCore(sc, no_detour_config())
