@@ -1,4 +1,4 @@
-"""``htp bench planner|sim|mapper|paper|latency|console ...``: benchmark commands, each a table on stdout.
+"""``htp bench planner|brake|sim|mapper|paper|latency|console ...``: benchmark commands, each a table on stdout.
 
 Each subcommand's module provides ``add_arguments(parser)`` and ``run(args) -> int`` and is
 imported only when chosen (a benchmark's heavy imports never slow the others down).
@@ -10,6 +10,7 @@ import importlib
 
 BENCHES: dict[str, tuple[str, str]] = {
     "planner": ("services.planner.bench", "replan suite on the changed soccer field, HTP vs Non-HG"),
+    "brake": ("services.planner.bench_brake", "the safety stop's spline fit over random switch times"),
     "sim": ("services.sim.bench", "simulator step and sensor rates"),
     "mapper": ("services.mapper.bench", "depth integration and EDF tile rates"),
     "paper": ("deploy.bench_paper", "the paper's experiment: success rates and optimization times vs speed"),

@@ -1,0 +1,75 @@
+"""``htp bench brake``: the safety stop's spline fit over random switch times, one row per course.
+
+A brake (``services.planner.core._fit_brake``) replaces the trajectory from a switch time
+on; the vehicle flies the new one from the moment it arrives, a few tens of ms before
+the switch.  Per course and sample: switch time uniform over the mission (1 s margins),
+deceleration 0.9 or 1.3 x the acceleration limit (nominal and emergency stop), onset
+0.15 s.  Columns:
+
+- ``left box %``: fits with a control point farther than ``WORLD_MARGIN_M`` outside the
+  world box (the sim drops such a trajectory);
+- ``before p50/p99/max mm``: distance between the brake and the old trajectory over the
+  60 ms before the switch (what the vehicle flies between receipt and switch);
+- ``C3 err``: largest mismatch of position..jerk at the switch;
+- ``hold mm p99``: distance from the stop point 0.5 s after the planned stop;
+- ``peak/allowed``: largest fitted acceleration over the allowed one;
+- ``fit ms``: median wall time of one ``_fit_brake``.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from common.messages import WORLD_MARGIN_M
+from common.scenario import load_scenario
+from services.planner.core import PlannerCore, _fit_brake
+
+COURSES = ("short_course_changed:10", "soccer_field_changed:25", "soccer_field_changed:40")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--samples", type=int, default=600, help="brakes per course (default 600)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--courses", nargs="+", default=list(COURSES), metavar="NAME:T",
+                        help="scenario name and total time s (default: %(default)s)")
+
+
+def measure(name: str, total_time: float, samples: int, seed: int) -> dict:
+    """The figures of one course (see the module docstring)."""
+    sc = load_scenario(name)
+    core = PlannerCore(sc, total_time_s=total_time)
+    ref, limit = core.reference, core.config.replan.max_accel
+    rng = np.random.default_rng(seed)
+    left, before, c3, hold, peak_ratio, wall = [], [], [], [], [], []
+    for _ in range(samples):
+        t_switch = float(rng.uniform(ref.t0 + 1.0, ref.t_end - 1.0))
+        decel = limit * float(rng.choice([0.9, 1.3]))
+        w0 = time.perf_counter()
+        brake, t_stop, sigma_stop, peak, _ = _fit_brake(ref, t_switch, decel, decel, 0.15)
+        wall.append(time.perf_counter() - w0)
+        left.append(not np.all(sc.contains(brake.ctrl, margin=WORLD_MARGIN_M)))
+        x = np.linspace(t_switch - 0.06, t_switch, 30)
+        before.append(float(np.max(np.linalg.norm(brake(x) - ref(x), axis=1))))
+        c3.append(max(float(np.linalg.norm(brake(t_switch, nu) - ref(t_switch, nu))) for nu in range(4)))
+        hold.append(float(np.linalg.norm(brake(min(brake.t_end, t_stop + 0.5)) - ref(sigma_stop))))
+        peak_ratio.append(peak / decel)
+    b = np.array(before) * 1e3
+    return {"course": f"{name} T={total_time:g}", "dt": ref.dt, "left_pct": 100.0 * float(np.mean(left)),
+            "before": np.percentile(b, [50, 99, 100]), "c3": float(np.max(c3)),
+            "hold_p99": 1e3 * float(np.percentile(hold, 99)), "peak": float(np.max(peak_ratio)),
+            "fit_ms": 1e3 * float(np.median(wall))}
+
+
+def run(args) -> int:
+    print(f"brake fits: {args.samples} random switches per course, seed {args.seed}\n")
+    print("| course | dt s | left box % | before p50/p99/max mm | C3 err | hold mm p99 | peak/allowed | fit ms |")
+    print("|---|---|---|---|---|---|---|---|")
+    for spec in args.courses:
+        name, _, t = spec.partition(":")
+        r = measure(name, float(t) if t else None, args.samples, args.seed)
+        p50, p99, mx = r["before"]
+        print(f"| {r['course']} | {r['dt']:.3f} | {r['left_pct']:.1f} | {p50:.2f} / {p99:.2f} / {mx:.2f} | "
+              f"{r['c3']:.1e} | {r['hold_p99']:.1f} | {r['peak']:.3f} | {r['fit_ms']:.1f} |")
+    return 0

@@ -1,0 +1,24 @@
+"""``htp bench brake``: the table and its figures."""
+import argparse
+
+from services.planner import bench_brake
+
+
+def test_the_table_has_a_row_per_course_with_no_fit_leaving_the_world(capsys):
+    parser = argparse.ArgumentParser()
+    bench_brake.add_arguments(parser)
+    args = parser.parse_args(["--samples", "15", "--courses", "short_course_changed:10", "short_course:12"])
+    assert bench_brake.run(args) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| short")]
+    assert [r.split("|")[1].strip() for r in rows] == ["short_course_changed T=10", "short_course T=12"]
+    for row in rows:
+        cells = [c.strip() for c in row.split("|")[1:-1]]
+        assert float(cells[2]) == 0.0                      # left box %
+        assert float(cells[3].split("/")[2]) < 5.0         # max mm before the switch
+        assert float(cells[4]) < 1e-6                      # C3 at the switch
+
+
+def test_measure_is_reproducible_from_its_seed():
+    a = bench_brake.measure("short_course_changed", 10.0, 8, seed=3)
+    b = bench_brake.measure("short_course_changed", 10.0, 8, seed=3)
+    assert (a["before"] == b["before"]).all() and a["hold_p99"] == b["hold_p99"]
