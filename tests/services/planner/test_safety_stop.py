@@ -51,13 +51,19 @@ def no_detour_config() -> PlannerConfig:
     return replace(base, replan=replace(base.replan, box=0.25, max_retries=0))
 
 
-@pytest.fixture(scope="module")
-def blocked_flight(course, time_nearest):
+def blocked_core(course, time_nearest):
+    """A warmed-up planner on the course whose replans cannot get round the pole:
+    (core, pole, time the reference passes it s)."""
     sc, pole, edf = course
     core = PlannerCore(sc, no_detour_config())
     core.warm_up()
     core.set_edf(edf)
-    t_pole = time_nearest(core.reference, pole.center)
+    return core, pole, time_nearest(core.reference, pole.center)
+
+
+@pytest.fixture(scope="module")
+def blocked_flight(course, time_nearest):
+    core, pole, t_pole = blocked_core(course, time_nearest)
     times, flown, outcomes = fly(core, t_pole - 2.0, t_pole + 4.0)
     return core, pole, times, flown, outcomes
 
@@ -140,12 +146,9 @@ def test_brakes_anywhere_in_a_segment_stay_in_the_world_and_leave_the_past_alone
         hold = min(brake.t_end, t_stop + 0.5)
         assert np.linalg.norm(brake(hold) - ref(sigma_stop)) < 0.02, (t_switch, decel)
 
+
 def test_requests_while_braking_are_busy(course, time_nearest):
-    sc, pole, edf = course
-    core = PlannerCore(sc, no_detour_config())
-    core.warm_up()
-    core.set_edf(edf)
-    t_pole = time_nearest(core.reference, pole.center)
+    core, pole, t_pole = blocked_core(course, time_nearest)
     _, _, outcomes = fly(core, t_pole - 2.0, t_pole)
     assert core.braking is not None, [(o.trigger, o.message) for _, _, o in outcomes]
     out = core.handle_replan("htp", core.trajectory(t_pole) + [0.0, 1.0, 0.0])
