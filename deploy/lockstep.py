@@ -255,7 +255,7 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
         def planner_factory(s):
             return PlannerCore(s, pcfg)
     planner = _PlannerPort(planner_factory(sc), mapper, mode, config.guidance_ttl_s)
-    operator = OperatorCore(OperatorConfig(mode=mode))
+    operator = OperatorCore(OperatorConfig(mode=mode), sc.world_size)
     person, pilot_name = make_pilot(pilot if mode == "htp" else None, seed, len(sc.gates))
     if mode == "non_hg":
         pilot_name = "none"

@@ -25,6 +25,8 @@ class GuidanceConfig:
     max_depth: float = 20.0      # m, depth cap (keeps the point inside the local horizon)
     from_current_position: bool = True  # cut the frame's ray speed x t_pred from where the camera is
     #                              when the click lands (see guidance.py), not from the old frame's pose
+    world_inset: float = 0.3     # m, a guidance point stays this far inside the world box (when the
+    #                              operator knows it): a click on the floor ahead is cut above it
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.t_pred) and self.t_pred > 0):
@@ -33,6 +35,8 @@ class GuidanceConfig:
             raise ValueError(f"min_depth must be >= 0 m, got {self.min_depth!r}")
         if not (math.isfinite(self.max_depth) and self.max_depth >= self.min_depth):
             raise ValueError(f"max_depth must be >= min_depth ({self.min_depth} m), got {self.max_depth!r}")
+        if not (math.isfinite(self.world_inset) and self.world_inset >= 0):
+            raise ValueError(f"world_inset must be >= 0 m, got {self.world_inset!r}")
 
 
 @dataclass(frozen=True)

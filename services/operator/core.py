@@ -98,10 +98,18 @@ class OperatorCore:
     returns a ClickOutcome; ``on_reply(reply)`` logs the planner's answer.  In ``non_hg``
     mode a click still produces its guidance point (logged and published, for comparison)
     but the replan request carries none: the baseline ignores the person.
+    ``world_size`` (3,) m: the scenario's world box ``[0, size]``; guidance points are
+    kept ``GuidanceConfig.world_inset`` inside it (None: unbounded).
     """
 
-    def __init__(self, config: OperatorConfig = OperatorConfig()):
+    def __init__(self, config: OperatorConfig = OperatorConfig(), world_size=None):
         self.config = config
+        self._box = None
+        if world_size is not None:
+            size, inset = np.asarray(world_size, dtype=float).reshape(3), config.guidance.world_inset
+            if not (np.all(np.isfinite(size)) and np.all(size > 2.0 * inset)):
+                raise ValueError(f"world_size must be finite and larger than twice the inset, got {size.tolist()}")
+            self._box = (np.full(3, inset), size - inset)
         self._frames: OrderedDict[int, FrameMeta] = OrderedDict()
         self.speed: float | None = None        # m/s, latest known
         self.position: np.ndarray | None = None  # m, latest known vehicle position (3,)
@@ -166,7 +174,8 @@ class OperatorCore:
         try:
             now = self.position if g.from_current_position else None
             point = click_to_guidance(msg.u, msg.v, meta.camera, {"p": meta.p, "q": meta.q},
-                                      self.speed or 0.0, g.t_pred, g.min_depth, g.max_depth, now_position=now)
+                                      self.speed or 0.0, g.t_pred, g.min_depth, g.max_depth, now_position=now,
+                                      box=self._box)
         except ValueError as exc:
             return self._reject(msg, ClickStatus.INVALID, f"click {msg.seq}: {exc}")
         guidance = Guidance(t=msg.t, seq=self._guidance_seq, p=point, click_seq=msg.seq, stamp_ns=stamp_ns)

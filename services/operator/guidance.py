@@ -62,8 +62,19 @@ def guidance_depth(speed: float, t_pred: float = 1.0, min_depth: float = 2.5,
     return float(min(max(speed * t_pred, min_depth), max_depth))
 
 
+def box_exit(p: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+    """Distance s >= 0 (m) along the unit ray ``p + s d`` (world, m) at which it leaves the
+    box ``[lo, hi]`` (3,) m; 0 when ``p`` is outside, inf for a ray that never leaves it."""
+    if np.any(p < lo) or np.any(p > hi):
+        return 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(d > 0, (hi - p) / d, np.where(d < 0, (lo - p) / d, np.inf))
+    return float(np.min(s))
+
+
 def click_to_guidance(u: float, v: float, camera, pose, speed: float, t_pred: float = 1.0,
-                      min_depth: float = 2.5, max_depth: float = math.inf, now_position=None) -> np.ndarray:
+                      min_depth: float = 2.5, max_depth: float = math.inf, now_position=None,
+                      box=None) -> np.ndarray:
     """The guidance point (3,) in the world frame, m, for a click on one FPV frame.
 
     u, v: click in [0, 1]^2, origin top-left (pixel x = u * width, y = v * height).
@@ -77,6 +88,10 @@ def click_to_guidance(u: float, v: float, camera, pose, speed: float, t_pred: fl
     of the pose the person saw -- on the ray from the frame's pose (the direction the
     person meant).  When the ray never comes within R of the current position (the drone
     flew off sideways by more than R), the cut is R from the frame's camera.
+    box: (lo (3,), hi (3,)) m, the space a guidance point may lie in (the world box less a
+    margin; None: no bound): a ray leaving it earlier -- a click on the floor ahead, or
+    into the sky near the ceiling -- is cut where it leaves.  A frame camera outside the
+    box gets the point it would get without one, moved into the box.
     Raises ValueError on non-finite or out-of-range input.
     """
     u = _finite_number("u", u)
@@ -88,13 +103,21 @@ def click_to_guidance(u: float, v: float, camera, pose, speed: float, t_pred: fl
     ray_cam = np.asarray(camera.click_ray(u, v), dtype=float).reshape(3)
     ray_cam = ray_cam / np.linalg.norm(ray_cam)
     ray_world = quat_to_rot(q) @ ray_cam
-    if now_position is None:
-        return p + depth * ray_world
-    c = np.asarray(now_position, dtype=float).reshape(3)
-    if not np.all(np.isfinite(c)):
-        raise ValueError(f"now_position must be finite, got {c.tolist()}")
-    # |p + s d - c| = depth, the forward root: s = -b + sqrt(b^2 - (|p - c|^2 - depth^2))
-    b = float(ray_world @ (p - c))
-    disc = b * b - (float((p - c) @ (p - c)) - depth * depth)
-    s_cut = -b + math.sqrt(disc) if disc >= 0 else depth
-    return p + max(s_cut, 0.0) * ray_world
+    s_cut = depth
+    if now_position is not None:
+        c = np.asarray(now_position, dtype=float).reshape(3)
+        if not np.all(np.isfinite(c)):
+            raise ValueError(f"now_position must be finite, got {c.tolist()}")
+        # |p + s d - c| = depth, the forward root: s = -b + sqrt(b^2 - (|p - c|^2 - depth^2))
+        b = float(ray_world @ (p - c))
+        disc = b * b - (float((p - c) @ (p - c)) - depth * depth)
+        s_cut = max(-b + math.sqrt(disc), 0.0) if disc >= 0 else depth
+    if box is None:
+        return p + s_cut * ray_world
+    lo, hi = (np.asarray(x, dtype=float).reshape(3) for x in box)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
+        raise ValueError(f"box must be finite (lo, hi) with lo < hi, got {lo.tolist()}, {hi.tolist()}")
+    exit_s = box_exit(p, ray_world, lo, hi)
+    if exit_s > 0.0:
+        return p + min(s_cut, exit_s) * ray_world
+    return np.clip(p + s_cut * ray_world, lo, hi)

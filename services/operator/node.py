@@ -258,7 +258,7 @@ def run(args, shutdown: Shutdown | None = None) -> int:
     # The synthetic pilot thinks in its own process (see PilotProcess); replay is cheap.
     pilot = (PilotProcess(args.pilot, args.seed, n_gates) if args.pilot == "synthetic" and args.pilot_process
              else make_pilot(args.pilot, args.seed, n_gates))
-    core = OperatorCore(OperatorConfig(mode=args.mode))
+    core = OperatorCore(OperatorConfig(mode=args.mode), None if scenario is None else scenario.world_size)
     core_lock = threading.Lock()
     tc = transport_config_from_args(args)
     tune_for_latency()

@@ -64,7 +64,7 @@ class Demo:
         for event in self.sim.events():
             self.feed.on_event(msgs.Event(t=event.t, kind=msgs.EventKind(event.kind.value), gate=event.gate,
                                           detail=event.detail))
-        self.core = OperatorCore(OperatorConfig(mode="htp"))  # remembers the frames clicks refer to
+        self.core = OperatorCore(OperatorConfig(mode="htp"), self.scenario.world_size)  # remembers the frames clicks refer to
         self._lock = threading.Lock()
         self._running = threading.Event()
         self._stop = threading.Event()

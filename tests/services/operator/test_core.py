@@ -109,3 +109,20 @@ def test_wire_frames_with_intrinsics_are_accepted():
     core.on_fpv(WireFrame(0.0, 3, 320, 240, CAM.K, cam_pose(0.0, 0.0).to_dict()))
     out = core.click(Click(t=0.3, u=0.5, v=0.5, frame_seq=3, seq=0))
     np.testing.assert_allclose(out.guidance.p, [2.5, 2.0, 1.5], atol=1e-9)
+
+
+def test_a_core_that_knows_the_world_keeps_guidance_inside_it():
+    size = np.array([55.0, 40.0, 5.0])
+    core = OperatorCore(world_size=size)
+    blind = OperatorCore()
+    for c in (core, blind):
+        c.on_fpv(Frame(0.0, 0, CAM, cam_pose(10.0, 0.0)))
+        c.on_state(State(0.0, np.array([6.0, 0.0, 0.0]), np.array([10.0, 2.0, 1.5])))
+    floor = Click(t=0.1, u=0.5, v=1.0, frame_seq=0, seq=0)      # the bottom edge: the floor ahead
+    assert blind.click(floor).guidance.p[2] < 0.0
+    out = core.click(floor)
+    assert out.status is ClickStatus.OK
+    inset = GuidanceConfig().world_inset
+    assert out.guidance.p[2] == pytest.approx(inset) and np.all(out.request.guidance <= size - inset)
+    with pytest.raises(ValueError):
+        OperatorCore(world_size=[55.0, 40.0, 0.5])                # thinner than twice the inset

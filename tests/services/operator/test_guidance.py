@@ -82,3 +82,45 @@ def test_the_cut_is_made_speed_times_t_pred_from_where_the_camera_is_now():
     pose = random_pose(rng)
     np.testing.assert_allclose(click_to_guidance(0.3, 0.7, CAM, pose, 5.0, now_position=pose.p),
                                click_to_guidance(0.3, 0.7, CAM, pose, 5.0), atol=1e-9)
+
+
+def test_a_box_cuts_the_ray_where_it_leaves_and_leaves_inside_points_alone():
+    from services.operator.guidance import box_exit
+
+    lo, hi = np.full(3, 0.3), np.array([54.7, 39.7, 4.7])
+    rng = np.random.default_rng(3)
+    cut = 0
+    for _ in range(200):
+        pose = Pose(rng.uniform(lo + 0.5, hi - 0.5), quat_from_rotvec(rng.normal(0, 1.5, 3)))
+        u, v = rng.uniform(0, 1, 2)
+        speed = rng.uniform(0, 8)
+        free = click_to_guidance(u, v, CAM, pose, speed, min_depth=2.5)
+        boxed = click_to_guidance(u, v, CAM, pose, speed, min_depth=2.5, box=(lo, hi))
+        assert np.all(boxed >= lo - 1e-9) and np.all(boxed <= hi + 1e-9)
+        if np.all((free >= lo) & (free <= hi)):
+            np.testing.assert_allclose(boxed, free, atol=1e-12)
+        else:   # on the same ray, where it leaves the box
+            cut += 1
+            d = (free - pose.p) / np.linalg.norm(free - pose.p)
+            np.testing.assert_allclose(boxed, pose.p + box_exit(pose.p, d, lo, hi) * d, atol=1e-9)
+            px, _ = CAM.project(pose.inverse_transform(boxed[None]))
+            np.testing.assert_allclose(px[0], [u * CAM.width, v * CAM.height], atol=1e-6)
+    assert cut > 20      # the 5 m ceiling and the floor cut many random rays
+
+
+def test_a_click_on_the_floor_ahead_is_cut_above_it():
+    # camera 1.5 m up looking along +x, pitched 30 degrees down; bottom of the frame at 6 m/s
+    from common.camera import camera_pose_from_body
+
+    body = Pose(np.array([10.0, 10.0, 1.5]), quat_from_rotvec(np.array([0.0, math.radians(30.0), 0.0])))
+    pose = camera_pose_from_body(body)
+    axis = quat_to_rot(pose.q) @ np.array([0.0, 0.0, 1.0])      # the optical axis
+    assert axis[0] > 0.8 and axis[2] < -0.4
+    free = click_to_guidance(0.5, 1.0, CAM, pose, 6.0)
+    boxed = click_to_guidance(0.5, 1.0, CAM, pose, 6.0, box=(np.full(3, 0.3), np.array([55.0, 40.0, 5.0]) - 0.3))
+    assert free[2] < 0.0 and boxed[2] == pytest.approx(0.3)
+
+
+def test_a_bad_box_is_rejected():
+    with pytest.raises(ValueError):
+        click_to_guidance(0.5, 0.5, CAM, Pose.identity(), 5.0, box=(np.ones(3), np.zeros(3)))
