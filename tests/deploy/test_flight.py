@@ -30,9 +30,9 @@ OUTCOME = pytest.mark.xfail(strict=False, reason=(
     "(tests/deploy/test_lockstep.py); the deployment itself is asserted by the other tests"))
 
 
-def _fly(tmp_path, *extra, name="flight"):
+def _fly(tmp_path, *extra, name="flight", scenario=SCENARIO):
     report = tmp_path / f"{name}.json"
-    cmd = [sys.executable, "-m", "services.cli", "fly", "--scenario", str(SCENARIO), "--mode", "htp",
+    cmd = [sys.executable, "-m", "services.cli", "fly", "--scenario", str(scenario), "--mode", "htp",
            "--report", str(report), "--logs", str(tmp_path / f"{name}-logs"), *extra]
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=280)
     assert report.exists(), f"no report\nstdout:\n{proc.stdout}\nstderr:\n{proc.stderr[-4000:]}"
@@ -144,9 +144,21 @@ def test_process_flight_with_a_recorded_session_replayed_passes_every_gate_witho
 
 
 @pytest.mark.slow
-def test_lockstep_and_processes_agree_on_the_outcome(tmp_path):
-    proc_rep, proc = _fly(tmp_path, "--pilot", "synthetic", name="proc")
-    lock_rep, lproc = _fly(tmp_path, "--pilot", "synthetic", "--lockstep", name="lock")
+@pytest.mark.parametrize("name", ["short_course", "short_course_changed"])
+def test_lockstep_and_processes_agree_on_the_outcome(tmp_path, name):
+    scenario = SCENARIO.with_name(f"{name}.toml")
+    proc_rep, proc = _fly(tmp_path, "--pilot", "synthetic", name="proc", scenario=scenario)
+    lock_rep, lproc = _fly(tmp_path, "--pilot", "synthetic", "--lockstep", name="lock", scenario=scenario)
     assert lock_rep["deployment"] == "lockstep"
-    for key in ("finished", "collided", "gates_passed", "gates_total"):
-        assert proc_rep[key] == lock_rep[key], (key, proc.stdout, lproc.stdout)
+    why = (proc.stdout, lproc.stdout)
+    for key in ("finished", "gates_total"):
+        assert proc_rep[key] == lock_rep[key], (key, *why)
+    if name == "short_course":
+        # the course as the prior map says: a clear outcome, which both must give exactly
+        for key in ("collided", "gates_passed"):
+            assert proc_rep[key] == lock_rep[key], (key, *why)
+    else:
+        # the changed course is marginal (the pole grazed at 0.19-0.20 m in every run): its
+        # outcome varies from run to run in either deployment -- measured 2026-12-16, two
+        # lockstep runs of one seed: 3/3 and 2/3 gates -- so they agree within a gate
+        assert abs(proc_rep["gates_passed"] - lock_rep["gates_passed"]) <= 1, why
