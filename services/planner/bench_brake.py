@@ -29,14 +29,34 @@ from services.planner.core import PlannerCore, _fit_brake
 COURSES = ("short_course_changed:10", "soccer_field_changed:25", "soccer_field_changed:40")
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _course(text: str) -> tuple[str, float | None]:
+    """``NAME`` or ``NAME:T`` -> (scenario name, total time s or None)."""
+    name, _, t = text.partition(":")
+    try:
+        total = float(t) if t else None
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: T must be a number of seconds") from None
+    if not name or (total is not None and not total > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: want NAME or NAME:T with T > 0")
+    return name, total
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--samples", type=int, default=600, help="brakes per course (default 600)")
+    parser.add_argument("--samples", type=_positive_int, default=600, help="brakes per course (default 600)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--courses", nargs="+", default=list(COURSES), metavar="NAME:T",
-                        help="scenario name and total time s (default: %(default)s)")
+    parser.add_argument("--courses", nargs="+", type=_course, default=[_course(c) for c in COURSES],
+                        metavar="NAME[:T]", help="scenario name and total time s (default: "
+                        + " ".join(COURSES) + ")")
 
 
-def measure(name: str, total_time: float, samples: int, seed: int) -> dict:
+def measure(name: str, total_time: float | None, samples: int, seed: int) -> dict:
     """The figures of one course (see the module docstring)."""
     sc = load_scenario(name)
     core = PlannerCore(sc, total_time_s=total_time)
@@ -56,7 +76,7 @@ def measure(name: str, total_time: float, samples: int, seed: int) -> dict:
         hold.append(float(np.linalg.norm(brake(min(brake.t_end, t_stop + 0.5)) - ref(sigma_stop))))
         peak_ratio.append(peak / decel)
     b = np.array(before) * 1e3
-    return {"course": f"{name} T={total_time:g}", "dt": ref.dt, "left_pct": 100.0 * float(np.mean(left)),
+    return {"course": f"{name} T={ref.t_end - ref.t0:g}", "dt": ref.dt, "left_pct": 100.0 * float(np.mean(left)),
             "before": np.percentile(b, [50, 99, 100]), "c3": float(np.max(c3)),
             "hold_p99": 1e3 * float(np.percentile(hold, 99)), "peak": float(np.max(peak_ratio)),
             "fit_ms": 1e3 * float(np.median(wall))}
@@ -66,9 +86,12 @@ def run(args) -> int:
     print(f"brake fits: {args.samples} random switches per course, seed {args.seed}\n")
     print("| course | dt s | left box % | before p50/p99/max mm | C3 err | hold mm p99 | peak/allowed | fit ms |")
     print("|---|---|---|---|---|---|---|---|")
-    for spec in args.courses:
-        name, _, t = spec.partition(":")
-        r = measure(name, float(t) if t else None, args.samples, args.seed)
+    for name, total in args.courses:
+        try:
+            r = measure(name, total, args.samples, args.seed)
+        except (OSError, ValueError) as exc:
+            print(f"htp bench brake: {exc}")
+            return 2
         p50, p99, mx = r["before"]
         print(f"| {r['course']} | {r['dt']:.3f} | {r['left_pct']:.1f} | {p50:.2f} / {p99:.2f} / {mx:.2f} | "
               f"{r['c3']:.1e} | {r['hold_p99']:.1f} | {r['peak']:.3f} | {r['fit_ms']:.1f} |")

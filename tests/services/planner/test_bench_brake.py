@@ -22,3 +22,16 @@ def test_measure_is_reproducible_from_its_seed():
     a = bench_brake.measure("short_course_changed", 10.0, 8, seed=3)
     b = bench_brake.measure("short_course_changed", 10.0, 8, seed=3)
     assert (a["before"] == b["before"]).all() and a["hold_p99"] == b["hold_p99"]
+
+
+def test_bad_arguments_are_refused_with_the_reason(capsys):
+    import pytest
+
+    parser = argparse.ArgumentParser()
+    bench_brake.add_arguments(parser)
+    for bad in (["--samples", "0"], ["--courses", "short_course:-3"], ["--courses", "short_course:soon"]):
+        with pytest.raises(SystemExit):
+            parser.parse_args(bad)
+    assert "T must be a number" in capsys.readouterr().err
+    assert bench_brake.run(parser.parse_args(["--samples", "2", "--courses", "no_such_course"])) == 2
+    assert "no such scenario" in capsys.readouterr().out
