@@ -98,6 +98,8 @@ class PlannerConfig:
                 raise ValueError(f"PlannerConfig.{name} must be a number >= 0, got {v!r}")
 
     def for_scenario(self, scenario) -> "PlannerConfig":
-        """This config with the scenario's vehicle limits (``[vehicle] max_speed / max_accel``)."""
+        """This config with the scenario's vehicle limits (``[vehicle] max_speed / max_accel``)
+        and its world box (floor, ceiling, walls: ``ReplanConfig.world_box``)."""
         limits = {k: float(scenario.vehicle[k]) for k in ("max_speed", "max_accel") if k in scenario.vehicle}
-        return replace(self, replan=replace(self.replan, **limits)) if limits else self
+        world = ((0.0, 0.0, 0.0), tuple(float(x) for x in scenario.world_size))
+        return replace(self, replan=replace(self.replan, world_box=world, **limits))

@@ -144,6 +144,14 @@ class ReplanConfig:
     max_free: int = 8                # and at most (bounds the problem size)
     rejoin_spacings: float = 2.0     # knot spacings of horizon beyond the target time
     min_guidance_lead: float = 2.0   # knot spacings: earliest guidance time after t_s
+    world_box: tuple | None = None   # ((x, y, z) lo, (x, y, z) hi) m: the world's floor, ceiling and
+    #                                  walls.  No control point a replan moves may end up outside it less
+    #                                  epsilon + check_margin (+ the voxel bias) -- nor further out than it
+    #                                  was -- so the trajectory stays inside too (a B-spline lies in its
+    #                                  control points' convex hull).  The camera rarely sees the floor
+    #                                  below or the walls, so the field alone let obstacle replans walk a
+    #                                  path into the floor (measured, make demo).  None: unbounded;
+    #                                  PlannerConfig.for_scenario sets the scenario's box.
     guided_tail: bool = True         # with a guidance point, shift the trajectory after the horizon
     #                                  across its path by the guidance point's offset from it
     #                                  (_guided_tail): the span rejoins a course that keeps the
@@ -205,6 +213,24 @@ class ReplanConfig:
                              f"required, got {self.tail_hold_s!r}, {self.tail_fade_s!r}, {self.tail_max_shift!r}")
         if self.samples_per_segment < 2 or self.maxeval < 1 or self.max_retries < 0:
             raise ValueError("ReplanConfig: samples_per_segment >= 2, maxeval >= 1, max_retries >= 0 required")
+        if self.world_box is not None:
+            try:
+                lo, hi = (np.asarray(b, dtype=float).reshape(3) for b in self.world_box)
+            except (TypeError, ValueError):
+                raise ValueError(f"ReplanConfig.world_box must be ((x, y, z), (x, y, z)) m, "
+                                 f"got {self.world_box!r}") from None
+            if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
+                raise ValueError(f"ReplanConfig.world_box needs finite lo < hi, got {self.world_box!r}")
+            object.__setattr__(self, "world_box", (tuple(lo.tolist()), tuple(hi.tolist())))
+
+    def inner_world(self, bias: float = 0.0) -> tuple[np.ndarray, np.ndarray] | None:
+        """(lo (3,), hi (3,)) m: ``world_box`` less epsilon + check_margin + ``bias`` on every
+        side (a side too narrow for that keeps its middle), or None without a world box."""
+        if self.world_box is None:
+            return None
+        lo, hi = (np.asarray(b, dtype=float) for b in self.world_box)
+        inset = np.minimum(self.epsilon + self.check_margin + bias, 0.5 * (hi - lo))
+        return lo + inset, hi - inset
 
 
 @dataclass(frozen=True, eq=False)
@@ -678,7 +704,7 @@ def _smoothstep(u: np.ndarray) -> np.ndarray:
 
 
 def _guided_tail(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray,
-                 config: ReplanConfig) -> tuple[UniformBSpline, np.ndarray]:
+                 config: ReplanConfig, bias: float = 0.0) -> tuple[UniformBSpline, np.ndarray]:
     """``traj`` with its control points from the first free one (``plan.a``) on shifted by
     the guidance point's offset from ``traj(t_hg)`` across the path (the component along the
     velocity there is dropped: it would re-time the course, not move it; at most
@@ -715,7 +741,12 @@ def _guided_tail(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray,
     rise = _smoothstep((greville - plan.t_s) / max(plan.t_e - plan.t_s, 1e-9))
     fade = 1.0 - _smoothstep((greville - (plan.t_e + config.tail_hold_s)) / config.tail_fade_s)
     weight = np.minimum(rise, fade)
-    return traj.replace_ctrl(plan.a, traj.ctrl[plan.a:] + weight[:, None] * offset[None, :]), offset
+    old = traj.ctrl[plan.a:]
+    shifted = old + weight[:, None] * offset[None, :]
+    world = config.inner_world(bias)
+    if world is not None:     # no shift out of the world (less the margin) beyond where a point was
+        shifted = np.clip(shifted, np.minimum(world[0], old), np.maximum(world[1], old))
+    return traj.replace_ctrl(plan.a, shifted), offset
 
 
 def _build_problem(traj: UniformBSpline, reference: UniformBSpline, plan: _Plan, mode: Mode,
@@ -978,12 +1009,16 @@ def _detour_start(problem: _Problem, field, config: ReplanConfig, box: float,
 
 
 def _solve(problem: _Problem, edf, config: ReplanConfig, weights: CostWeights, box: float,
-           x_start: np.ndarray | None = None):
+           x_start: np.ndarray | None = None, world: tuple[np.ndarray, np.ndarray] | None = None):
     obj = _Objective(problem, edf, config, weights)
     x0 = problem.x0.ravel()
-    start = x0.copy() if x_start is None else np.clip(np.asarray(x_start, dtype=float).ravel(), x0 - box, x0 + box)
-    obj.best_x = start.copy()
     lb, ub = x0 - box, x0 + box
+    if world is not None:     # inside the world less the margin, or no further out than now
+        n = problem.x0.shape[0]
+        lb = np.maximum(lb, np.minimum(np.tile(world[0], n), x0))
+        ub = np.minimum(ub, np.maximum(np.tile(world[1], n), x0))
+    start = x0.copy() if x_start is None else np.clip(np.asarray(x_start, dtype=float).ravel(), lb, ub)
+    obj.best_x = start.copy()
     gtol = config.gtol
 
     def objective(x, grad):
@@ -1069,16 +1104,17 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     given = traj
     ref_shift = None
     if guidance is not None and config.guided_tail and not config.hg_at_end and not plan.collides:
-        traj, ref_shift = _guided_tail(traj, plan, guidance, config)   # both modes: the same problem
+        traj, ref_shift = _guided_tail(traj, plan, guidance, config, edf.bias)   # both modes: the same problem
     problem = _build_problem(traj, reference, plan, mode, guidance, config, weights, ref_shift)
     hint = guidance if (mode is Mode.HTP and guidance is not None) else None
     best = None   # (clearance, trajectory, costs) of the clearest failed attempt
     threshold = config.epsilon + config.check_margin + edf.bias   # m, the hard check
+    world = config.inner_world(edf.bias)
     for attempt in range(config.max_retries + 1):
         attempts = attempt + 1
         t0 = time.perf_counter()
         x_start = _detour_start(problem, edf, config, box, hint) if config.detour_start else None
-        x, costs, obj = _solve(problem, edf, config, weights, box, x_start)
+        x, costs, obj = _solve(problem, edf, config, weights, box, x_start, world)
         solve_s += time.perf_counter() - t0
         iterations += obj.nlopt_evals
         improving += obj.iterations

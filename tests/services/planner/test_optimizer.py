@@ -389,3 +389,44 @@ def test_a_feasible_box_narrower_than_a_detour_step_still_replans(course, box):
     assert res.status in (ReplanStatus.OK, ReplanStatus.INFEASIBLE), res.message
     moved = np.abs(res.trajectory.ctrl - ref.ctrl).max() if res.trajectory is not None else 0.0
     assert moved <= box + 1e-6   # never beyond the feasible domain
+
+
+def test_a_world_box_keeps_a_replan_off_the_floor_it_cannot_see(course, empty_field):
+    # a guidance point 0.5 m below the floor (the field knows nothing there): unbounded, the
+    # span dives under z = 0.3; with the world box every moved control point, and so the
+    # whole trajectory (convex hull), keeps epsilon + check_margin above the floor
+    sc, ref, _, pole, t_pole = course
+    t_now = t_pole - 3.0
+    below = ref(t_now + 1.2) * [1.0, 1.0, 0.0] + [0.0, 0.0, -0.5]
+    free = replan(ref, ref, empty_field, t_now, "htp", below, ReplanConfig())
+    world = ((0.0, 0.0, 0.0), tuple(sc.world_size))
+    boxed = replan(ref, ref, empty_field, t_now, "htp", below, ReplanConfig(world_box=world))
+    assert free.ok and boxed.ok
+    t = np.linspace(t_now, ref.t_end, 3000)
+    assert free.trajectory(t)[:, 2].min() < 0.3
+    floor = ReplanConfig().epsilon + ReplanConfig().check_margin
+    a, b = boxed.segment
+    assert boxed.trajectory.ctrl[a:b + 1, 2].min() >= floor - 1e-9
+    assert boxed.trajectory(t)[:, 2].min() >= floor - 1e-9
+
+
+def test_a_control_point_already_outside_the_world_box_may_stay_but_not_go_further(course, empty_field):
+    from services.planner.optimizer import _solve
+
+    sc, ref, _, pole, t_pole = course
+    cfg = ReplanConfig(world_box=((0.0, 0.0, 0.0), tuple(sc.world_size)))
+    inner = cfg.inner_world()
+    np.testing.assert_allclose(inner[0], [0.35, 0.35, 0.35])
+    np.testing.assert_allclose(inner[1], np.asarray(sc.world_size) - 0.35)
+    with pytest.raises(ValueError):
+        ReplanConfig(world_box=((0.0, 0.0, 0.0), (1.0, -1.0, 1.0)))
+    with pytest.raises(ValueError):
+        ReplanConfig(world_box=((0.0, 0.0), (1.0, 1.0)))
+    field = _FieldQuery(empty_field)
+    plan = _plan_horizon(ref, field, t_pole - 3.0, None, cfg)
+    problem = _build_problem(ref, ref, plan, Mode.NON_HG, None, cfg, cfg.weights)
+    low = problem.x0.copy()
+    low[:, 2] = 0.1                     # below the inner floor already
+    problem.x0 = low
+    x, _, _ = _solve(problem, field, cfg, cfg.weights, cfg.box, None, inner)
+    assert np.all(x[:, 2] >= 0.1 - 1e-9)    # never further down than they were
