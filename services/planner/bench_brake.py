@@ -6,8 +6,8 @@ the switch.  Per course and sample: switch time uniform over the mission (1 s ma
 deceleration 0.9 or 1.3 x the acceleration limit (nominal and emergency stop), onset
 0.15 s.  Columns:
 
-- ``left box %``: fits with a control point farther than ``WORLD_MARGIN_M`` outside the
-  world box (the sim drops such a trajectory);
+- ``left box %``: fits the planner refuses as unflyable (a control point farther than
+  ``messages.WORLD_MARGIN_M`` outside the world box: the sim drops such a trajectory);
 - ``before p50/p99/max mm``: distance between the brake and the old trajectory over the
   60 ms before the switch (what the vehicle flies between receipt and switch);
 - ``C3 err``: largest mismatch of position..jerk at the switch;
@@ -22,9 +22,8 @@ import time
 
 import numpy as np
 
-from common.messages import WORLD_MARGIN_M
 from common.scenario import load_scenario
-from services.planner.core import PlannerCore, _fit_brake
+from services.planner.core import PlannerCore, _fit_brake, unflyable
 
 COURSES = ("short_course_changed:10", "soccer_field_changed:25", "soccer_field_changed:40")
 
@@ -69,7 +68,7 @@ def measure(name: str, total_time: float | None, samples: int, seed: int) -> dic
         w0 = time.perf_counter()
         brake, t_stop, sigma_stop, peak, _ = _fit_brake(ref, t_switch, decel, decel, 0.15)
         wall.append(time.perf_counter() - w0)
-        left.append(not np.all(sc.contains(brake.ctrl, margin=WORLD_MARGIN_M)))
+        left.append(unflyable(brake, sc) is not None)
         x = np.linspace(t_switch - 0.06, t_switch, 30)
         before.append(float(np.max(np.linalg.norm(brake(x) - ref(x), axis=1))))
         c3.append(max(float(np.linalg.norm(brake(t_switch, nu) - ref(t_switch, nu))) for nu in range(4)))

@@ -798,8 +798,6 @@ def brake_trajectory(traj: UniformBSpline, t_switch: float, decel: float, onset_
     t_stop = t_switch + float(x_rel[-1])
     p_stop = traj(sigma_stop)
     k = int(traj.segment_of(t_switch))
-    # ctrl[i_fix:] = the stop point; never one acting at the switch (a short stop forced
-    # them there, and the C3 match then drove the others off by kilometres)
     # the first free point: the switch segment's first one only while it still acts there
     # (late in the segment its basis is ~ (1 - u)^5, and left free the fit sent it
     # kilometres away: measured on 2000 random stops of the short course, 21 % of the
