@@ -43,10 +43,12 @@ the optimum lies *inside* the box, at the balance of the weaker, ill-conditioned
 reference / smoothness / collision terms, and MMA approaches it with many short
 conservative steps.  Both modes solve the identical problem except for ``L_hg``:
 same free control points and horizon (computed from the guidance point in both modes
-when one is given), same start policy (the current trajectory, or for a colliding span
-the sideways-shifted guess of ``_detour_start``: the collision-free initial path a
-front-end search gives the paper's baseline [6]; without it neither mode reliably leaves
-an obstacle on the path, BENCHMARKS.md "Planner"), same box, same tolerances and
+when one is given), same start policy (the minimum of the objective's own quadratic part,
+``_quadratic_start`` -- in HTP mode it includes L_hg, so the start already leans towards
+the guidance, which is where the guided mode's head start comes from; where that start
+collides, its sideways-shifted guess of ``_detour_start``: the collision-free initial path
+a front-end search gives the paper's baseline [6]; without it neither mode reliably
+leaves an obstacle on the path, BENCHMARKS.md "Planner"), same box, same tolerances and
 evaluation cap, same check and retries.
 
 ``iterations`` is NLopt's own count (``opt.get_numevals()``, what ``maxeval`` limits),
@@ -182,6 +184,10 @@ class ReplanConfig:
     check_spacing: float = 0.05      # m, spacing of the post-check samples (the EDF grid)
     use_compiled: bool = True        # numba kernels for TiledEdf fields (same numbers as numpy)
     detour_start: bool = True        # colliding span: start from a sideways-shifted guess (_detour_start)
+    quad_start: bool = True          # start from the minimum of the objective's quadratic part
+    #                                  (guidance, reference, smoothness; _quadratic_start), then the
+    #                                  detour if that collides: MMA's iterations went 197 -> 78 (HTP)
+    #                                  and 196 -> 118 (Non-HG) on the planner bench (BENCHMARKS.md)
     fallback: bool = True            # infeasible: return the clearest attempt if it beats the current
     #                                  trajectory's clearance by fallback_gain (ReplanResult.fallback)
     fallback_gain: float = 0.01      # m, least clearance gain of a best-effort fallback
@@ -790,6 +796,27 @@ def _build_problem(traj: UniformBSpline, reference: UniformBSpline, plan: _Plan,
 LIPSCHITZ = math.sqrt(3.0)  # bound on |grad| of a trilinear interpolant of a 1-Lipschitz grid
 
 
+def _quadratic(problem: _Problem, weights: CostWeights) -> tuple[np.ndarray, np.ndarray, float]:
+    """The objective's quadratic part -- smoothness plus the weighted end-point rows (L_ref
+    position and velocity at t_e, L_hg at t_hg) -- as ``f(X) = sum(X * (h X + 2 b)) + c`` over
+    the free control points X (F, 3): h (F, F), b (F, 3), c."""
+    rows, offs, targets, wts = [problem.ref_rows[0], problem.ref_rows[1]], \
+        [problem.ref_off[0], problem.ref_off[1]], [problem.ref_target[0], problem.ref_target[1]], \
+        [weights.ref_p, weights.ref_v]
+    if problem.hg_row is not None:
+        rows.append(problem.hg_row)
+        offs.append(problem.hg_off)
+        targets.append(problem.p_hg)
+        wts.append(weights.hg)
+    r = np.array(rows)                        # (E, F)
+    e0 = np.array(offs) - np.array(targets)   # (E, 3)
+    wv = np.array(wts)[:, None]
+    h = problem.quad_a + r.T @ (wv * r)
+    b = problem.quad_b + r.T @ (wv * e0)
+    c = problem.quad_c + float(np.sum(wv * e0 * e0))
+    return h, b, c
+
+
 class _Objective:
     """Fused objective.  The guidance, reference and smoothness terms are quadratic in the
     free control points and are merged into one quadratic form at set-up; collision and
@@ -816,21 +843,7 @@ class _Objective:
         self.queries = 0
         self.best_f = math.inf
         self.best_x = problem.x0.ravel().copy()
-        # merged quadratic: smoothness + sum_i w_i |r_i X + o_i - y_i|^2 over end-point rows
-        rows, offs, targets, wts = [problem.ref_rows[0], problem.ref_rows[1]], \
-            [problem.ref_off[0], problem.ref_off[1]], [problem.ref_target[0], problem.ref_target[1]], \
-            [weights.ref_p, weights.ref_v]
-        if problem.hg_row is not None:
-            rows.append(problem.hg_row)
-            offs.append(problem.hg_off)
-            targets.append(problem.p_hg)
-            wts.append(weights.hg)
-        r = np.array(rows)                        # (E, F)
-        e0 = np.array(offs) - np.array(targets)   # (E, 3)
-        wv = np.array(wts)[:, None]
-        self.h = problem.quad_a + r.T @ (wv * r)
-        self.b = problem.quad_b + r.T @ (wv * e0)
-        self.c = problem.quad_c + float(np.sum(wv * e0 * e0))
+        self.h, self.b, self.c = _quadratic(problem, weights)
         m = problem.n_samples
         self.basis = problem.basis
         self.basis_t = np.ascontiguousarray(problem.basis.T)
@@ -953,8 +966,29 @@ class _Objective:
         return costs
 
 
+def _quadratic_start(problem: _Problem, weights: CostWeights, box: float) -> np.ndarray:
+    """Initial free control points (F, 3): the minimum of the objective's quadratic part
+    (``_quadratic``: smoothness, L_ref and, in HTP mode, L_hg -- one (F, F) solve shared by
+    the three axes), clipped to the feasible box of half-width ``box`` m around ``x0``.
+
+    Collision and feasibility are what is left for MMA; away from obstacles this start is
+    already the optimum and the solver only confirms it.  From the current trajectory MMA,
+    a first-order method with conservative separable steps, took hundreds of evaluations
+    to cross this coupled quadratic (condition number of h 1e2-1.5e3 on the planner bench,
+    10-300 with L_hg: the guidance row is what conditions it).  Returns ``x0`` if the
+    system is singular (it is not while the first free point has fixed neighbours)."""
+    h, b, _ = _quadratic(problem, weights)
+    try:
+        x = np.linalg.solve(h, -b)
+    except np.linalg.LinAlgError:
+        return problem.x0
+    if not np.all(np.isfinite(x)):
+        return problem.x0
+    return np.clip(x, problem.x0 - box, problem.x0 + box)
+
+
 def _detour_start(problem: _Problem, field, config: ReplanConfig, box: float,
-                  side_hint: np.ndarray | None) -> np.ndarray:
+                  side_hint: np.ndarray | None, base: np.ndarray | None = None) -> np.ndarray:
     """Initial free control points (F, 3) for a span that collides.
 
     A distance-field gradient cannot say which way to leave an obstacle the path runs
@@ -965,9 +999,10 @@ def _detour_start(problem: _Problem, field, config: ReplanConfig, box: float,
     at which the shifted samples clear ``epsilon + margin``.  The direction is the
     human's side when a guidance point is given (``side_hint``: guidance minus the
     colliding stretch's centre), otherwise the one that needs the smallest offset.
-    Returns ``x0`` unchanged when the span does not collide."""
+    ``base`` (F, 3): the guess to shift (default ``x0``, e.g. ``_quadratic_start``'s);
+    returned unchanged when its span does not collide."""
     m = problem.n_samples
-    x0 = problem.x0
+    x0 = problem.x0 if base is None else base
     pos = problem.basis[:m] @ x0 + problem.offset[:m]
     d, _ = field(pos)
     eps = config.epsilon + config.epsilon_margin + getattr(field, "bias", 0.0)
@@ -1113,7 +1148,8 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     for attempt in range(config.max_retries + 1):
         attempts = attempt + 1
         t0 = time.perf_counter()
-        x_start = _detour_start(problem, edf, config, box, hint) if config.detour_start else None
+        base = _quadratic_start(problem, weights, box) if config.quad_start else None
+        x_start = _detour_start(problem, edf, config, box, hint, base) if config.detour_start else base
         x, costs, obj = _solve(problem, edf, config, weights, box, x_start, world)
         solve_s += time.perf_counter() - t0
         iterations += obj.nlopt_evals

@@ -430,3 +430,65 @@ def test_a_control_point_already_outside_the_world_box_may_stay_but_not_go_furth
     problem.x0 = low
     x, _, _ = _solve(problem, field, cfg, cfg.weights, cfg.box, None, inner)
     assert np.all(x[:, 2] >= 0.1 - 1e-9)    # never further down than they were
+
+
+def _guided_problem(course, empty_field, box=ReplanConfig().box):
+    """A guided problem with no obstacle (guidance 1.2 m beside the course): (cfg, field, problem)."""
+    sc, ref, _, pole, t_pole = course
+    cfg = ReplanConfig(box=box)
+    field = _FieldQuery(empty_field)
+    t_now = 2.0
+    v = ref(t_now + 1.2, 1)
+    guidance = ref(t_now + 1.2) + 1.2 * np.array([-v[1], v[0], 0.0]) / np.linalg.norm(v[:2])
+    plan = _plan_horizon(ref, field, t_now, guidance, cfg)
+    return cfg, field, _build_problem(ref, ref, plan, Mode.HTP, guidance, cfg, cfg.weights)
+
+
+def test_the_quadratic_start_is_the_minimum_of_the_quadratic_terms(course, empty_field):
+    from services.planner.optimizer import _quadratic, _quadratic_start
+
+    cfg, field, problem = _guided_problem(course, empty_field, box=10.0)    # a box that does not clip
+    h, b, c = _quadratic(problem, cfg.weights)
+    x = _quadratic_start(problem, cfg.weights, 10.0)
+    np.testing.assert_allclose(h @ x + b, 0.0, atol=1e-8 * np.abs(b).max())    # stationary
+    f = lambda xm: float(np.sum(xm * (h @ xm + 2 * b)) + c)
+    rng = np.random.default_rng(0)
+    assert all(f(x) < f(x + 0.01 * rng.normal(size=x.shape)) for _ in range(20))   # and a minimum
+    # with the empty field the full objective is the quadratic (no feasibility hinge here)
+    obj = _Objective(problem, field, cfg, cfg.weights)
+    assert obj(x.ravel(), np.empty(0)) == pytest.approx(f(x), rel=1e-9)
+    # clipped to the feasible box around x0
+    tight = _quadratic_start(problem, cfg.weights, 0.1)
+    assert np.abs(tight - problem.x0).max() <= 0.1 + 1e-12
+    assert np.abs(x - problem.x0).max() > 0.1          # the clip did act
+
+
+def test_the_quadratic_start_saves_iterations_and_reaches_the_same_optimum(course, empty_field):
+    sc, ref, _, pole, t_pole = course
+    t_now = 2.0
+    v = ref(t_now + 1.2, 1)
+    guidance = ref(t_now + 1.2) + 1.2 * np.array([-v[1], v[0], 0.0]) / np.linalg.norm(v[:2])
+    cold = replan(ref, ref, empty_field, t_now, "htp", guidance, ReplanConfig(quad_start=False))
+    warm = replan(ref, ref, empty_field, t_now, "htp", guidance)
+    assert cold.ok and warm.ok
+    assert warm.iterations < 0.5 * cold.iterations
+    assert warm.costs["total"] <= cold.costs["total"] * (1 + 1e-3)
+    t = np.linspace(warm.t_start, warm.t_end, 500)
+    assert np.abs(warm.trajectory(t) - cold.trajectory(t)).max() < 0.05     # m
+
+
+def test_a_quadratic_start_on_the_obstacle_is_shifted_off_it(course):
+    """Non-HG's quadratic start is the course itself, through the pole: the detour moves it."""
+    from services.planner.optimizer import _detour_start, _quadratic_start
+
+    sc, ref, edf, pole, t_pole = course
+    cfg = ReplanConfig()
+    field = _FieldQuery(edf, voxel_bias=True)
+    plan = _plan_horizon(ref, field, t_pole - 2.0, None, cfg)
+    problem = _build_problem(ref, ref, plan, Mode.NON_HG, None, cfg, cfg.weights)
+    base = _quadratic_start(problem, cfg.weights, cfg.box)
+    start = _detour_start(problem, field, cfg, cfg.box, None, base)
+    m = problem.n_samples
+    d_base = field(problem.basis[:m] @ base + problem.offset[:m])[0].min()
+    d_start = field(problem.basis[:m] @ start + problem.offset[:m])[0].min()
+    assert d_base < cfg.epsilon and d_start > d_base + 0.1
