@@ -229,10 +229,25 @@ class UniformBSpline:
         any shape; returns t.shape + (D,)."""
         if not (isinstance(nu, (int, np.integer)) and 0 <= nu <= min(MAX_DERIVATIVE, self.degree)):
             raise ValueError(f"derivative order nu must be an integer in 0..{min(MAX_DERIVATIVE, self.degree)}, got {nu!r}")
+        if isinstance(t, (float, int, np.floating)):
+            return self._at(float(t), nu)
         s, u = self.locate(t)
         w = segment_weights(u, self.degree, self.dt, nu)             # (..., k+1)
         idx = s[..., None] + np.arange(self.degree + 1)              # (..., k+1)
         return np.einsum("...j,...jd->...d", w, self.ctrl[idx])
+
+    def _at(self, t: float, nu: int) -> np.ndarray:
+        """``self(t, nu)`` for one time, (D,): the same numbers in plain floats and one small
+        product (the array path costs ~50 us per call in numpy overhead; a replan makes ~10)."""
+        if not (self.t0 - 1e-9 <= t <= self.t_end + 1e-9):
+            self._check_times(np.array([t]))     # raises the array path's error
+        k = self.degree
+        x = (t - self.t0) * (1.0 / self.dt)    # as locate() computes it: knots fall alike
+        s = min(max(math.floor(x), 0), self.ctrl.shape[0] - k - 1)
+        u = x - s
+        powers = np.array([u ** p for p in range(k + 1)])
+        w = (powers @ _weight_matrix(k, nu)) * (1.0 / self.dt ** nu)
+        return w @ self.ctrl[s:s + k + 1]
 
     def basis_rows(self, t, nu: int = 0) -> np.ndarray:
         """Dense collocation matrix B (M, N): ``B @ ctrl`` = nu-th derivative at the M times

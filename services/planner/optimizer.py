@@ -11,8 +11,9 @@ may take effect from time ``t_now`` (the caller adds the expected optimization l
   ``[t0, t_s]`` and is C4 there -- the vehicle's state stays continuous whenever the new
   trajectory arrives before ``t_s``;
 * frees control points ``a = s+5 .. b``.  ``b`` is chosen so the horizon covers the
-  target time: the guidance point's arrival time (its distance from the vehicle at the
-  current speed; the operator sets that distance to speed x t_pred) and the end of any
+  target time: the guidance time ``t_hg`` (``hg_time``: the time of the current
+  trajectory's point nearest the guidance point, or its arrival time -- its distance from
+  the vehicle along the path; the operator sets that distance to speed x t_pred) and the end of any
   collision of the current trajectory ahead, plus ``rejoin_spacings`` knot spacings;
   the control points after ``b`` stay as they were (the reference, unless an earlier
   replan changed them), which is where the new span rejoins;
@@ -173,6 +174,15 @@ class ReplanConfig:
     lookahead_s: float = 2.5         # s scanned ahead of t_s for collisions when choosing the horizon
     ftol_rel: float = 1e-4           # NLopt relative objective tolerance
     xtol_abs: float = 1e-3           # m, NLopt control-point step tolerance
+    hg_time: str = "closest"         # t_hg, where L_hg acts: "closest" -- the time of the current
+    #                                  trajectory's point nearest the guidance point (a click says
+    #                                  "pass there": the nearest part of the path is pulled across to
+    #                                  it); "arrival" -- when the path length from the vehicle equals
+    #                                  the point's distance (in a turn the click's ray cuts the corner,
+    #                                  so that time's point lies along the path from it as well and the
+    #                                  pull re-times the course too).  Flights, "closest" vs "arrival",
+    #                                  T=30 s 20 seeds: collision-free 10 vs 4, all gates 14 vs 10
+    #                                  (BENCHMARKS.md, "Flights")
     hg_at_end: bool = False          # L_hg at the horizon's end t_e (paper V-B) instead of at the
     #                                  guidance's arrival time with the horizon reaching past it
     gtol: float = 0.0                # cost/m: stop when the bound-projected gradient's largest
@@ -217,6 +227,8 @@ class ReplanConfig:
                 and math.isfinite(self.tail_max_shift) and self.tail_max_shift >= 0):
             raise ValueError(f"ReplanConfig: tail_hold_s >= 0 s, tail_fade_s > 0 s and tail_max_shift >= 0 m "
                              f"required, got {self.tail_hold_s!r}, {self.tail_fade_s!r}, {self.tail_max_shift!r}")
+        if self.hg_time not in ("closest", "arrival"):
+            raise ValueError(f"ReplanConfig.hg_time must be 'closest' or 'arrival', got {self.hg_time!r}")
         if self.samples_per_segment < 2 or self.maxeval < 1 or self.max_retries < 0:
             raise ValueError("ReplanConfig: samples_per_segment >= 2, maxeval >= 1, max_retries >= 0 required")
         if self.world_box is not None:
@@ -552,24 +564,58 @@ def _first_knot_at_or_after(traj: UniformBSpline, t: float) -> int:
     return max(k, 0)
 
 
+def _knot_grid_samples(traj: UniformBSpline, t_a: float, t_b: float, per_spacing: int,
+                       nus: tuple[int, ...]) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Samples of ``traj`` at ``per_spacing`` evenly spaced times per knot spacing (the grid
+    ``t0 + (i + j / per_spacing) dt``) from the last grid time <= ``t_a`` to the first >=
+    ``t_b`` (clipped to the domain): times (N,) s and, per order in ``nus``, the nu-th
+    derivative (N, D).  One cached (per, k+1) weight block per order and one product over
+    the segments' control point windows -- 5-10x cheaper than evaluating arbitrary times."""
+    k = traj.degree
+    x_a = (max(t_a, traj.t0) - traj.t0) / traj.dt
+    x_b = (min(t_b, traj.t_end) - traj.t0) / traj.dt
+    seg_a = min(int(math.floor(x_a)), traj.n_segments - 1)
+    seg_b = max(min(int(math.ceil(x_b)) - 1, traj.n_segments - 1), seg_a)
+    segs = np.arange(seg_a, seg_b + 1)
+    windows = traj.ctrl[segs[:, None] + np.arange(k + 1)]                        # (S, k+1, D)
+    j = np.arange(per_spacing) / per_spacing
+    t = (traj.t0 + (segs[:, None] + j[None, :]) * traj.dt).ravel()
+    t = np.append(t, traj.t0 + (seg_b + 1) * traj.dt)
+    values = []
+    for nu in nus:
+        rows = _segment_rows(per_spacing, k, nu)                                  # (per + 1, k+1)
+        v = np.einsum("pj,sjd->spd", rows[:-1], windows).reshape(-1, windows.shape[-1])
+        end = rows[-1] @ windows[-1]
+        values.append(np.vstack([v, end]) * (1.0 / traj.dt ** nu))
+    lo = max(int(np.searchsorted(t, t_a, side="right")) - 1, 0)    # keep the last time <= t_a
+    return t[lo:], [v[lo:] for v in values]
+
+
 def _scan_ahead(traj: UniformBSpline, field, t_now: float, t_s: float, t_limit: float, lookahead_s: float,
-                threshold: float, guidance_distance: float | None, per_spacing: int = 16):
+                threshold: float, guidance_distance: float | None, per_spacing: int = 16,
+                closest_to: np.ndarray | None = None):
     """One pass over the current trajectory from ``t_now`` to ``t_limit`` (``per_spacing``
     samples per knot spacing): the arrival time at path length ``guidance_distance`` m
-    (None without guidance) and the last time in [t_s, t_s + lookahead_s] closer than
-    ``threshold`` m to an obstacle (None when it never is)."""
+    (None without guidance; with ``closest_to`` (3,) m instead the time after ``t_s`` of
+    the sample nearest that point) and the last time in [t_s, t_s + lookahead_s] closer
+    than ``threshold`` m to an obstacle (None when it never is)."""
     t_limit = min(t_limit, traj.t_end)
-    n = max(2, int(math.ceil((t_limit - t_now) / traj.dt * per_spacing)) + 1)
-    t = np.linspace(t_now, t_limit, n)
+    t, (pos, vel) = _knot_grid_samples(traj, t_now, t_limit, per_spacing, (0, 1))
+    t[0] = max(t[0], t_now)     # the first sample stands for t_now (at most dt / per earlier)
+    n = t.size
     t_arrive = None
-    if guidance_distance is not None:
-        speed = np.sqrt(np.sum(traj(t, 1) ** 2, axis=1))
-        length = np.concatenate([[0.0], np.cumsum((speed[1:] + speed[:-1]) * (0.5 * (t[1] - t[0])))])
+    if closest_to is not None:
+        d2 = np.sum((pos - closest_to) ** 2, axis=1)
+        d2[t < t_s] = np.inf
+        t_arrive = float(t[int(np.argmin(d2))])
+    elif guidance_distance is not None:
+        speed = np.sqrt(np.sum(vel * vel, axis=1))
+        length = np.concatenate([[0.0], np.cumsum((speed[1:] + speed[:-1]) * (0.5 * np.diff(t)))])
         t_arrive = float(t[min(int(np.searchsorted(length, guidance_distance)), n - 1)])
     scan = (t >= t_s) & (t <= t_s + lookahead_s)
     t_col = None
     if scan.any():
-        d, _ = field(traj(t[scan]))
+        d, _ = field(pos[scan])
         hit = np.flatnonzero(d < threshold)
         if hit.size:
             t_col = float(t[scan][hit[-1]])
@@ -682,7 +728,8 @@ def _plan_horizon(traj: UniformBSpline, field, t_now: float, guidance: np.ndarra
     targets = [t_s + (config.min_guidance_lead + config.rejoin_spacings) * traj.dt]
     distance = None if guidance is None else float(np.linalg.norm(guidance - traj(t_now)))
     t_hg, t_col = _scan_ahead(traj, field, t_now, t_s, t_s + max(config.lookahead_s, (config.max_free + 3) * traj.dt),
-                              config.lookahead_s, eps_cost, distance)
+                              config.lookahead_s, eps_cost, distance,
+                              closest_to=guidance if config.hg_time == "closest" else None)
     if t_hg is not None:
         t_hg = min(max(t_hg, t_s + config.min_guidance_lead * traj.dt), traj.t_end)
         # paper V-B: the guidance acts on the end point of the replanned segment

@@ -67,6 +67,20 @@ def test_evaluation_keeps_input_shape():
     assert sp(sp.t0 + 0.2).shape == (3,)
 
 
+@pytest.mark.parametrize("degree", [3, 5])
+def test_one_time_evaluates_as_an_array_of_times(degree):
+    """A float time takes a scalar fast path; it must give the array path's numbers."""
+    sp = random_spline(degree=degree)
+    t = np.concatenate([interior_times(sp, 50), sp.t0 + np.arange(sp.n_segments + 1) * sp.dt])
+    for nu in range(min(5, degree + 1)):
+        np.testing.assert_allclose(np.array([sp(float(x), nu) for x in t]), sp(t, nu), rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(sp(int(sp.t0 + 1) if sp.t0 + 1 <= sp.t_end else sp.t0, nu),
+                                   sp(np.array([float(int(sp.t0 + 1))]), nu)[0], rtol=1e-12, atol=1e-9)
+    for bad, match in ((float("nan"), "finite"), (sp.t0 - 0.1, "outside"), (sp.t_end + 0.1, "outside")):
+        with pytest.raises(ValueError, match=match):
+            sp(bad)
+
+
 @pytest.mark.parametrize("r", [2, 3, 4])
 @pytest.mark.parametrize("dt", [0.3, 1.0])
 def test_closed_form_hessian_matches_quadrature(r, dt):

@@ -454,9 +454,10 @@ def test_the_quadratic_start_is_the_minimum_of_the_quadratic_terms(course, empty
     f = lambda xm: float(np.sum(xm * (h @ xm + 2 * b)) + c)
     rng = np.random.default_rng(0)
     assert all(f(x) < f(x + 0.01 * rng.normal(size=x.shape)) for _ in range(20))   # and a minimum
-    # with the empty field the full objective is the quadratic (no feasibility hinge here)
-    obj = _Objective(problem, field, cfg, cfg.weights)
-    assert obj(x.ravel(), np.empty(0)) == pytest.approx(f(x), rel=1e-9)
+    # the quadratic part is the objective's guidance + reference + smoothness terms
+    terms = _Objective(problem, field, cfg, cfg.weights).terms(x.ravel())
+    assert terms["hg"] > 0 and terms["col"] == 0
+    assert terms["hg"] + terms["ref"] + terms["smooth"] == pytest.approx(f(x), rel=1e-9)
     # clipped to the feasible box around x0
     tight = _quadratic_start(problem, cfg.weights, 0.1)
     assert np.abs(tight - problem.x0).max() <= 0.1 + 1e-12
@@ -492,3 +493,39 @@ def test_a_quadratic_start_on_the_obstacle_is_shifted_off_it(course):
     d_base = field(problem.basis[:m] @ base + problem.offset[:m])[0].min()
     d_start = field(problem.basis[:m] @ start + problem.offset[:m])[0].min()
     assert d_base < cfg.epsilon and d_start > d_base + 0.1
+
+
+def test_knot_grid_samples_are_the_trajectory_at_their_times(course):
+    from services.planner.optimizer import _knot_grid_samples
+
+    sc, ref, *_ = course
+    t_a, t_b = ref.t0 + 1.234, ref.t0 + 3.21
+    t, (pos, vel, acc) = _knot_grid_samples(ref, t_a, t_b, 16, (0, 1, 2))
+    assert t[0] <= t_a < t[1] and t[-1] >= t_b and np.allclose(np.diff(t), ref.dt / 16)
+    for nu, v in enumerate((pos, vel, acc)):
+        np.testing.assert_allclose(v, ref(t, nu), atol=1e-9)
+    t_end, (p_end,) = _knot_grid_samples(ref, ref.t_end - 0.05, ref.t_end + 1.0, 8, (0,))
+    assert t_end[-1] == pytest.approx(ref.t_end) and np.allclose(p_end[-1], ref(ref.t_end))
+
+
+def test_the_guidance_time_is_the_nearest_point_or_the_arrival_by_path_length(course, empty_field):
+    sc, ref, _, pole, t_pole = course
+    field = _FieldQuery(empty_field)
+    t_now = 2.0
+    t_mark = t_now + 1.5
+    v = ref(t_mark, 1)
+    side = np.array([-v[1], v[0], 0.0]) / np.linalg.norm(v[:2])
+    guidance = ref(t_mark) + 3.0 * side          # 3 m beside the course at t_mark
+    closest = _plan_horizon(ref, field, t_now, guidance, ReplanConfig(hg_time="closest")).t_hg
+    arrival = _plan_horizon(ref, field, t_now, guidance, ReplanConfig(hg_time="arrival")).t_hg
+    tol = ref.dt / 16 + 1e-3
+    t_grid = np.linspace(t_now, t_now + 3.0, 3001)
+    nearest = t_grid[np.argmin(np.linalg.norm(ref(t_grid) - guidance, axis=1))]
+    assert closest == pytest.approx(nearest, abs=tol)
+    # the path length from the vehicle equals the point's distance: later than the nearest point
+    length = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ref(t_grid), axis=0), axis=1))])
+    t_len = t_grid[np.searchsorted(length, np.linalg.norm(guidance - ref(t_now)))]
+    assert arrival == pytest.approx(t_len, abs=tol)
+    assert arrival - closest > 3 * tol
+    with pytest.raises(ValueError, match="hg_time"):
+        ReplanConfig(hg_time="soon")
