@@ -123,7 +123,7 @@ def run(args) -> int:
         fa = argparse.Namespace(scenario=scenario, mode=args.mode, pilot=args.pilot, total_time=total,
                                 seed=args.seed + i, lockstep=False, report=report_path, rtf=1.0, timeout=None,
                                 logs=args.out / f"run{i}-logs", record=None, record_exclude=None, connect=None,
-                                console_port=0, sim_set=[])
+                                console_port=0, sim_set=[], planner_set=[])
         report = fly.fly_processes(fa)
         if report is None:
             print(f"run {i}: the deployment did not come up (logs in {fa.logs})")

@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.settings import apply_settings
 from deploy.report import RAN_STATUSES, write_report
 
 log = logging.getLogger("htp.bench.paper")
@@ -67,6 +68,7 @@ class RunSpec:
     total_time_s: float
     seed: int
     processes: bool = False
+    planner_settings: tuple = ()    # "FIELD=VALUE" PlannerConfig overrides (--planner-set)
 
     @property
     def name(self) -> str:
@@ -92,6 +94,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="repetitions of the simplified case (section VI-E) per mode")
     parser.add_argument("--resume", action="store_true",
                         help="keep the runs whose report is already in OUT/reports, fly only the missing ones")
+    parser.add_argument("--planner-set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="fly a planner variant: PlannerConfig override for every run (repeatable; dotted "
+                             "for nested fields), e.g. --planner-set replan.hg_time=arrival")
     parser.add_argument("--from-reports", action="store_true",
                         help="fly nothing: rebuild bench.json, the table and the figures from OUT/reports")
 
@@ -106,14 +111,15 @@ def run_one(spec: RunSpec, scenario: str, report_dir: Path) -> dict:
     if spec.processes:
         cmd = [sys.executable, "-m", "services.cli", "fly", "--scenario", scenario, "--mode", spec.mode,
                "--pilot", pilot, "--total-time", f"{spec.total_time_s:g}", "--seed", str(spec.seed),
-               "--report", str(path)]
+               "--report", str(path), *sum((["--planner-set", s] for s in spec.planner_settings), [])]
         done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode != 0 or not path.exists():
             raise RuntimeError(f"htp fly failed for {spec.name} (exit {done.returncode}): {done.stderr[-2000:]}")
         return json.loads(path.read_text())
-    from deploy.lockstep import run_lockstep
+    from deploy.lockstep import LockstepConfig, run_lockstep
 
-    report = run_lockstep(scenario, spec.mode, pilot, total_time=spec.total_time_s, seed=spec.seed)
+    report = run_lockstep(scenario, spec.mode, pilot, total_time=spec.total_time_s, seed=spec.seed,
+                          config=LockstepConfig(planner_settings=spec.planner_settings))
     write_report(report, path)
     return json.loads(path.read_text())
 
@@ -258,7 +264,7 @@ def ratios(rows: list[dict]) -> dict:
 # The simplified case (section VI-E): guidance with no obstacle
 # ----------------------------------------------------------------------------------------
 def simplified_case(scenario_name: str = SCENARIO, total_time_s: float = QUICK_TIME, reps: int = 30,
-                    offset_m: float = 1.0) -> dict:
+                    offset_m: float = 1.0, planner_settings=()) -> dict:
     """The paper's simplified case (VI-E): guidance with no obstacle.
 
     The vehicle is on a trajectory a previous guided replan bent ``offset_m`` sideways
@@ -278,7 +284,9 @@ def simplified_case(scenario_name: str = SCENARIO, total_time_s: float = QUICK_T
     from deploy.lockstep import warm_up
 
     scenario = load_scenario(scenario_name).with_total_time(total_time_s)
-    core = PlannerCore(scenario)
+    from services.planner.config import PlannerConfig
+
+    core = PlannerCore(scenario, apply_settings(PlannerConfig(), planner_settings))
     reference, config = core.reference, core.config.replan
     warm_up(reference)
     edf = TiledEdf(d_max=1.0)          # nothing observed: free everywhere
@@ -318,7 +326,9 @@ def _f(x, fmt="{:.2f}", none="–"):
 
 
 def markdown_table(rows: list[dict], simplified: dict | None, ratio: dict, meta: dict) -> str:
+    variant = meta.get("planner_settings") or []
     lines = [f"Paper bench: `{meta['command']}` — {meta['date']}, {meta['machine']}", "",
+             *([f"Planner variant: {', '.join(f'`{v}`' for v in variant)}", ""] if variant else []),
              "| mode | T (s) | mean speed (m/s) | paper speed (m/s) | runs | collision-free | all gates | "
              "opt ms mean | opt ms median | opt ms p95 | iterations mean | replans/run | paper |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -550,12 +560,19 @@ def load_reports(specs: list[RunSpec], report_dir: Path):
 def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MODES, out: Path = Path("out/bench_paper"),
           processes: bool = False, seed: int = 0, jobs: int = 1, figures: bool = True, simplified_reps: int = 30,
           command: str = "htp bench paper", progress: bool = True, from_reports: bool = False,
-          resume: bool = False) -> dict:
+          resume: bool = False, planner_settings=()) -> dict:
     """Run the bench; write bench.json, bench.md, reports/ and the figures into ``out``.
-    ``from_reports``: fly nothing, rebuild everything from ``out/reports``."""
+    ``from_reports``: fly nothing, rebuild everything from ``out/reports``.
+    ``planner_settings``: "FIELD=VALUE" PlannerConfig overrides for every run and for the
+    simplified case (a planner variant; ValueError on a bad one, before anything flies)."""
+    from services.planner.config import PlannerConfig
+
+    planner_settings = tuple(planner_settings)
+    apply_settings(PlannerConfig(), planner_settings)     # refuse a bad variant up front
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    specs = [RunSpec(m, float(t), seed + k, processes) for t in totals for m in modes for k in range(runs)]
+    specs = [RunSpec(m, float(t), seed + k, processes, planner_settings)
+             for t in totals for m in modes for k in range(runs)]
     t_start = time.perf_counter()
     if from_reports:
         results = load_reports(specs, out / "reports")
@@ -563,11 +580,13 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
         results = run_all(specs, scenario, out / "reports", jobs=jobs, progress=progress, resume=resume)
     rows = aggregate(results)
     ratio = ratios(rows)
-    simplified = simplified_case(scenario, reps=simplified_reps) if simplified_reps > 0 else None
+    simplified = (simplified_case(scenario, reps=simplified_reps, planner_settings=planner_settings)
+                  if simplified_reps > 0 else None)
     meta = {"command": command, "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
             "machine": f"{_cpu_model()}, {os.cpu_count()} CPUs, {platform.machine()}, Python {platform.python_version()}",
             "scenario": scenario, "deployment": "processes" if processes else "lockstep", "jobs": jobs,
-            "wall_s": round(time.perf_counter() - t_start, 1), "from_reports": from_reports}
+            "wall_s": round(time.perf_counter() - t_start, 1), "from_reports": from_reports,
+            "planner_settings": list(planner_settings)}
     result = {"rows": rows, "ratios": ratio, "simplified": simplified, "meta": meta,
               "errors": [{"run": s.name, "error": e} for s, _, e in results if e],
               "runs": [{"run": s.name, "mode": s.mode, "total_time_s": s.total_time_s, "seed": s.seed,
@@ -581,6 +600,17 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
     return result
 
 
+def _checked_settings(items) -> tuple:
+    from services.planner.config import PlannerConfig
+
+    try:
+        apply_settings(PlannerConfig(), items)
+    except ValueError as exc:
+        print(f"htp bench paper: --planner-set: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    return tuple(items or ())
+
+
 def run(args) -> int:
     totals = [QUICK_TIME] if args.quick and args.times is None else (args.times or list(TOTAL_TIMES))
     runs = 2 if args.quick else args.runs
@@ -589,7 +619,8 @@ def run(args) -> int:
     argv = " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("htp") else "bench paper"
     result = bench(args.scenario, totals, runs, tuple(args.modes), args.out, args.processes, args.seed, args.jobs,
                    not args.no_figures, 5 if args.quick and args.simplified_reps == 30 else args.simplified_reps,
-                   command=f"htp {argv}", from_reports=args.from_reports, resume=args.resume)
+                   command=f"htp {argv}", from_reports=args.from_reports, resume=args.resume,
+                   planner_settings=_checked_settings(args.planner_set))
     print((args.out / "bench.md").read_text(), end="")
     print(f"written: {args.out / 'bench.json'}, {args.out / 'bench.md'}"
           + (f", figures {', '.join(result.get('figures', []))}" if result.get("figures") else ""))

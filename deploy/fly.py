@@ -20,12 +20,14 @@ from __future__ import annotations
 import argparse
 import logging
 import socket
+import sys
 import threading
 import time
 from pathlib import Path
 
 from common import messages as msgs
 from common.scenario import load_scenario
+from common.settings import apply_settings
 from common.transport import Bus, Shutdown, TransportConfig, free_port, wait_for_services
 from deploy.up import ProcessGroup, service_specs
 
@@ -54,9 +56,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--console-port", type=int, default=0, help="console port for --pilot console (0 = free)")
     parser.add_argument("--sim-set", action="append", default=[], metavar="FIELD=VALUE",
                         help="SimConfig override passed to the sim (repeatable)")
+    parser.add_argument("--planner-set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="PlannerConfig override passed to the planner (repeatable; dotted for nested "
+                             "fields), e.g. --planner-set replan.hg_time=arrival")
+
+
+def check_settings(args) -> None:
+    """Refuse bad --sim-set / --planner-set before anything starts (SystemExit 2)."""
+    from services.planner.config import PlannerConfig
+    from services.sim.config import SimConfig
+
+    for flag, config, items in (("--sim-set", SimConfig(), getattr(args, "sim_set", None)),
+                                ("--planner-set", PlannerConfig(), getattr(args, "planner_set", None))):
+        try:
+            apply_settings(config, items)
+        except ValueError as exc:
+            print(f"htp fly: {flag}: {exc}", file=sys.stderr)
+            raise SystemExit(2) from None
 
 
 def run(args) -> int:
+    check_settings(args)
     if args.lockstep:
         from deploy import lockstep
 
@@ -180,6 +200,7 @@ def fly_processes(args) -> dict | None:
                           total_time=args.total_time, rtf=args.rtf, router_listen=[endpoint], connect=[endpoint],
                           ns=ns, console_port=args.console_port, max_restarts=0,
                           sim_extra=["--exit-on-finish", *sum((["--set", s] for s in args.sim_set), [])],
+                          planner_extra=sum((["--set", s] for s in getattr(args, "planner_set", None) or []), []),
                           with_router=not args.connect)
     by_name = {s.name: s for s in specs}
     writer = None

@@ -40,6 +40,7 @@ import numpy as np
 
 from common import messages as msgs
 from common.scenario import Scenario, load_scenario
+from common.settings import apply_settings
 from deploy.report import FlightLog, build_report, write_report
 
 log = logging.getLogger("htp.lockstep")
@@ -62,6 +63,9 @@ class LockstepConfig:
     warm_up: bool = True             # one throwaway replan before the flight (JIT caches, imports)
     sim_overrides: dict = field(default_factory=dict)      # SimConfig field -> value
     mapper_overrides: dict = field(default_factory=dict)   # MapperConfig field -> value
+    sim_settings: tuple = ()         # "FIELD=VALUE" for SimConfig (common.settings), after sim_overrides
+    planner_settings: tuple = ()     # "FIELD=VALUE" for the default planner's PlannerConfig (dotted
+    #                                  for nested ones: "replan.hg_time=arrival"); not with a planner_factory
 
     def __post_init__(self):
         if not (self.state_hz > 0 and self.check_period_s > 0 and self.guidance_ttl_s >= 0):
@@ -237,15 +241,17 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
     if total_time is not None:
         sc = sc.with_total_time(total_time)
     wall0 = time.perf_counter()
-    sim = SimCore(sc, replace(SimConfig(), **config.sim_overrides), seed=seed)
+    sim = SimCore(sc, apply_settings(replace(SimConfig(), **config.sim_overrides), config.sim_settings), seed=seed)
     mapper_cfg = replace(MapperConfig(), world_max=tuple(float(x) for x in sc.world_size),
                          range_max=sim.config.depth_range, **config.mapper_overrides)
     mapper = MapperCore(mapper_cfg)
+    if planner_factory is not None and config.planner_settings:
+        raise ValueError("LockstepConfig.planner_settings apply to the default planner, not to a planner_factory")
     if planner_factory is None:
         from services.planner.config import PlannerConfig
         from services.planner.core import PlannerCore
 
-        pcfg = PlannerConfig(mode=mode)
+        pcfg = apply_settings(PlannerConfig(mode=mode), config.planner_settings)
         if config.opt_delay != "measured":
             # Reproducible runs: the planner's start-time margin must not follow measured
             # optimizer times either (PlannerConfig wants latency_safety > 0: a negligible one).
@@ -413,22 +419,6 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
 # ----------------------------------------------------------------------------------------
 # htp fly --lockstep
 # ----------------------------------------------------------------------------------------
-def _parse_sets(items) -> dict:
-    """["field=value", ...] -> {field: value} with numbers / booleans / tuples parsed."""
-    import ast
-
-    out = {}
-    for item in items or []:
-        if "=" not in item:
-            raise SystemExit(f"--sim-set expects FIELD=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        try:
-            out[k.strip()] = ast.literal_eval(v.strip())
-        except (ValueError, SyntaxError):
-            out[k.strip()] = v.strip()
-    return out
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments when run on its own (``htp fly --lockstep`` uses deploy/fly.py's)."""
     parser.add_argument("--scenario", required=True)
@@ -438,14 +428,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--report", type=Path, default=Path("out/flight.json"))
     parser.add_argument("--sim-set", action="append", default=[])
+    parser.add_argument("--planner-set", action="append", default=[])
 
 
 def run(args) -> int:
     """``htp fly --lockstep``: fly, write the report, print the summary."""
     from deploy.report import summary_line
 
-    cfg = LockstepConfig(sim_overrides=_parse_sets(getattr(args, "sim_set", [])))
     try:
+        cfg = LockstepConfig(sim_settings=tuple(getattr(args, "sim_set", None) or ()),
+                             planner_settings=tuple(getattr(args, "planner_set", None) or ()))
         report = run_lockstep(args.scenario, args.mode, args.pilot, args.total_time, args.seed, cfg)
     except ValueError as exc:
         raise SystemExit(f"htp fly --lockstep: {exc}") from None

@@ -40,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--report", type=Path, default=Path("out/replay.json"), help="flight report / comparison JSON")
     parser.add_argument("--rtf", type=float, default=1.0)
     parser.add_argument("--timeout", type=float, default=None)
+    parser.add_argument("--planner-set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="replay against a planner variant: PlannerConfig override (repeatable; dotted for "
+                             "nested fields), e.g. --planner-set replan.hg_time=arrival")
     parser.add_argument("--tolerance", type=float, default=0.1,
                         help="--offline: largest accepted trajectory deviation, m")
 
@@ -54,6 +57,9 @@ def _scenario_of(args, meta: dict) -> str:
 
 
 def run(args) -> int:
+    from deploy.fly import check_settings
+
+    check_settings(args)
     meta = read_metadata(args.path)
     if args.offline:
         return run_offline(args, meta)
@@ -66,7 +72,7 @@ def run(args) -> int:
         pilot=f"replay:{args.path}", total_time=total,
         seed=args.seed if args.seed is not None else int(meta.get("seed", 0)), lockstep=False,
         report=args.report, rtf=args.rtf, timeout=args.timeout, logs=None, record=None, record_exclude=None,
-        connect=None, console_port=0, sim_set=[])
+        connect=None, console_port=0, sim_set=[], planner_set=list(getattr(args, "planner_set", None) or []))
     report = fly.fly_processes(fly_args)
     if report is None:
         return 1
@@ -173,16 +179,19 @@ def offline_comparisons(path: Path, core_factory) -> list[Comparison]:
     return out
 
 
-def offline_core(scenario, mode: str = "htp"):
+def offline_core(scenario, mode: str = "htp", planner_settings=()):
     """A PlannerCore for re-running recorded requests: warmed up, and with no start-time
     margin of its own (the recorded start time is passed in), so the re-run does not depend
-    on how fast this machine optimizes."""
+    on how fast this machine optimizes.  ``planner_settings``: "FIELD=VALUE" overrides (a
+    planner variant to compare against the recording)."""
     from dataclasses import replace
 
+    from common.settings import apply_settings
     from services.planner.config import PlannerConfig
     from services.planner.core import PlannerCore
 
-    core = PlannerCore(scenario, replace(PlannerConfig(), mode=mode, min_latency_s=0.0, latency_safety=1e-9))
+    config = apply_settings(PlannerConfig(mode=mode), planner_settings)
+    core = PlannerCore(scenario, replace(config, min_latency_s=0.0, latency_safety=1e-9))
     core.warm_up()
     return core
 
@@ -196,7 +205,7 @@ def run_offline(args, meta: dict) -> int:
     if total is not None:
         scenario = scenario.with_total_time(total)
     def factory():
-        return offline_core(scenario, args.mode or meta.get("mode", "htp"))
+        return offline_core(scenario, args.mode or meta.get("mode", "htp"), getattr(args, "planner_set", None) or ())
 
     rows = offline_comparisons(args.path, factory)
     bad = [r for r in rows if r.compared and (not r.same_status or (r.max_deviation_m is not None

@@ -30,6 +30,7 @@ import argparse
 import collections
 import logging
 import threading
+import sys
 import time
 from dataclasses import dataclass
 
@@ -37,6 +38,7 @@ import numpy as np
 
 from common import messages as msgs
 from common.scenario import load_scenario
+from common.settings import apply_settings
 from common.transport import (Bus, MetricsReporter, Shutdown, add_transport_arguments, transport_config_from_args,
                               tune_for_latency)
 
@@ -60,6 +62,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="wall s between the planner's own obstacle checks")
     parser.add_argument("--no-warm-up", dest="warm_up", action="store_false",
                         help="skip the optimizer warm-up call before going live")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override a PlannerConfig field (repeatable; dotted for nested ones), "
+                             "e.g. --set replan.hg_time=arrival --set knot_refinement=2")
     add_transport_arguments(parser)
 
 
@@ -336,7 +341,13 @@ def make_core(scenario, args):
     from services.planner.config import PlannerConfig
     from services.planner.core import PlannerCore
 
-    return PlannerCore(scenario, replace(PlannerConfig(), mode=getattr(args, "mode", None) or "htp"))
+    config = replace(PlannerConfig(), mode=getattr(args, "mode", None) or "htp")
+    try:
+        config = apply_settings(config, getattr(args, "set", None))
+    except ValueError as exc:
+        print(f"htp planner: --set: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    return PlannerCore(scenario, config)
 
 
 def warm_up(core) -> None:

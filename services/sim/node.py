@@ -23,10 +23,12 @@ import argparse
 import dataclasses
 import logging
 import threading
+import sys
 import time
 
 from common import messages as msgs
 from common.scenario import load_scenario
+from common.settings import apply_settings
 from common.transport import (Bus, MetricsReporter, Shutdown, add_transport_arguments, transport_config_from_args,
                               tune_for_latency, wait_for_services)
 
@@ -52,26 +54,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _sim_config(overrides: list[str]):
+    """SimConfig with the ``--set FIELD=VALUE`` overrides (common.settings); a bad one exits."""
     from services.sim.config import SimConfig
 
-    kwargs = {}
-    names = {f.name: f for f in dataclasses.fields(SimConfig)}
-    for item in overrides:
-        name, _, raw = item.partition("=")
-        if name not in names:
-            raise SystemExit(f"--set {item}: SimConfig has no field {name!r} (fields: {', '.join(names)})")
-        default = getattr(SimConfig(), name)
-        if isinstance(default, bool):
-            kwargs[name] = raw.lower() in ("1", "true", "yes")
-        elif isinstance(default, int):
-            kwargs[name] = int(raw)
-        elif isinstance(default, float) or default is None:
-            kwargs[name] = float(raw)
-        elif isinstance(default, tuple):
-            kwargs[name] = tuple(float(x) for x in raw.split(","))
-        else:
-            kwargs[name] = raw
-    return SimConfig(**kwargs)
+    try:
+        return apply_settings(SimConfig(), overrides)
+    except ValueError as exc:
+        print(f"htp sim: --set: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 class _Inbox:

@@ -75,3 +75,33 @@ def test_aggregate_and_ratios_follow_the_reports():
     ratio = bench_paper.ratios(rows)
     assert ratio["opt_ms_median"] == pytest.approx(2.0 / 5.0)
     assert ratio["iterations_mean"] == pytest.approx(20.0 / 50.0)
+
+
+def test_a_bad_planner_variant_is_refused_before_anything_flies(tmp_path, capsys):
+    from services.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "paper", "--quick", "--out", str(tmp_path / "b"), "--planner-set", "replan.box=wide"])
+    assert exc.value.code == 2
+    assert "replan.box=wide" in capsys.readouterr().err
+    assert not (tmp_path / "b").exists()
+    with pytest.raises(ValueError, match="hg_time"):
+        bench_paper.bench("short_course_changed", totals=[10.0], runs=1, out=tmp_path / "c",
+                          planner_settings=["replan.hg_time=soon"], progress=False)
+    assert not (tmp_path / "c").exists()
+
+
+def test_the_planner_variant_reaches_every_run_and_the_record(tmp_path, monkeypatch):
+    seen = []
+
+    def fake_run_one(spec, scenario, report_dir):
+        seen.append(spec.planner_settings)
+        raise RuntimeError("not flown in this test")
+
+    monkeypatch.setattr(bench_paper, "run_one", fake_run_one)
+    data = bench_paper.bench("short_course_changed", totals=[10.0], runs=2, out=tmp_path, simplified_reps=2,
+                             figures=False, progress=False, planner_settings=["replan.hg_time=arrival"])
+    assert seen == [("replan.hg_time=arrival",)] * 4 and len(data["errors"]) == 4
+    assert data["meta"]["planner_settings"] == ["replan.hg_time=arrival"]
+    assert data["simplified"]["htp"]["ok"] == 2
+    assert "Planner variant: `replan.hg_time=arrival`" in (tmp_path / "bench.md").read_text()

@@ -81,3 +81,40 @@ def test_bad_arguments_are_refused():
         run_lockstep("short_course_changed", "htp", "console")
     with pytest.raises(ValueError):
         LockstepConfig(opt_delay="sometimes")
+
+
+def test_planner_settings_configure_the_default_planner(monkeypatch):
+    import services.planner.core as core_module
+
+    seen = []
+
+    class Recording(core_module.PlannerCore):
+        def __init__(self, scenario, config=core_module.PlannerConfig()):
+            seen.append(config)
+            super().__init__(scenario, config)
+
+    monkeypatch.setattr(core_module, "PlannerCore", Recording)
+    cfg = LockstepConfig(max_time_s=1.0, planner_settings=("replan.hg_time=arrival", "brake=false"),
+                         sim_settings=("fpv_width=320",))
+    r = run_lockstep("short_course_changed", "htp", "synthetic", seed=0, config=cfg)
+    assert r["sim_time_s"] > 0
+    assert seen and seen[0].replan.hg_time == "arrival" and seen[0].brake is False
+    assert seen[0].mode.value == "htp"
+    with pytest.raises(ValueError, match="no field 'nope'"):
+        run_lockstep("short_course_changed", "htp", config=LockstepConfig(planner_settings=("nope=1",)))
+    with pytest.raises(ValueError, match="planner_factory"):
+        run_lockstep("short_course_changed", "htp", config=LockstepConfig(planner_settings=("brake=false",)),
+                     planner_factory=lambda sc: core_module.PlannerCore(sc))
+
+
+@pytest.mark.parametrize("flag, item", [("--planner-set", "replan.hg_time=soon"), ("--sim-set", "fpv_width=wide")])
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_htp_fly_refuses_a_bad_setting_before_anything_starts(tmp_path, capsys, flag, item, lockstep):
+    from services.cli import main
+
+    report = tmp_path / "r.json"
+    with pytest.raises(SystemExit) as exc:
+        main(["fly", "--scenario", "short_course_changed", "--report", str(report), flag, item,
+              *(["--lockstep"] if lockstep else [])])
+    assert exc.value.code == 2 and item in capsys.readouterr().err
+    assert not report.exists() and not (tmp_path / "r-logs").exists()

@@ -84,3 +84,20 @@ def test_closed_loop_replay_flies_the_recorded_scenario_with_its_clicks(monkeypa
     assert seen["pilot"] == f"replay:{path}" and seen["scenario"] == meta["scenario"]
     assert seen["mode"] == meta["mode"] and seen["seed"] == int(meta["seed"])
     assert seen["total_time"] == float(meta["total_time_s"]) and not seen["lockstep"]
+    assert seen["planner_set"] == []
+    # against a planner variant: the settings reach the flight
+    assert replay.run(p.parse_args([str(path), "--report", str(tmp_path / "r.json"),
+                                    "--planner-set", "replan.hg_time=arrival"])) == 0
+    assert seen["planner_set"] == ["replan.hg_time=arrival"]
+    with pytest.raises(SystemExit) as exc:
+        replay.run(p.parse_args([str(path), "--offline", "--planner-set", "replan.box=wide"]))
+    assert exc.value.code == 2
+
+
+def test_offline_replay_runs_a_planner_variant():
+    from deploy.replay import offline_core
+
+    scenario = load_scenario("short_course_changed")
+    core = offline_core(scenario, "htp", ["replan.hg_time=arrival", "replan.quad_start=false"])
+    assert core.config.replan.hg_time == "arrival" and core.config.replan.quad_start is False
+    assert core.config.min_latency_s == 0.0     # the offline re-run's own margin stays
