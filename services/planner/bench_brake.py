@@ -14,10 +14,19 @@ deceleration 0.9 or 1.3 x the acceleration limit (nominal and emergency stop), o
 - ``hold mm p99``: distance from the stop point 0.5 s after the planned stop;
 - ``peak/allowed``: largest fitted acceleration over the allowed one;
 - ``fit ms``: median wall time of one ``_fit_brake``.
+
+A second table (``--tracking``, on by default) flies such brakes with the simulator's
+vehicle and tracking controller (``services.sim``: the planner's promise against what the
+vehicle does): a straight course at speed v0 on the x4 knot grid of a 2.5 m reference
+(dt = 2.5 m / v0 / 4), the brake switched in 20 ms before its switch time, 400 Hz
+physics, no wind.  Per speed, deceleration and onset: the planned stopping distance, how
+far the vehicle runs past the planned stop point (``overshoot``), and the largest
+distance from the brake trajectory on the way (``max err``).
 """
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 import numpy as np
@@ -53,6 +62,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--courses", nargs="+", type=_course, default=[_course(c) for c in COURSES],
                         metavar="NAME[:T]", help="scenario name and total time s (default: "
                         + " ".join(COURSES) + ")")
+    parser.add_argument("--no-tracking", dest="tracking", action="store_false",
+                        help="skip the table of brakes flown by the simulator's vehicle and controller")
 
 
 def measure(name: str, total_time: float | None, samples: int, seed: int) -> dict:
@@ -81,6 +92,58 @@ def measure(name: str, total_time: float | None, samples: int, seed: int) -> dic
             "fit_ms": 1e3 * float(np.median(wall))}
 
 
+TRACK_SPEEDS = (4.3, 6.0)            # m/s, the paper's middle and top mean speeds
+TRACK_DECELS = (0.9, 1.3)            # x max_accel: the planner's nominal and emergency stops
+TRACK_ONSETS = (0.1, 0.15, 0.2, 0.25, 0.3)   # s
+
+
+def track_brake(speed: float, decel: float, onset_s: float, h: float = 1.0 / 400.0) -> dict:
+    """A brake at ``decel`` m/s^2 with ``onset_s`` from ``speed`` m/s on a straight course,
+    flown by the simulator's vehicle and controller (imported here: a bench of the
+    planner's brake against the vehicle, not planner code).  Returns planned stopping
+    distance, overshoot past the planned stop point and largest tracking error, m."""
+    from common.bspline import fit_uniform
+    from services.planner.core import brake_trajectory
+    from services.sim.controller import ControllerGains, TrackingController
+    from services.sim.vehicle import Quadrotor, VehicleParams
+
+    dt = 2.5 / speed / 4.0
+    t_switch, ramp = 3.0, 1.5                    # s: the switch, the speed-up from rest before it
+    n_seg = int(math.ceil(8.0 / dt))
+    t = np.linspace(0.0, n_seg * dt, 4000)
+    s = np.where(t < ramp, speed * t ** 2 / (2.0 * ramp), speed * (t - ramp / 2.0))
+    course = fit_uniform(t, np.stack([s, np.zeros_like(s), np.full_like(s, 2.0)], axis=1), 0.0, dt, n_seg + 5,
+                         regularization=1e-8)
+    brake, t_stop, _ = brake_trajectory(course, t_switch, decel, onset_s)
+    params = VehicleParams()
+    vehicle = Quadrotor(params, course(0.0), 0.0)
+    controller = TrackingController(params, ControllerGains())
+    controller.set_trajectory(course)
+    p_stop, switched, far, err, tt = brake(brake.t_end), False, -math.inf, 0.0, 0.0
+    while tt < t_stop + 1.5:
+        if not switched and tt >= t_switch - 0.02:
+            controller.set_trajectory(brake)
+            switched = True
+        vehicle.step(controller.update(vehicle.state(tt)), h)
+        tt += h
+        if switched:
+            far = max(far, float(vehicle.p[0]))
+            err = max(err, float(np.linalg.norm(vehicle.p - brake(min(tt, brake.t_end)))))
+    return {"stop_m": float(p_stop[0] - course(t_switch)[0]), "overshoot_m": far - float(p_stop[0]), "max_err_m": err}
+
+
+def _print_tracking(limit: float) -> None:
+    print("\nbrakes flown by the simulator's vehicle and controller (straight course, x4 grid):\n")
+    print("| v0 m/s | decel m/s^2 | onset s | planned stop m | overshoot m | stop + overshoot m | max err m |")
+    print("|---|---|---|---|---|---|---|")
+    for speed in TRACK_SPEEDS:
+        for fraction in TRACK_DECELS:
+            for onset in TRACK_ONSETS:
+                r = track_brake(speed, fraction * limit, onset)
+                print(f"| {speed:g} | {fraction * limit:g} | {onset:g} | {r['stop_m']:.2f} | {r['overshoot_m']:.3f} | "
+                      f"{r['stop_m'] + r['overshoot_m']:.2f} | {r['max_err_m']:.3f} |")
+
+
 def run(args) -> int:
     print(f"brake fits: {args.samples} random switches per course, seed {args.seed}\n")
     print("| course | dt s | left box % | before p50/p99/max mm | C3 err | hold mm p99 | peak/allowed | fit ms |")
@@ -94,4 +157,8 @@ def run(args) -> int:
         p50, p99, mx = r["before"]
         print(f"| {r['course']} | {r['dt']:.3f} | {r['left_pct']:.1f} | {p50:.2f} / {p99:.2f} / {mx:.2f} | "
               f"{r['c3']:.1e} | {r['hold_p99']:.1f} | {r['peak']:.3f} | {r['fit_ms']:.1f} |")
+    if getattr(args, "tracking", True):
+        from services.planner.config import PlannerConfig
+
+        _print_tracking(PlannerConfig().replan.max_accel)
     return 0
