@@ -57,6 +57,15 @@ class PlannerConfig:
     #                                   the stop): adds v0 x onset / 2 to the distance; on the x4 grid
     #                                   (0.15-0.18 s knots) a shorter onset overshoots the deceleration
     #                                   by 20-30 % in the fit, this one by 5-10 % (then scaled down)
+    brake_emergency_onset_s: float = 0.25  # s, the onset of the emergency stop (brake_emergency_factor):
+    #                                   the vehicle cannot follow 13 m/s^2 reached in 0.15 s -- it ran
+    #                                   0.32 m past the planned stop at 6 m/s (0.26 m at 4.3 m/s), so
+    #                                   the plan promised a clearance the flight did not have; with
+    #                                   0.25 s it stops within 0.07 m of the plan, 0.05 m further on
+    #                                   (htp bench brake, tracking table; BENCHMARKS.md).  On a coarse
+    #                                   grid (short_course at 4 m/s, dt 0.21 s) the spline cannot rise in
+    #                                   0.15 s at all: _fit_brake scaled the emergency deceleration down
+    #                                   to 8.3 m/s^2 there, with 0.25 s it keeps 10.8
     brake_margin_s: float = 0.25      # s of travel added to the stopping distance when deciding to
     #                                   brake: the next chance is one check period (0.1 s) plus a
     #                                   replan's latency away, and the vehicle lags its trajectory
@@ -91,7 +100,8 @@ class PlannerConfig:
                 or self.max_brakes_per_site < 0:
             raise ValueError("PlannerConfig.max_brakes_per_site must be an integer >= 0, "
                              f"got {self.max_brakes_per_site!r}")
-        for name in ("min_latency_s", "auto_replan_interval_s", "brake_onset_s", "brake_margin_s", "brake_backoff_m",
+        for name in ("min_latency_s", "auto_replan_interval_s", "brake_onset_s", "brake_emergency_onset_s",
+                     "brake_margin_s", "brake_backoff_m",
                      "resume_timeout_s", "resume_hold_s", "resume_patience_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):

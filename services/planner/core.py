@@ -519,7 +519,7 @@ class PlannerCore:
         if late:
             spline, t_stop, sigma_stop, peak, decel = _fit_brake(
                 traj, t_switch, cfg.brake_emergency_factor * lim.max_accel, cfg.brake_emergency_factor * allowed,
-                cfg.brake_onset_s)
+                cfg.brake_emergency_onset_s)
             stop_m = float(np.interp(sigma_stop, t, length))
             if stop_m > contact_m and not cfg.brake_hopeless:
                 return (f"hopeless: even the emergency stop ({stop_m:.2f} m) ends past the contact ({contact_m:.2f} m "

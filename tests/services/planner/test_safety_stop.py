@@ -215,3 +215,42 @@ def test_brake_off_flies_on(course, time_nearest):
     _, flown, outcomes = fly(core, t_pole - 2.0, t_pole + 1.0)
     assert core.brakes == 0 and any(out.status is ReplanStatus.INFEASIBLE for _, _, out in outcomes)
     assert pole_clearance(pole, flown).min() < RADIUS     # what the brake is there for
+
+
+def _first_brake(course, time_nearest, lead_s, **settings):
+    sc, pole, edf = course
+    core = PlannerCore(sc, replace(no_detour_config(), **settings))
+    core.warm_up()
+    core.set_edf(edf)
+    t_pole = time_nearest(core.reference, pole.center)
+    _, _, outcomes = fly(core, t_pole - lead_s, t_pole + 0.5, step=0.02)
+    brakes = [out for _, _, out in outcomes if out.trigger == "brake"]
+    return brakes[0] if brakes else None
+
+
+def test_a_late_brake_ramps_up_over_the_emergency_onset(course, time_nearest, monkeypatch):
+    """The pole mapped only 0.55 s ahead: the nominal stop would end past it, so the
+    emergency stop (1.3 x the limit) is fitted -- with ``brake_emergency_onset_s``, since the
+    vehicle cannot follow a faster rise (htp bench brake: 0.3 m past the planned stop)."""
+    import services.planner.core as core_module
+
+    calls = []
+    real = core_module._fit_brake
+
+    def recording(traj, t_switch, decel, allowed, onset_s, *args, **kwargs):
+        calls.append((decel, onset_s))
+        return real(traj, t_switch, decel, allowed, onset_s, *args, **kwargs)
+
+    monkeypatch.setattr(core_module, "_fit_brake", recording)
+    cfg = PlannerConfig()
+    out = _first_brake(course, time_nearest, 0.55, brake_emergency_onset_s=0.3)
+    assert out is not None and out.brake.late and out.brake.stop_m < out.brake.contact_m
+    emergency = cfg.brake_emergency_factor * cfg.replan.max_accel
+    assert calls[-1] == (pytest.approx(emergency), 0.3)
+    assert all(onset == cfg.brake_onset_s for decel, onset in calls[:-1])     # a nominal fit first, if any
+    calls.clear()
+    nominal = _first_brake(course, time_nearest, 0.9, brake_emergency_onset_s=0.3)
+    assert not nominal.brake.late and calls and all(onset == cfg.brake_onset_s for _, onset in calls)
+    assert cfg.brake_emergency_onset_s == 0.25
+    with pytest.raises(ValueError, match="brake_emergency_onset_s"):
+        PlannerConfig(brake_emergency_onset_s=-0.1)
