@@ -311,7 +311,8 @@ class PlannerCore:
         (quintic smoothstep S) while the offset p - R(tau) fades out:
         ``H(x) = R(tau + T * I(u)) + (p - R(tau)) * (1 - S(u))``, u = (x - t_a) / T, I the
         integral of S.  A moving vehicle's velocity ``v`` fades out over the ramp too
-        (``+ v T phi((x - t) / T)``, phi(w) = w (1 - S(w)): H'(t) = v).  After the ramp H is the reference shifted by ``s = t_a + T/2 - tau``:
+        (``+ v T_v phi((x - t) / T_v)``, phi(w) = w (1 - S(w)): H'(t) = v, over its own
+        T_v = max(1 s, 8 |v| / max_accel)).  After the ramp H is the reference shifted by ``s = t_a + T/2 - tau``:
         its control points are the reference's, unchanged, on the shifted knot grid (extended
         at the front to cover ``t``); the ones before are a least-squares fit of H.  T grows
         until H keeps within 0.9 x the speed and acceleration limits.  The new H is both the
@@ -357,9 +358,14 @@ class PlannerCore:
         ahead = np.linspace(tau, min(base.t_end, tau + 4.0), 200)
         v_lim = max(0.9 * cfg.max_speed, 1.02 * float(np.max(np.linalg.norm(base(ahead, 1), axis=1))))
         a_lim = max(0.9 * cfg.max_accel, 1.02 * float(np.max(np.linalg.norm(base(ahead, 2), axis=1))))
+        # the vehicle's own velocity fades out over a time of its own: it carries the vehicle
+        # ~0.27 x fade x |v| on and needs ~4 |v| / fade of acceleration (here half the limit).
+        # Tied to the ramp, which grows below until the limits hold, a vehicle still moving
+        # at 6 m/s when a resume timed out was carried 18 m below the floor (a 26 s ramp)
+        v_fade = max(1.0, 8.0 * float(np.linalg.norm(v)) / cfg.max_accel)
         traj = None
         for _ in range(8):
-            traj = _ramp_onto(base, tau, offset, t_a, ramp, t_cover=t - 1.0, t_now=t, v=v)
+            traj = _ramp_onto(base, tau, offset, t_a, ramp, t_cover=t - 1.0, t_now=t, v=v, v_fade_s=v_fade)
             x = np.linspace(max(traj.t0, t), min(traj.t_end, t_a + ramp + ref.dt), 400)   # flown from t on
             if (np.max(np.linalg.norm(traj(x, 1), axis=1)) <= v_lim
                     and np.max(np.linalg.norm(traj(x, 2), axis=1)) <= a_lim):
@@ -721,11 +727,11 @@ def _smoothstep_integral(u: np.ndarray) -> np.ndarray:
 
 
 def _ramp_onto(ref: UniformBSpline, tau: float, offset: np.ndarray, t_a: float, ramp: float,
-               t_cover: float, t_now: float, v: np.ndarray) -> UniformBSpline:
+               t_cover: float, t_now: float, v: np.ndarray, v_fade_s: float | None = None) -> UniformBSpline:
     """The hold-then-ramp trajectory of :meth:`PlannerCore.retime`: reference ``ref``,
     nearest reference time ``tau`` s, ``offset`` (3,) m = vehicle - ref(tau), ramp start
     ``t_a`` s and length ``ramp`` s, domain start at or before ``t_cover`` s, the vehicle's
-    velocity ``v`` (3,) m/s at ``t_now`` s (fading out over the ramp)."""
+    velocity ``v`` (3,) m/s at ``t_now`` s (fading out over ``v_fade_s`` s, default the ramp)."""
     d, dt, n = ref.degree, ref.dt, ref.n_ctrl
     shift = t_a + 0.5 * ramp - tau
     t0_shift = ref.t0 + shift
@@ -743,9 +749,10 @@ def _ramp_onto(ref: UniformBSpline, tau: float, offset: np.ndarray, t_a: float, 
     x = np.linspace(x_lo, t_hi, 6 * (i_fix - i_lo + 2))
     u = (x - t_a) / ramp
     sigma = np.clip(tau + ramp * _smoothstep_integral(u), ref.t0, ref.t_end)
-    w = (x - t_now) / ramp
+    fade = ramp if v_fade_s is None else v_fade_s
+    w = (x - t_now) / fade
     phi = np.where(w < 0.0, w, w * (1.0 - _smoothstep(w)))      # phi(0) = 0, phi'(0) = 1, 0 after 1
-    target = ref(sigma) + offset[None, :] * (1.0 - _smoothstep(u))[:, None] + ramp * phi[:, None] * v[None, :]
+    target = ref(sigma) + offset[None, :] * (1.0 - _smoothstep(u))[:, None] + fade * phi[:, None] * v[None, :]
     b = collocation_matrix(x, t0_new, dt, n_new, d)
     rhs = target - b[:, i_fix:] @ ctrl[i_fix:] - b[:, :i_lo] @ ctrl[:i_lo]
     free, *_ = np.linalg.lstsq(b[:, i_lo:i_fix], rhs, rcond=None)

@@ -221,6 +221,30 @@ def test_retime_a_moving_vehicle_keeps_its_velocity_at_the_start(scenario):
     assert np.linalg.norm(traj(x, 2), axis=1).max() <= core.config.replan.max_accel
 
 
+def test_a_ramp_from_a_fast_vehicle_stays_near_the_course_and_in_the_world():
+    """Regression (soccer_field_changed at 6 m/s): a resume that timed out with the vehicle
+    still moving at 6.7 m/s got a 26 s ramp whose velocity term carried it 18 m below the
+    floor (unflyable: the planner held instead of resuming).  The velocity now fades over a
+    time of its own, so the ramp's growth does not stretch it."""
+    from services.planner.core import unflyable
+
+    sc = load_scenario("soccer_field_changed").with_total_time(25.0)
+    core = PlannerCore(sc)
+    ref = core.reference
+    tau = 17.0
+    p, v = ref(tau), np.array([6.0, 0.0, -3.0])
+    traj, _, t_up = core._ramp_from(tau + 0.5, p, v, 0.3, ref, tau, 1.0)
+    assert unflyable(traj, sc) is None
+    assert t_up - (tau + 0.5) < 10.0                                    # was 26 s
+    assert np.linalg.norm(traj(tau + 0.5, 1) - v) < 0.1                 # it starts at the vehicle's velocity
+    x = np.linspace(tau + 0.5, t_up, 2000)
+    assert np.linalg.norm(traj(x, 2), axis=1).max() <= 1.02 * max(0.9 * core.config.replan.max_accel,
+                                                                   np.linalg.norm(ref(x - x[0] + tau, 2), axis=1).max())
+    # a slow vehicle (the usual resume) is unaffected: it holds and ramps onto the course
+    slow, _, t_up_slow = core._ramp_from(tau + 0.5, p, np.array([0.2, 0.0, 0.0]), 0.3, ref, tau, 1.0)
+    assert np.linalg.norm(slow(tau + 0.5) - p) < 0.02 and t_up_slow - (tau + 0.5) < 4.0
+
+
 def test_a_replay_adopts_a_re_timed_trajectory_as_reference_and_trajectory(scenario):
     """A recording holds the flown trajectory after a re-time, not the planner's shifted
     reference: set_trajectory refuses it, adopt_retimed takes it as both."""
