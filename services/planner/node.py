@@ -342,8 +342,11 @@ def make_core(scenario, args):
     from services.planner.core import PlannerCore
 
     config = replace(PlannerConfig(), mode=getattr(args, "mode", None) or "htp")
+    settings = list(getattr(args, "set", None) or [])
     try:
-        config = apply_settings(config, getattr(args, "set", None))
+        config = apply_settings(config, settings)
+        if settings:
+            log.info("planner settings: %s", ", ".join(settings))
     except ValueError as exc:
         print(f"htp planner: --set: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
