@@ -191,6 +191,11 @@ class ReplanConfig:
     max_retries: int = 3             # extra attempts after a failed collision check
     retry_col_factor: float = 4.0    # collision weight multiplier per retry
     retry_box_factor: float = 1.5    # box multiplier per retry
+    retry_min_gain: float = 0.0      # m: stop retrying when an attempt clears the obstacle by less than
+    #                                  this more than the best attempt before it (0 = always retry).
+    #                                  5 mm halved the in-flight p95 optimization time at 5-6 m/s (the
+    #                                  infeasible streaks) but the outcomes did not clearly improve
+    #                                  (BENCHMARKS.md, "Flights", 2026-12-17): off by default
     check_spacing: float = 0.05      # m, spacing of the post-check samples (the EDF grid)
     use_compiled: bool = True        # numba kernels for TiledEdf fields (same numbers as numpy)
     detour_start: bool = True        # colliding span: start from a sideways-shifted guess (_detour_start)
@@ -227,6 +232,8 @@ class ReplanConfig:
                 and math.isfinite(self.tail_max_shift) and self.tail_max_shift >= 0):
             raise ValueError(f"ReplanConfig: tail_hold_s >= 0 s, tail_fade_s > 0 s and tail_max_shift >= 0 m "
                              f"required, got {self.tail_hold_s!r}, {self.tail_fade_s!r}, {self.tail_max_shift!r}")
+        if not (math.isfinite(self.retry_min_gain) and self.retry_min_gain >= 0):
+            raise ValueError(f"ReplanConfig.retry_min_gain must be a number >= 0 m, got {self.retry_min_gain!r}")
         if self.hg_time not in ("closest", "arrival"):
             raise ValueError(f"ReplanConfig.hg_time must be 'closest' or 'arrival', got {self.hg_time!r}")
         if self.samples_per_segment < 2 or self.maxeval < 1 or self.max_retries < 0:
@@ -1207,8 +1214,11 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
         if clearance >= threshold:
             status = ReplanStatus.OK
             break
+        stalled = best is not None and clearance < best[0] + config.retry_min_gain
         if best is None or clearance > best[0]:
             best = (clearance, candidate, costs)
+        if stalled and config.retry_min_gain > 0:
+            break
         if traj is not given:
             # the shifted course does not clear (an obstacle the scan ahead did not reach, a
             # gate's frame): the next attempts replan the course as it was, weights unchanged

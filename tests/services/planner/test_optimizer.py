@@ -127,6 +127,25 @@ def test_unavoidable_obstacle_is_infeasible_and_returns_the_input(course):
     assert "epsilon" in res.message
 
 
+def test_retries_stop_when_they_stop_gaining_clearance(course):
+    """``retry_min_gain``: an attempt that clears the obstacle by less than that much more than
+    the best before it ends the retries (inside a solid slab every attempt has clearance 0)."""
+    sc, ref, edf, pole, t_pole = course
+    lo, hi = ref(t_pole) - [4.0, 4.0, 3.0], ref(t_pole) + [4.0, 4.0, 3.0]
+    wall = TiledEdf.from_dense(np.zeros(np.ceil((hi - lo) / 0.05).astype(int), np.float32), origin=lo,
+                               resolution=0.05, d_max=1.0)
+    always = replan(ref, ref, wall, t_pole - 2.0, "non_hg", None, ReplanConfig(max_retries=3, maxeval=30))
+    early = replan(ref, ref, wall, t_pole - 2.0, "non_hg", None,
+                   ReplanConfig(max_retries=3, maxeval=30, retry_min_gain=0.005))
+    assert always.status is early.status is ReplanStatus.INFEASIBLE
+    assert always.attempts == 4 and early.attempts == 2 and early.iterations < always.iterations
+    with pytest.raises(ValueError, match="retry_min_gain"):
+        ReplanConfig(retry_min_gain=-0.01)
+    # a replan that succeeds is not affected: the pole is cleared on the same attempt
+    ok = replan(ref, ref, edf, t_pole - 2.0, "non_hg", None, ReplanConfig(retry_min_gain=0.005))
+    assert ok.ok and ok.attempts == replan(ref, ref, edf, t_pole - 2.0, "non_hg", None).attempts
+
+
 @pytest.mark.parametrize("algorithm", list(Algorithm))
 def test_every_algorithm_avoids_the_pole(course, algorithm):
     sc, ref, edf, pole, t_pole = course
