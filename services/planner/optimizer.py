@@ -194,7 +194,7 @@ class ReplanConfig:
     retry_min_gain: float = 0.0      # m: stop retrying when an attempt clears the obstacle by less than
     #                                  this more than the best attempt before it (0 = always retry).
     #                                  5 mm halved the in-flight p95 optimization time at 5-6 m/s (the
-    #                                  infeasible streaks) but the outcomes did not clearly improve
+    #                                  infeasible streaks) but over 30 seeds the flights were no better
     #                                  (BENCHMARKS.md, "Flights", 2026-12-17): off by default
     check_spacing: float = 0.05      # m, spacing of the post-check samples (the EDF grid)
     use_compiled: bool = True        # numba kernels for TiledEdf fields (same numbers as numpy)
