@@ -14,7 +14,8 @@
   status), then queued for the worker; when the bounded queue is full, the oldest waiting
   request is answered ``busy`` and the new one queued (the newest guidance wins);
 - replans on its own when the upcoming trajectory within the sensing range comes closer
-  than epsilon to an obstacle of the current EDF (the core decides);
+  than epsilon to an obstacle of the current EDF (the core decides); checked whenever
+  tiles have been applied and at least every ``--check-period`` s;
 - publishes every new trajectory on ``planner/trajectory`` and every replan (also failed
   ones) on ``planner/log``; a get on ``planner/current`` answers the last one (a sim that
   restarts mid-flight asks for it).
@@ -48,6 +49,7 @@ log = logging.getLogger("htp.planner")
 CURRENT_KEY = "planner/current"
 CONFIRM_PERIOD_S = 0.5     # wall s between re-sends of a re-timed trajectory not yet tracked
 CONFIRM_TRIES = 40         # re-sends at most
+MAP_SETTLE_S = 0.005       # wall s from a tile's arrival to the obstacle check it brings forward
 CONFIRM_TOL_M = 0.3        # m: a state this close to the trajectory, after it was sent, confirms it
 
 
@@ -59,7 +61,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--queue", type=int, default=1,
                         help="replan requests waiting at most (default 1); when full, the oldest is answered busy")
     parser.add_argument("--check-period", type=float, default=0.05,
-                        help="wall s between the planner's own obstacle checks")
+                        help="wall s between the planner's own obstacle checks (it also checks "
+                             "whenever new map tiles arrive)")
     parser.add_argument("--no-warm-up", dest="warm_up", action="store_false",
                         help="skip the optimizer warm-up call before going live")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -171,7 +174,10 @@ class PlannerNode:
         self.metrics.count("trajectories")
         return seq
 
-    def _apply_inputs(self, with_tiles: bool = True) -> None:
+    def _apply_inputs(self, with_tiles: bool = True) -> int:
+        """Hand the latest state and (``with_tiles``) the waiting tiles to the core; returns
+        the number of tiles applied."""
+        applied = 0
         with self.cv:
             if with_tiles:
                 tiles, self.tiles = self.tiles, []
@@ -194,8 +200,10 @@ class PlannerNode:
             self.metrics.latency("tile_to_planner", (now - tile.stamp_ns) / 1e6)
             self.last_tile_stamp = max(self.last_tile_stamp, tile.stamp_ns)
             self.have_map = True
+            applied += 1
         if tiles:
             self.metrics.count("tiles_applied", len(tiles))
+        return applied
 
     def run(self, shutdown: Shutdown) -> None:
         next_check = 0.0
@@ -203,12 +211,17 @@ class PlannerNode:
         while not shutdown.requested:
             with self.cv:
                 if not self.jobs and not self.tiles:
-                    self.cv.wait(timeout=self.args.check_period)
+                    # woken by a request or a tile, else at the next check (at most 0.1 s
+                    # on, so that a shutdown is seen)
+                    self.cv.wait(timeout=min(max(next_check - time.monotonic(), 0.001), 0.1))
                 job = self.jobs.popleft() if self.jobs else None
             try:
                 # A waiting request goes first: the tiles of the last few ms wait for it
                 # (they are applied right after), the newest state does not.
-                self._apply_inputs(with_tiles=job is None or not self.have_map)
+                if self._apply_inputs(with_tiles=job is None or not self.have_map):
+                    # the map changed: check it soon, not only at the period -- MAP_SETTLE_S
+                    # on, so that the tiles of one depth cloud (published together) make one check
+                    next_check = min(next_check, time.monotonic() + MAP_SETTLE_S)
                 if not self.have_state.is_set() and time.monotonic() >= next_initial:
                     self.publish_trajectory(msgs.TrajectoryReason.INITIAL)
                     next_initial = time.monotonic() + 1.0

@@ -62,11 +62,11 @@ class ScriptedCore:
                                opt_ms=1.5, costs={"total": 1.0, "hg": float("nan")})
 
 
-def _args(ep, ns, queue=2):
+def _args(ep, ns, queue=2, check_period=0.02):
     p = argparse.ArgumentParser()
     planner_node.add_arguments(p)
     return p.parse_args(["--scenario", SCENARIO, "--listen", ep, "--ns", ns, "--queue", str(queue),
-                         "--check-period", "0.02"])
+                         "--check-period", str(check_period)])
 
 
 @pytest.fixture
@@ -74,11 +74,11 @@ def planner():
     """A planner node (scripted core) in a thread, and a client bus connected to it."""
     made = []
 
-    def start(delay=0.0, queue=2):
+    def start(delay=0.0, queue=2, check_period=0.02):
         ep, ns = tr.loopback_endpoint(), "tp"
         core = ScriptedCore(delay)
         shutdown = tr.Shutdown(install=False)
-        th = threading.Thread(target=planner_node.run, args=(_args(ep, ns, queue),),
+        th = threading.Thread(target=planner_node.run, args=(_args(ep, ns, queue, check_period),),
                               kwargs={"core_factory": lambda sc, a: core, "shutdown": shutdown},
                               name="planner-main", daemon=True)
         th.start()
@@ -222,3 +222,20 @@ def test_publishes_initial_trajectory_then_replans_and_logs(planner):
     assert len(guided) == 1 and guided[0].replan_seq == 4 and guided[0].trigger_stamp_ns > 0
     assert logs[0].trajectory_seq == guided[0].seq
     assert any(t.reason is m.TrajectoryReason.OBSTACLE for t in trajs)
+
+
+def test_new_tiles_trigger_the_obstacle_check_without_waiting_for_the_period(planner):
+    # a 30 s check period: only the arrival of a tile can make the node look again in time
+    core, client = planner(check_period=30.0)
+    logs = []
+    client.subscribe(m.PlannerLog, lambda msg, k, ns: logs.append(msg))
+    _feed(client, core)          # the first check runs now (nothing there) ...
+    time.sleep(0.3)
+    core.obstacle = True         # ... then an obstacle: the next periodic check is 30 s away
+    time.sleep(0.5)
+    assert logs == []
+    client.put(client.keys.edf_tile(0, 0, 0), _tile())
+    deadline = time.monotonic() + 5
+    while not logs and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert [(lg.reason, lg.status) for lg in logs] == [("obstacle", "ok")]
