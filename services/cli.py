@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("deploy.record", "record every message of a namespace into an MCAP file"),
     "replay": ("deploy.replay", "replay a recorded session's clicks, or re-run its replans offline"),
     "fuzz": ("deploy.fuzz", "send malformed messages to a running system and check every one is rejected"),
+    "explain": ("deploy.explain", "explain each collision of a recorded flight from what the system knew and did"),
     "gaps": ("deploy.gaps", "audit a recorded session for lost, duplicated or reordered messages"),
     "certs": ("deploy.certs", "generate TLS certificates and secured configs for a multi-host deployment"),
 }

@@ -1,0 +1,264 @@
+"""``htp explain SESSION.mcap``: why did a recorded flight collide?
+
+For each collision event of a recorded session (``htp record`` / ``htp fly --record``) this
+reads back what the system knew and did before it, all from the recording:
+
+- **first in the map**: replaying the recorded EDF tiles in receive order, the first tile
+  after which the map shows a surface within ``vehicle radius + SEEN_MARGIN_M`` of the
+  vehicle's position at the collision -- the sim time of its depth frame (the tile's ``t``)
+  and the sim time it was received, hence how long before the collision the planner could
+  have known;
+- **trajectories** received in the ``window`` s before the collision: each one's reason,
+  the true clearance of its path around the collision time (against the scenario's meshes,
+  ``services.sim.world.World``) and what the map said there when it was published;
+- **tracking**: the vehicle's distance from the trajectory it was flying at the collision;
+- **replans** in the window (``planner/log``): reason, status, optimization time;
+- a one-line **verdict** from those facts: the plan itself cleared the surface (the vehicle
+  left it: tracking), the surface was never in the map, or it was in the map ``dt`` s before
+  and what the replans after that did.
+
+Times: sim seconds.  A message's sim time of arrival is its recorder receive time mapped
+through the recorded states (receive wall clock -> state ``t``), so it is the recorder's
+view, within a few ms of the services'.  Needs ``map/edf``, ``sim/state``, ``sim/event``
+and ``planner/trajectory`` in the recording (``htp fly --record`` keeps them by default).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from common import messages as msgs
+from common.recording import read_metadata, read_session
+
+SEEN_MARGIN_M = 0.1     # m beyond the vehicle radius: a mapped surface this near the contact point "is seen"
+CONTACT_HALF_S = 0.25   # s either side of the collision over which a trajectory's clearance is taken
+
+
+@dataclass
+class TrajectoryLook:
+    """One trajectory received before a collision."""
+
+    seq: int
+    reason: str
+    t_received: float          # sim s (recorder's view)
+    clearance_true: float      # m, min distance of its path to any surface around the collision (centre line)
+    map_said: float            # m, the map's distance at that worst point when it was received
+
+
+@dataclass
+class ReplanLook:
+    t: float
+    reason: str
+    status: str
+    opt_ms: float
+
+
+@dataclass
+class CollisionExplanation:
+    """What was known and done before one collision (see the module docstring)."""
+
+    t: float
+    detail: str
+    position: list[float]                     # m, vehicle centre at the collision
+    radius: float                             # m, the vehicle's collision sphere
+    seen_depth_t: float | None = None         # sim s of the depth frame of the first tile showing it
+    seen_received_t: float | None = None      # sim s that tile was received
+    tracked_seq: int | None = None            # the trajectory flown at the collision
+    tracking_error: float | None = None       # m, vehicle position - that trajectory at the collision
+    trajectories: list[TrajectoryLook] = field(default_factory=list)
+    replans: list[ReplanLook] = field(default_factory=list)
+    verdict: str = ""
+
+    @property
+    def seen_before_s(self) -> float | None:
+        """s between the surface reaching the map and the collision (None: never before)."""
+        if self.seen_received_t is None or self.seen_received_t > self.t:
+            return None
+        return self.t - self.seen_received_t
+
+
+def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> list[CollisionExplanation]:
+    """The explanations of every collision in the session at ``path``, in time order.
+
+    ``scenario``: a Scenario or a name/path (default: the one in the recording's metadata),
+    for the true geometry and the vehicle radius.  ``window_s``: s before a collision whose
+    trajectories and replans are listed.  Raises ValueError when the recording lacks what
+    is needed (no states, or no scenario to be found).
+    """
+    from common.edf import TiledEdf
+    from common.scenario import Scenario, load_scenario
+    from services.sim.vehicle import VehicleParams
+    from services.sim.world import World
+
+    if not (np.isfinite(window_s) and window_s > 0):
+        raise ValueError(f"window must be > 0 s, got {window_s!r}")
+    if scenario is None:
+        scenario = read_metadata(path).get("scenario")
+        if not scenario:
+            raise ValueError(f"{path}: no scenario in the recording's metadata; pass one")
+    if not isinstance(scenario, Scenario):
+        scenario = load_scenario(scenario)
+    radius = float(VehicleParams.from_overrides(scenario.vehicle).radius)
+
+    records = [m for m in read_session(path) if _wanted(m.suffix())]
+    states = [(m.log_time_ns, m.decode()) for m in records if m.suffix() == "sim/state"]
+    if not states:
+        raise ValueError(f"{path}: no sim/state messages recorded")
+    st_w = np.array([w for w, _ in states], dtype=np.float64)
+    st_t = np.array([s.t for _, s in states])
+    st_p = np.array([s.p for _, s in states])
+    order = np.argsort(st_t, kind="stable")
+    st_w, st_t, st_p = st_w[order], st_t[order], st_p[order]
+
+    def sim_time(wall_ns: int) -> float:
+        return float(np.interp(wall_ns, st_w, st_t))
+
+    def position(t: float) -> np.ndarray:
+        return np.array([np.interp(t, st_t, st_p[:, i]) for i in range(3)])
+
+    events = [m.decode() for m in records if m.suffix() == "sim/event"]
+    out = [CollisionExplanation(t=float(e.t), detail=e.detail, position=position(float(e.t)).tolist(), radius=radius)
+           for e in sorted(events, key=lambda e: e.t) if e.kind is msgs.EventKind.COLLISION]
+    if not out:
+        return []
+    world = World(scenario)
+    points = np.array([c.position for c in out])
+    edf = TiledEdf()
+    flown: list[tuple[float, msgs.TrajectoryMsg]] = []   # (sim t received, message)
+    for m in records:
+        suffix = m.suffix()
+        if suffix.startswith("map/edf"):
+            try:
+                tile = m.decode()
+                edf.apply(tile.to_edf_wire())
+            except (msgs.DecodeError, ValueError):
+                continue
+            d, _ = edf.query(points)
+            for c, di in zip(out, d):
+                if c.seen_depth_t is None and di < radius + SEEN_MARGIN_M:
+                    c.seen_depth_t, c.seen_received_t = float(tile.t), sim_time(m.log_time_ns)
+        elif suffix == "planner/trajectory":
+            traj_msg = m.decode()
+            t_rx = sim_time(m.log_time_ns)
+            flown.append((t_rx, traj_msg))
+            for c in out:
+                if c.t - window_s <= t_rx <= c.t:
+                    c.trajectories.append(_look(traj_msg, t_rx, c, world, edf))
+        elif suffix == "planner/log":
+            entry = m.decode()
+            for c in out:
+                if c.t - window_s <= entry.t <= c.t:
+                    c.replans.append(ReplanLook(float(entry.t), str(entry.reason), str(entry.status),
+                                                float(entry.opt_ms)))
+    for c in out:
+        before = [(t, tm) for t, tm in flown if t <= c.t]
+        if before:
+            traj = before[-1][1].trajectory
+            c.tracked_seq = int(before[-1][1].seq)
+            if traj.t0 <= c.t <= traj.t_end:
+                c.tracking_error = float(np.linalg.norm(traj(c.t) - np.asarray(c.position)))
+        c.verdict = _verdict(c)
+    return out
+
+
+def _wanted(suffix: str) -> bool:
+    return suffix in ("sim/state", "sim/event", "planner/trajectory", "planner/log") or suffix.startswith("map/edf")
+
+
+def _look(traj_msg, t_rx: float, c: CollisionExplanation, world, edf) -> TrajectoryLook:
+    traj = traj_msg.trajectory
+    lo, hi = max(traj.t0, t_rx, c.t - CONTACT_HALF_S), min(traj.t_end, c.t + CONTACT_HALF_S)
+    if hi <= lo:
+        return TrajectoryLook(int(traj_msg.seq), traj_msg.reason.value, t_rx, float("nan"), float("nan"))
+    pts = traj(np.linspace(lo, hi, 101))
+    true = world.distance(pts.astype(np.float32))
+    k = int(np.argmin(true))
+    mapped, _ = edf.query(pts[k:k + 1])
+    return TrajectoryLook(int(traj_msg.seq), traj_msg.reason.value, t_rx, float(true[k]), float(mapped[0]))
+
+
+def _verdict(c: CollisionExplanation) -> str:
+    tracked = next((tl for tl in reversed(c.trajectories) if tl.seq == c.tracked_seq), None)
+    if tracked is not None and np.isfinite(tracked.clearance_true) and tracked.clearance_true >= c.radius:
+        err = "" if c.tracking_error is None else f"; the vehicle was {c.tracking_error:.2f} m off it"
+        return (f"tracking: the trajectory flown (seq {tracked.seq}) cleared every surface by "
+                f"{tracked.clearance_true:.3f} m >= the {c.radius:.2f} m radius{err}")
+    ahead = c.seen_before_s
+    if ahead is None:
+        return "unseen: the surface hit was not in the map before the collision"
+    after = [r for r in c.replans if r.t >= c.seen_received_t]
+    statuses = ", ".join(f"{r.reason} {r.status}" for r in after) or "none"
+    return (f"seen late: in the map {ahead:.2f} s before the collision (depth frame at t={c.seen_depth_t:.2f} s, "
+            f"received {1e3 * (c.seen_received_t - c.seen_depth_t):.0f} ms later); replans after that: {statuses}")
+
+
+def report(explanations: list[CollisionExplanation]) -> str:
+    """The explanations as text, one block per collision."""
+    if not explanations:
+        return "no collision in this session"
+    lines = []
+    for i, c in enumerate(explanations, 1):
+        p = ", ".join(f"{x:.2f}" for x in c.position)
+        lines.append(f"collision {i} at t={c.t:.2f} s, vehicle at ({p}): {c.detail}")
+        lines.append(f"  verdict: {c.verdict}")
+        if c.tracking_error is not None:
+            lines.append(f"  flying trajectory {c.tracked_seq}, {c.tracking_error:.3f} m off it")
+        if c.trajectories:
+            lines.append("  trajectories received   seq  reason     at t s   path clearance m   map said m")
+            for tl in c.trajectories:
+                lines.append(f"  {'':22s}{tl.seq:5d}  {tl.reason:9s} {tl.t_received:7.2f}   {tl.clearance_true:16.3f}"
+                             f"   {tl.map_said:10.3f}")
+        if c.replans:
+            lines.append("  replans                 t s  reason     status        opt ms")
+            for r in c.replans:
+                lines.append(f"  {'':20s}{r.t:7.2f}  {r.reason:9s}  {r.status:12s} {r.opt_ms:7.1f}")
+    return "\n".join(lines)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("session", help="MCAP file written by htp record or htp fly --record")
+    p.add_argument("--scenario", default=None, help="scenario name or TOML (default: the recording's metadata)")
+    p.add_argument("--window", type=float, default=1.5, help="s before each collision to list (default 1.5)")
+    p.add_argument("--json", dest="json_path", default=None, help="also write the explanations as JSON here")
+
+
+def run(args) -> int:
+    try:
+        explanations = explain_session(args.session, args.scenario, args.window)
+    except (OSError, ValueError) as exc:
+        print(f"htp explain: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:   # a file that is not an MCAP session
+        print(f"htp explain: cannot read {args.session}: {exc}", file=sys.stderr)
+        return 2
+    print(report(explanations))
+    if args.json_path:
+        rows = [dict(asdict(c), seen_before_s=c.seen_before_s) for c in explanations]
+        Path(args.json_path).write_text(json.dumps(_finite(rows), indent=1, allow_nan=False))
+    return 0
+
+
+def _finite(obj):
+    """``obj`` with every non-finite float replaced by None (JSON has no NaN)."""
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m deploy.explain", description=__doc__.split("\n\n")[0])
+    add_arguments(p)
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,133 @@
+"""`htp explain`: collisions of a recorded session explained from the recording itself.
+
+The sessions are written here, message by message, so every fact is known: the vehicle
+flies along x past the pole of short_course_changed (centre (17, 5.33), radius 0.3 m) on
+short_course_changed, 0.15 m from its surface (the vehicle's radius is 0.2 m)."""
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+from common import messages as m
+from common.bspline import UniformBSpline
+from common.edf import TileLayout, TileUpdate
+from common.recording import SessionWriter
+from deploy import explain
+
+POLE = np.array([17.0, 5.33])
+POLE_R = 0.3
+WALL0 = 1_800_000_000_000_000_000   # ns, wall clock of sim t = 0
+Y_GRAZE = POLE[1] + POLE_R + 0.15   # 0.15 m from the pole: inside the 0.2 m radius
+
+
+def _line(y: float) -> UniformBSpline:
+    """A straight flight along x at height 1.5 m, 4 m/s, x = 13 at t = 0."""
+    n, dt = 20, 0.25
+    i = np.arange(n) - 2.5                           # the quintic's valid domain starts at t0
+    ctrl = np.column_stack([13.0 + 1.0 * i, np.full(n, y), np.full(n, 1.5)])
+    return UniformBSpline(0.0, dt, ctrl)
+
+
+def _pole_tile(t: float) -> m.EdfTile:
+    """The tile holding the pole's near side at the flight's height: distance to its surface."""
+    layout = TileLayout(0.05, 32, (0.0, 0.0, 0.0))
+    index = tuple(int(k) for k in layout.tile_of_point(np.array([17.0, Y_GRAZE, 1.5])))
+    c = layout.tile_voxel_centers(index)
+    d = np.clip(np.hypot(c[..., 0] - POLE[0], c[..., 1] - POLE[1]) - POLE_R, 0.0, 1.0).astype(np.float32)
+    return m.EdfTile.of(TileUpdate(index, 1, d), layout, 1.0, t=t)
+
+
+def _write(path, traj_y: float, state_y: float, tile_t: tuple[float, float] | None, replans=()):
+    """A session: the trajectory at t = 0, states at 100 Hz, the pole's tile (depth frame
+    time, receive time) if given, planner logs (t, reason, status), the collision at x = 17."""
+    traj = _line(traj_y)
+    ts = np.arange(0.0, 1.5, 0.01)
+    tc = float(np.interp(17.0, traj(ts)[:, 0], ts))
+
+    def put(w, msg, t_rx):
+        w.write(f"htp/ex/{msg.key_suffix if isinstance(msg, m.EdfTile) else msg.KEY}", m.encode(msg),
+                WALL0 + int(round(t_rx * 1e9)))
+
+    with SessionWriter(path, {"scenario": "short_course_changed"}) as w:
+        put(w, m.TrajectoryMsg(t=0.0, seq=0, trajectory=traj, reason=m.TrajectoryReason.INITIAL), 0.0)
+        items = [(t, m.State(t=t, p=traj(t) + np.array([0.0, state_y - traj_y, 0.0]), v=traj(t, 1), a=np.zeros(3),
+                             q=np.array([1.0, 0, 0, 0]), w=np.zeros(3), seq=k)) for k, t in enumerate(ts)]
+        if tile_t is not None:
+            items.append((tile_t[1], _pole_tile(tile_t[0])))
+        items += [(t, m.PlannerLog(t=t, seq=k, reason=r, status=s, opt_ms=9.0)) for k, (t, r, s) in enumerate(replans)]
+        items.append((tc, m.Event(t=tc, kind=m.EventKind.COLLISION, detail="hit obstacle0:cylinder")))
+        for t_rx, msg in sorted(items, key=lambda x: x[0]):
+            put(w, msg, t_rx)
+    return tc
+
+
+def test_a_surface_mapped_too_late_is_reported_with_its_lead_time_and_the_replans_after_it(tmp_path):
+    path = tmp_path / "late.mcap"
+    tc = _write(path, Y_GRAZE, Y_GRAZE, tile_t=(0.40, 0.46), replans=[(0.3, "guidance", "ok"),
+                                                                       (0.5, "obstacle", "infeasible")])
+    [c] = explain.explain_session(path)
+    assert c.radius == pytest.approx(0.2)
+    assert c.position[0] == pytest.approx(17.0, abs=0.05) and c.position[1] == pytest.approx(Y_GRAZE)
+    assert c.seen_depth_t == pytest.approx(0.40) and c.seen_received_t == pytest.approx(0.46, abs=0.011)
+    assert c.seen_before_s == pytest.approx(tc - 0.46, abs=0.011)
+    assert c.tracked_seq == 0 and c.tracking_error == pytest.approx(0.0, abs=1e-6)
+    [look] = c.trajectories
+    assert look.clearance_true == pytest.approx(0.15, abs=0.01)   # the pole's mesh is a 32-gon
+    assert look.map_said == pytest.approx(1.0)                     # nothing in the map when it came
+    assert c.verdict.startswith("seen late")
+    assert "obstacle infeasible" in c.verdict and "guidance ok" not in c.verdict   # only replans after it
+    assert [r.status for r in c.replans] == ["ok", "infeasible"]
+
+
+def test_a_trajectory_that_cleared_the_surface_makes_it_a_tracking_error(tmp_path):
+    path = tmp_path / "track.mcap"
+    _write(path, traj_y=POLE[1] + POLE_R + 0.45, state_y=Y_GRAZE, tile_t=(0.1, 0.12))
+    [c] = explain.explain_session(path)
+    assert c.tracking_error == pytest.approx(0.30, abs=1e-3)
+    assert c.trajectories[0].clearance_true == pytest.approx(0.45, abs=0.01)
+    assert c.verdict.startswith("tracking")
+
+
+@pytest.mark.parametrize("tile_t", [None, (1.3, 1.35)])
+def test_a_surface_not_in_the_map_before_the_collision_is_unseen(tmp_path, tile_t):
+    path = tmp_path / "unseen.mcap"
+    _write(path, Y_GRAZE, Y_GRAZE, tile_t=tile_t)
+    [c] = explain.explain_session(path)
+    assert c.seen_before_s is None
+    assert c.verdict.startswith("unseen")
+
+
+def _args(session, **kw):
+    p = argparse.ArgumentParser()
+    explain.add_arguments(p)
+    return p.parse_args([str(session)] + [x for k, v in kw.items() for x in (f"--{k}", str(v))])
+
+
+def test_the_command_prints_writes_json_and_refuses_bad_input(tmp_path, capsys):
+    path = tmp_path / "late.mcap"
+    _write(path, Y_GRAZE, Y_GRAZE, tile_t=(0.40, 0.46))
+    out = tmp_path / "x.json"
+    assert explain.run(_args(path, json=out)) == 0
+    text = capsys.readouterr().out
+    assert "collision 1 at t=" in text and "seen late" in text and "hit obstacle0:cylinder" in text
+    rows = json.loads(out.read_text())
+    assert len(rows) == 1 and rows[0]["seen_depth_t"] == pytest.approx(0.40)
+
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(b"not an mcap file")
+    assert explain.run(_args(garbage)) == 2
+    assert explain.run(_args(tmp_path / "missing.mcap")) == 2
+    assert explain.run(_args(path, window=-1)) == 2
+    err = capsys.readouterr().err
+    assert err.count("htp explain:") == 3
+
+    clean = tmp_path / "clean.mcap"
+    with SessionWriter(clean, {"scenario": "short_course_changed"}) as w:
+        st = m.State(t=0.0, p=np.array([3.0, 3.0, 1.5]), v=np.zeros(3), a=np.zeros(3), q=np.array([1.0, 0, 0, 0]),
+                     w=np.zeros(3))
+        w.write("htp/ex/sim/state", m.encode(st), WALL0)
+    assert explain.run(_args(clean)) == 0
+    assert "no collision" in capsys.readouterr().out
