@@ -12,6 +12,8 @@ reads back what the system knew and did before it, all from the recording:
   the true clearance of its path around the collision time (against the scenario's meshes,
   ``services.sim.world.World``) and what the map said there when it was published;
 - **tracking**: the vehicle's distance from the trajectory it was flying at the collision;
+- **contact**: how long it lasted and how deep the vehicle's centre went (signed distance
+  from the recorded states: a graze stays outside, a flight through a box goes inside);
 - **replans** in the window (``planner/log``): reason, status, optimization time;
 - a one-line **verdict** from those facts: the plan itself cleared the surface (the vehicle
   left it: tracking), the surface was never in the map, or it was in the map ``dt`` s before
@@ -70,6 +72,9 @@ class CollisionExplanation:
     seen_received_t: float | None = None      # sim s that tile was received
     tracked_seq: int | None = None            # the trajectory flown at the collision
     tracking_error: float | None = None       # m, vehicle position - that trajectory at the collision
+    deepest: float | None = None              # m, least signed distance of the vehicle centre to a
+    #                                           surface during the contact (< 0: inside the solid)
+    contact_s: float | None = None            # s the contact lasted (states until sd > radius + 0.05)
     trajectories: list[TrajectoryLook] = field(default_factory=list)
     replans: list[ReplanLook] = field(default_factory=list)
     verdict: str = ""
@@ -156,6 +161,7 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
                     c.replans.append(ReplanLook(float(entry.t), str(entry.reason), str(entry.status),
                                                 float(entry.opt_ms)))
     for c in out:
+        c.deepest, c.contact_s = _contact(world, st_t, st_p, c)
         before = [(t, tm) for t, tm in flown if t <= c.t]
         if before:
             traj = before[-1][1].trajectory
@@ -164,6 +170,24 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
                 c.tracking_error = float(np.linalg.norm(traj(c.t) - np.asarray(c.position)))
         c.verdict = _verdict(c)
     return out
+
+
+def _contact(world, st_t: np.ndarray, st_p: np.ndarray, c: CollisionExplanation,
+             hysteresis: float = 0.05, longest_s: float = 5.0) -> tuple[float | None, float | None]:
+    """(least signed distance m, duration s) of the contact that starts at ``c.t``, from the
+    recorded states: it lasts while the centre is nearer than radius + ``hysteresis`` to a
+    surface or inside a solid (the referee's rule)."""
+    k = (st_t >= c.t - 1e-9) & (st_t <= c.t + longest_s)
+    if not k.any():
+        return None, None
+    t, p = st_t[k], st_p[k]
+    sd = world.distance(p.astype(np.float32)).astype(float)
+    sd[world.inside(p)] *= -1.0
+    free = np.flatnonzero(sd > c.radius + hysteresis)
+    end = int(free[0]) if free.size else len(sd)
+    if end == 0:
+        return float(sd[0]), 0.0
+    return float(sd[:end].min()), float(t[min(end, len(t) - 1)] - t[0])
 
 
 def _wanted(suffix: str) -> bool:
@@ -206,6 +230,10 @@ def report(explanations: list[CollisionExplanation]) -> str:
         p = ", ".join(f"{x:.2f}" for x in c.position)
         lines.append(f"collision {i} at t={c.t:.2f} s, vehicle at ({p}): {c.detail}")
         lines.append(f"  verdict: {c.verdict}")
+        if c.deepest is not None:
+            depth = (f"{-c.deepest:.3f} m inside the solid" if c.deepest < 0
+                     else f"{c.deepest:.3f} m from the surface (radius {c.radius:.2f} m)")
+            lines.append(f"  contact: {c.contact_s:.2f} s, the centre at its deepest {depth}")
         if c.tracking_error is not None:
             lines.append(f"  flying trajectory {c.tracked_seq}, {c.tracking_error:.3f} m off it")
         if c.trajectories:

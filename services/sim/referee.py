@@ -8,7 +8,8 @@ Rules (issue 3, contract event kinds in ../shared/DESIGN.md):
   the course, is no attempt), or it passes a *later* gate, which skips every gate before;
 - collision: the vehicle sphere (``radius``) comes closer than its radius to any surface
   (exact distance from the raycasting scene); one event per contact, a new one only after
-  the vehicle has come free by ``contact_hysteresis``;
+  the vehicle has come free by ``contact_hysteresis`` -- and out of the solid: a flight
+  through a box is one contact, not one at each face;
 - finished: once the last gate is resolved; timeout: sim time reaches ``timeout_s``;
   out of bounds: the centre leaves the world box grown by ``bounds_margin``.
 Finished, timeout and out of bounds end the mission (``done``); nothing is judged after.
@@ -136,17 +137,22 @@ class Referee:
         if self._clearance_budget > 0 and not self.in_contact:
             return []
         d = float(self.world.distance(p[None])[0])
-        self._clearance_budget = d - self.radius - self.contact_hysteresis
+        # signed: the distance is unsigned, and deep inside a solid it grows again -- a
+        # flight through a box is one contact, not one at each face
+        inside = bool(self.world.inside(p[None])[0])
+        sd = -d if inside else d
+        self._clearance_budget = sd - self.radius - self.contact_hysteresis
         if self.in_contact:
-            if d > self.radius + self.contact_hysteresis:
+            if sd > self.radius + self.contact_hysteresis:
                 self.in_contact = False
             return []
-        if d < self.radius:
+        if sd < self.radius:
             self.in_contact = True
             self.collisions += 1
             _, _, ids = self.world.closest(p[None])
+            where = f"centre {d:.3f} m inside it" if inside else f"clearance {d:.3f} m < radius {self.radius} m"
             return [RefereeEvent(t, EventKind.COLLISION, _gate_of(int(ids[0])),
-                                 f"hit {self.world.name_of(int(ids[0]))} (clearance {d:.3f} m < radius {self.radius} m)")]
+                                 f"hit {self.world.name_of(int(ids[0]))} ({where})")]
         return []
 
     @property

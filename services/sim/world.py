@@ -220,6 +220,16 @@ class World:
         p = np.ascontiguousarray(np.asarray(points, dtype=np.float32).reshape(-1, 3))
         return self.scene.compute_distance(o3d.core.Tensor(p), nthreads=self.nthreads).numpy()
 
+    def inside(self, points) -> np.ndarray:
+        """Whether world points (N, 3) lie inside a solid (gate bar, obstacle): bool (N,).
+        open3d decides by the parity of ray crossings, which is exact for the closed,
+        non-overlapping meshes built here (boxes, capped cylinders, a gate's four bars);
+        the floor is no solid (below it is out of bounds)."""
+        p = np.ascontiguousarray(np.asarray(points, dtype=np.float32).reshape(-1, 3))
+        if not self.solids:
+            return np.zeros(len(p), dtype=bool)
+        return self.object_scene.compute_occupancy(o3d.core.Tensor(p), nthreads=self.nthreads).numpy() > 0.5
+
     def closest(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """For world points (N, 3): distance (N,) m, closest surface points (N, 3), and the
         object ids (N,) int32 of the surfaces they lie on."""

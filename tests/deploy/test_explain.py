@@ -40,12 +40,12 @@ def _pole_tile(t: float) -> m.EdfTile:
     return m.EdfTile.of(TileUpdate(index, 1, d), layout, 1.0, t=t)
 
 
-def _write(path, traj_y: float, state_y: float, tile_t: tuple[float, float] | None, replans=()):
+def _write(path, traj_y: float, state_y: float, tile_t: tuple[float, float] | None, replans=(), x_hit=17.0):
     """A session: the trajectory at t = 0, states at 100 Hz, the pole's tile (depth frame
-    time, receive time) if given, planner logs (t, reason, status), the collision at x = 17."""
+    time, receive time) if given, planner logs (t, reason, status), the collision at x = ``x_hit``."""
     traj = _line(traj_y)
     ts = np.arange(0.0, 1.5, 0.01)
-    tc = float(np.interp(17.0, traj(ts)[:, 0], ts))
+    tc = float(np.interp(x_hit, traj(ts)[:, 0], ts))
 
     def put(w, msg, t_rx):
         w.write(f"htp/ex/{msg.key_suffix if isinstance(msg, m.EdfTile) else msg.KEY}", m.encode(msg),
@@ -80,6 +80,17 @@ def test_a_surface_mapped_too_late_is_reported_with_its_lead_time_and_the_replan
     assert c.verdict.startswith("seen late")
     assert "obstacle infeasible" in c.verdict and "guidance ok" not in c.verdict   # only replans after it
     assert [r.status for r in c.replans] == ["ok", "infeasible"]
+    assert c.deepest == pytest.approx(0.15, abs=0.01)          # a graze: the centre stayed outside
+    assert 0.0 < c.contact_s < 0.5
+
+
+def test_a_flight_through_the_pole_is_one_contact_that_went_inside(tmp_path):
+    path = tmp_path / "through.mcap"
+    _write(path, POLE[1], POLE[1], tile_t=None, x_hit=POLE[0] - POLE_R - 0.2)   # through the pole's axis
+    [c] = explain.explain_session(path)
+    assert c.deepest == pytest.approx(-POLE_R, abs=0.025)   # states 4 cm apart
+    # touching from 0.2 m before the surface to 0.25 m after it: (0.2 + 0.6 + 0.25) m at 4 m/s
+    assert c.contact_s == pytest.approx(1.05 / 4.0, abs=0.03)
 
 
 def test_a_trajectory_that_cleared_the_surface_makes_it_a_tracking_error(tmp_path):

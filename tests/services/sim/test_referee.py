@@ -120,6 +120,25 @@ def test_collision_with_an_obstacle_and_the_floor(scenario, world):
     assert kinds(events) == [(EventKind.COLLISION, None)] and "floor" in events[0].detail
 
 
+def test_flying_through_a_box_is_one_contact_that_ends_outside_it(scenario, world):
+    # the box spans x 14.5-15.5; in its middle the (unsigned) distance to a face is 0.5 m,
+    # more than radius + hysteresis: the contact must not end there, nor restart at the far face
+    ref = referee(scenario, world)
+    events = fly(ref, [[13, 15, 2], [15.0, 15, 2]])
+    assert kinds(events) == [(EventKind.COLLISION, None)] and "clearance" in events[0].detail
+    assert ref.in_contact and world.inside(np.array([[15.0, 15, 2]]))[0]
+    events = fly(ref, [[15.0, 15, 2], [15.7, 15, 2]])
+    assert events == [] and ref.in_contact                  # 0.2 m past the far face: still touching
+    events = fly(ref, [[15.7, 15, 2], [17.0, 15, 2]])
+    assert events == [] and not ref.in_contact and ref.collisions == 1
+
+
+def test_a_contact_that_starts_inside_a_solid_says_so(scenario, world):
+    ref = referee(scenario, world)
+    [event] = ref.update(0.01, [15.0, 15.0, 2.4], [15.0, 15.0, 2.5])   # at the box's centre
+    assert event.kind is EventKind.COLLISION and "inside it" in event.detail
+
+
 def test_fast_moves_still_detect_contact(scenario, world):
     # large steps (as at high speed) must not jump over the clearance bookkeeping
     ref = referee(scenario, world)
