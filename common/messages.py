@@ -897,11 +897,15 @@ class Metrics(Message):
                    max_len=64), latency_ms=lat, counters=counters, applied=tuple(applied), stamp_ns=_stamp(d, w))
 
 
+MAX_LOG_MESSAGE = 1024   # characters of a PlannerLog's message
+
+
 @dataclass(frozen=True, eq=False)
 class PlannerLog(Message):
     """One replan as the planner ran it (key ``planner/log``), whether or not it produced a
     trajectory: ``reason`` (guidance / obstacle), ``status``, optimizer figures, the request
-    it answered (``request_seq``) and the published trajectory's seq (``trajectory_seq``)."""
+    it answered (``request_seq``) and the published trajectory's seq (``trajectory_seq``);
+    ``message`` (extension): the planner's own account (why infeasible, why no brake)."""
 
     KEY: ClassVar[str] = "planner/log"
     t: float
@@ -916,10 +920,12 @@ class PlannerLog(Message):
     segment: tuple[int, int] | None = None
     costs: dict = field(default_factory=dict)
     guidance: np.ndarray | None = None
+    message: str = ""              # what the planner said of it (why infeasible, why no brake), <= 1024 chars
     stamp_ns: int = 0
 
     def to_wire(self) -> dict:
         return {"t": float(self.t), "stamp_ns": int(self.stamp_ns), "seq": int(self.seq), "reason": str(self.reason),
+                "message": str(self.message)[:MAX_LOG_MESSAGE],
                 "status": str(getattr(self.status, "value", self.status)),
                 "request_seq": self.request_seq, "trajectory_seq": self.trajectory_seq,
                 "opt_ms": float(self.opt_ms), "iterations": int(self.iterations),
@@ -943,7 +949,9 @@ class PlannerLog(Message):
                    evaluations=_as_int(d.get("evaluations", 0), f"{w}.evaluations"),
                    segment=None if seg is None else (_as_int(seg[0], f"{w}.segment"), _as_int(seg[1], f"{w}.segment")),
                    costs=_float_map(d.get("costs"), f"{w}.costs"),
-                   guidance=None if g is None else _vec(g, f"{w}.guidance", 3), stamp_ns=_stamp(d, w))
+                   guidance=None if g is None else _vec(g, f"{w}.guidance", 3),
+                   message=_as_str(d.get("message") or "", f"{w}.message", max_len=MAX_LOG_MESSAGE),
+                   stamp_ns=_stamp(d, w))
 
 
 class CommandName(str, Enum):

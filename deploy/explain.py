@@ -14,7 +14,8 @@ reads back what the system knew and did before it, all from the recording:
 - **tracking**: the vehicle's distance from the trajectory it was flying at the collision;
 - **contact**: how long it lasted and how deep the vehicle's centre went (signed distance
   from the recorded states: a graze stays outside, a flight through a box goes inside);
-- **replans** in the window (``planner/log``): reason, status, optimization time;
+- **replans** in the window (``planner/log``): reason, status, optimization time and, for
+  the failed ones, the planner's own account (why infeasible, why it did not brake);
 - a one-line **verdict** from those facts: the plan itself cleared the surface (the vehicle
   left it: tracking), the surface was never in the map, or it was in the map ``dt`` s before
   and what the replans after that did.
@@ -58,6 +59,7 @@ class ReplanLook:
     reason: str
     status: str
     opt_ms: float
+    message: str = ""          # the planner's account (why infeasible, why no brake)
 
 
 @dataclass
@@ -159,7 +161,7 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
             for c in out:
                 if c.t - window_s <= entry.t <= c.t:
                     c.replans.append(ReplanLook(float(entry.t), str(entry.reason), str(entry.status),
-                                                float(entry.opt_ms)))
+                                                float(entry.opt_ms), entry.message))
     for c in out:
         c.deepest, c.contact_s = _contact(world, st_t, st_p, c)
         before = [(t, tm) for t, tm in flown if t <= c.t]
@@ -244,7 +246,8 @@ def report(explanations: list[CollisionExplanation]) -> str:
         if c.replans:
             lines.append("  replans                 t s  reason     status        opt ms")
             for r in c.replans:
-                lines.append(f"  {'':20s}{r.t:7.2f}  {r.reason:9s}  {r.status:12s} {r.opt_ms:7.1f}")
+                said = f"  {r.message[:160]}" if r.message and r.status != "ok" else ""
+                lines.append(f"  {'':20s}{r.t:7.2f}  {r.reason:9s}  {r.status:12s} {r.opt_ms:7.1f}{said}")
     return "\n".join(lines)
 
 

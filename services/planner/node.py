@@ -325,7 +325,8 @@ class PlannerNode:
             request_seq=request_seq, trajectory_seq=traj_seq, opt_ms=float(result.opt_ms),
             iterations=int(result.iterations), evaluations=int(result.evaluations),
             segment=None if result.segment is None else tuple(int(i) for i in result.segment),
-            costs=_finite(result.costs), guidance=None if guidance is None else np.asarray(guidance, dtype=float)))
+            costs=_finite(result.costs), guidance=None if guidance is None else np.asarray(guidance, dtype=float),
+            message=str(getattr(result, "message", "") or "")))
         self.log_seq += 1
         return traj_seq
 

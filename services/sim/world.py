@@ -98,8 +98,9 @@ def cylinder_arrays(center, radius: float, height: float, segments: int = CYLIND
     return v, tris
 
 
-def gate_arrays(gate: Gate) -> tuple[np.ndarray, np.ndarray]:
-    """The four bars of a gate frame around its opening: vertices, triangles."""
+def gate_bars(gate: Gate) -> list[tuple[np.ndarray, tuple[float, float, float], float]]:
+    """The four bars of a gate frame around its opening, as boxes (centre (3,) m, size in
+    gate axes (normal, lateral, up) m, yaw rad)."""
     w, h = gate.inner
     f = gate.frame
     lat, up = gate.lateral, np.array([0.0, 0.0, 1.0])
@@ -109,7 +110,49 @@ def gate_arrays(gate: Gate) -> tuple[np.ndarray, np.ndarray]:
         (up * (h / 2 + f / 2), (f, w, f)),
         (-up * (h / 2 + f / 2), (f, w, f)),
     ]
-    return _merge([box_arrays(gate.center + off, size, gate.yaw) for off, size in bars])
+    return [(np.asarray(gate.center, float) + off, size, gate.yaw) for off, size in bars]
+
+
+def gate_arrays(gate: Gate) -> tuple[np.ndarray, np.ndarray]:
+    """The four bars of a gate frame around its opening: vertices, triangles."""
+    return _merge([box_arrays(c, size, yaw) for c, size, yaw in gate_bars(gate)])
+
+
+@dataclass(frozen=True)
+class SolidShapes:
+    """The solids' analytic shapes, for inside tests: oriented boxes (gate bars, box
+    obstacles) -- centres (M, 3) m, half extents (M, 3) m in their own axes, yaws (M,) rad
+    about z -- and upright cylinders -- centres (K, 3) m, radii (K,) m, half heights (K,) m."""
+
+    box_c: np.ndarray
+    box_h: np.ndarray
+    box_yaw: np.ndarray
+    cyl_c: np.ndarray
+    cyl_r: np.ndarray
+    cyl_h: np.ndarray
+
+    @classmethod
+    def of(cls, scenario: Scenario) -> "SolidShapes":
+        boxes = [b for g in scenario.gates for b in gate_bars(g)]
+        boxes += [(np.asarray(o.center, float), o.size, o.yaw) for o in scenario.obstacles if o.kind == "box"]
+        cyls = [o for o in scenario.obstacles if o.kind == "cylinder"]
+        return cls(np.array([b[0] for b in boxes], float).reshape(-1, 3),
+                   0.5 * np.array([b[1] for b in boxes], float).reshape(-1, 3),
+                   np.array([b[2] for b in boxes], float),
+                   np.array([o.center for o in cyls], float).reshape(-1, 3),
+                   np.array([o.radius for o in cyls], float), 0.5 * np.array([o.height for o in cyls], float))
+
+    def inside(self, points: np.ndarray) -> np.ndarray:
+        """Whether world points (N, 3) m lie inside (or on) any solid: bool (N,)."""
+        p = np.asarray(points, float).reshape(-1, 3)
+        d = p[:, None, :] - self.box_c[None]                              # (N, M, 3)
+        c, s = np.cos(self.box_yaw), np.sin(self.box_yaw)
+        local = np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]], axis=-1)
+        in_box = np.all(np.abs(local) <= self.box_h[None], axis=-1).any(axis=1)
+        e = p[:, None, :] - self.cyl_c[None]                              # (N, K, 3)
+        in_cyl = ((np.hypot(e[..., 0], e[..., 1]) <= self.cyl_r[None])
+                  & (np.abs(e[..., 2]) <= self.cyl_h[None])).any(axis=1)
+        return in_box | in_cyl
 
 
 def obstacle_arrays(ob: Obstacle) -> tuple[np.ndarray, np.ndarray]:
@@ -195,6 +238,7 @@ class World:
         edges = self.part_boxes[:, [4, 2, 1], :] - self.part_boxes[:, :1, :]
         self.part_thickness = np.linalg.norm(edges, axis=-1).min(axis=1) if len(parts) else np.zeros(0)
         self._by_id = {obj.object_id: obj for obj in self.objects}
+        self.shapes = SolidShapes.of(scenario)
 
     def _solid_sources(self):
         return list(self.scenario.gates) + list(self.scenario.obstacles)
@@ -221,14 +265,12 @@ class World:
         return self.scene.compute_distance(o3d.core.Tensor(p), nthreads=self.nthreads).numpy()
 
     def inside(self, points) -> np.ndarray:
-        """Whether world points (N, 3) lie inside a solid (gate bar, obstacle): bool (N,).
-        open3d decides by the parity of ray crossings, which is exact for the closed,
-        non-overlapping meshes built here (boxes, capped cylinders, a gate's four bars);
-        the floor is no solid (below it is out of bounds)."""
-        p = np.ascontiguousarray(np.asarray(points, dtype=np.float32).reshape(-1, 3))
-        if not self.solids:
-            return np.zeros(len(p), dtype=bool)
-        return self.object_scene.compute_occupancy(o3d.core.Tensor(p), nthreads=self.nthreads).numpy() > 0.5
+        """Whether world points (N, 3) m lie inside a solid (gate bar, obstacle): bool (N,);
+        the floor is no solid (below it is out of bounds).  From the solids' analytic
+        shapes, not open3d's ``compute_occupancy``: its ray-parity test called points in
+        gate openings inside (measured: up to 24 of 2 000 random points in gate 5's opening
+        of soccer_field_changed, with 1 or 3 rays)."""
+        return self.shapes.inside(points)
 
     def closest(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """For world points (N, 3): distance (N,) m, closest surface points (N, 3), and the

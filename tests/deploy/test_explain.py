@@ -57,7 +57,8 @@ def _write(path, traj_y: float, state_y: float, tile_t: tuple[float, float] | No
                              q=np.array([1.0, 0, 0, 0]), w=np.zeros(3), seq=k)) for k, t in enumerate(ts)]
         if tile_t is not None:
             items.append((tile_t[1], _pole_tile(tile_t[0])))
-        items += [(t, m.PlannerLog(t=t, seq=k, reason=r, status=s, opt_ms=9.0)) for k, (t, r, s) in enumerate(replans)]
+        items += [(t, m.PlannerLog(t=t, seq=k, reason=r, status=s, opt_ms=9.0, message=f"said {k}"))
+                  for k, (t, r, s) in enumerate(replans)]
         items.append((tc, m.Event(t=tc, kind=m.EventKind.COLLISION, detail="hit obstacle0:cylinder")))
         for t_rx, msg in sorted(items, key=lambda x: x[0]):
             put(w, msg, t_rx)
@@ -79,7 +80,8 @@ def test_a_surface_mapped_too_late_is_reported_with_its_lead_time_and_the_replan
     assert look.map_said == pytest.approx(1.0)                     # nothing in the map when it came
     assert c.verdict.startswith("seen late")
     assert "obstacle infeasible" in c.verdict and "guidance ok" not in c.verdict   # only replans after it
-    assert [r.status for r in c.replans] == ["ok", "infeasible"]
+    assert [(r.status, r.message) for r in c.replans] == [("ok", "said 0"), ("infeasible", "said 1")]
+    assert "said 1" in explain.report([c]) and "said 0" not in explain.report([c])   # failed ones only
     assert c.deepest == pytest.approx(0.15, abs=0.01)          # a graze: the centre stayed outside
     assert 0.0 < c.contact_s < 0.5
 

@@ -103,3 +103,38 @@ def test_bundled_worlds_build():
         assert len(w.objects) == 1 + len(sc.gates) + len(sc.obstacles)
         # the start is clear of everything
         assert w.distance(sc.start_position[None])[0] > 0.5
+
+
+def test_inside_is_exact_at_every_face_and_never_in_a_gate_opening():
+    # soccer_field_changed: ten yawed gates, a box and a cylinder (open3d's ray parity called
+    # points in gate 5's opening inside there)
+    from services.sim.world import gate_bars
+
+    w = World(load_scenario("soccer_field_changed"), nthreads=1)
+    rng = np.random.default_rng(3)
+    for g in w.scenario.gates:
+        up = np.array([0.0, 0.0, 1.0])
+        k = rng.uniform(-1, 1, (500, 3)) * [0.3, g.inner[0] / 2 - 0.01, g.inner[1] / 2 - 0.01]
+        opening = g.center + k[:, :1] * g.normal + k[:, 1:2] * g.lateral + k[:, 2:] * up
+        assert not w.inside(opening).any(), g.name
+        for c, size, yaw in gate_bars(g):
+            axes = np.array([[math.cos(yaw), math.sin(yaw), 0.0], [-math.sin(yaw), math.cos(yaw), 0.0], up])
+            assert w.inside(c[None])[0]
+            for i, (a, half) in enumerate(zip(axes, np.asarray(size) / 2)):
+                for sign in (-1, 1):
+                    assert w.inside((c + sign * (half - 0.01) * a)[None])[0]
+                    if i == 0:   # across the frame's thickness (along the other axes a bar meets its neighbour)
+                        assert not w.inside((c + sign * (half + 0.01) * a)[None])[0]
+    box, cyl = w.scenario.obstacles[1], w.scenario.obstacles[0]
+    assert box.kind == "box" and cyl.kind == "cylinder"
+    for sign in (-1, 1):
+        for i in range(3):
+            e = np.eye(3)[i] * sign * box.size[i] / 2
+            assert w.inside((box.center + 0.99 * e)[None])[0] and not w.inside((box.center + 1.01 * e)[None])[0]
+    ang = rng.uniform(0, 2 * math.pi, 200)
+    ring = np.column_stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)])
+    assert w.inside(cyl.center + (cyl.radius - 0.01) * ring).all()
+    assert not w.inside(cyl.center + (cyl.radius + 0.01) * ring).any()
+    assert not w.inside(cyl.center + np.array([[0.0, 0.0, cyl.height / 2 + 0.01]]))[0]
+    # far from every solid, and on the floor: outside
+    assert not w.inside(np.array([[1.0, 1.0, 1.0], [20.0, 20.0, 0.0]])).any()
