@@ -17,7 +17,10 @@ Writes to ``--out`` (default ``out/bench_paper``):
   ``fig6_gate8.png`` (the gate 8 close-up, both modes).
 
 ``success_rate`` is the paper's "success rate of avoiding obstacles": the share of runs
-without a collision.  ``all_gates_rate``: the share passing every gate.
+without a collision.  ``all_gates_rate``: the share passing every gate.  ``overlap_m_median``
+(the table's "overlap m"): how deep the collisions went -- over the collided runs, the median
+of each run's worst overlap (vehicle radius - least signed distance of its centre to a
+surface, from the flown path: up to 0.2 m the centre stayed outside, beyond it went inside).
 
 The simplified case (section VI-E): one replan of a displaced segment with no obstacle
 in the map, HTP (the person clicks back onto the course) against Non-HG (no click),
@@ -221,12 +224,20 @@ def aggregate(results, course_length_m: float | None = None) -> list[dict]:
             "replans": int(opt.size), "replans_per_run": None if n == 0 else opt.size / n,
             "gates_passed_mean": None if n == 0 else float(np.mean([r["gates_passed"] for r in reports])),
             "collisions_mean": None if n == 0 else float(np.mean([r["collisions"] for r in reports])),
+            # how deep the collided runs went: the median over them of each run's worst overlap
+            # (radius - least signed distance of the centre; > radius: the centre went inside)
+            "overlap_m_median": _median([r.get("max_overlap_m") for r in reports]),
             "finished_rate": rate(lambda r: r["finished"]),
             "click_to_reply_p50_ms": _median_of(reports, "click_to_reply", "p50"),
             "failed_runs": failed.get((mode, total), 0),
         })
     rows.sort(key=lambda r: (-r["total_time_s"], MODES.index(r["mode"]) if r["mode"] in MODES else 9))
     return rows
+
+
+def _median(values) -> float | None:
+    vals = [float(v) for v in values if v is not None]
+    return float(np.median(vals)) if vals else None
 
 
 def _median_of(reports, name, key):
@@ -330,8 +341,8 @@ def markdown_table(rows: list[dict], simplified: dict | None, ratio: dict, meta:
     lines = [f"Paper bench: `{meta['command']}` — {meta['date']}, {meta['machine']}", "",
              *([f"Planner variant: {', '.join(f'`{v}`' for v in variant)}", ""] if variant else []),
              "| mode | T (s) | mean speed (m/s) | paper speed (m/s) | runs | collision-free | all gates | "
-             "opt ms mean | opt ms median | opt ms p95 | iterations mean | replans/run | paper |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "overlap m | opt ms mean | opt ms median | opt ms p95 | iterations mean | replans/run | paper |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         paper = PAPER.get(r["mode"], {})
         paper_txt = f"{paper.get('opt_ms_mean', '–')} ms, {paper.get('iterations_mean', '–')} it"
@@ -341,7 +352,7 @@ def markdown_table(rows: list[dict], simplified: dict | None, ratio: dict, meta:
         lines.append(
             f"| {r['mode']} | {r['total_time_s']:g} | {_f(r['mean_speed_mps'])} | {r['paper_speed_mps']:.2f} | "
             f"{r['runs']} | {_f(r['success_rate'], '{:.0%}')} | {_f(r['all_gates_rate'], '{:.0%}')} | "
-            f"{_f(r['opt_ms_mean'])} | {_f(r['opt_ms_median'])} | {_f(r['opt_ms_p95'])} | "
+            f"{_f(r.get('overlap_m_median'))} | {_f(r['opt_ms_mean'])} | {_f(r['opt_ms_median'])} | {_f(r['opt_ms_p95'])} | "
             f"{_f(r['iterations_mean'], '{:.1f}')} | {_f(r['replans_per_run'], '{:.1f}')} | {paper_txt} |")
     lines += ["", f"HTP / Non-HG (pooled over speeds): median opt time {_f(ratio.get('opt_ms_median'))}, "
               f"mean opt time {_f(ratio.get('opt_ms_mean'))}, mean iterations {_f(ratio.get('iterations_mean'))} "

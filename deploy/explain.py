@@ -37,6 +37,7 @@ import numpy as np
 
 from common import messages as msgs
 from common.recording import read_metadata, read_session
+from deploy.report import contact_depths
 
 SEEN_MARGIN_M = 0.1     # m beyond the vehicle radius: a mapped surface this near the contact point "is seen"
 CONTACT_HALF_S = 0.25   # s either side of the collision over which a trajectory's clearance is taken
@@ -163,7 +164,8 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
                     c.replans.append(ReplanLook(float(entry.t), str(entry.reason), str(entry.status),
                                                 float(entry.opt_ms), entry.message))
     for c in out:
-        c.deepest, c.contact_s = _contact(world, st_t, st_p, c)
+        [contact] = contact_depths(st_t, st_p, [c.t], world.signed_distance, c.radius)
+        c.deepest, c.contact_s = contact["deepest_m"], contact["duration_s"]
         before = [(t, tm) for t, tm in flown if t <= c.t]
         if before:
             traj = before[-1][1].trajectory
@@ -172,24 +174,6 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
                 c.tracking_error = float(np.linalg.norm(traj(c.t) - np.asarray(c.position)))
         c.verdict = _verdict(c)
     return out
-
-
-def _contact(world, st_t: np.ndarray, st_p: np.ndarray, c: CollisionExplanation,
-             hysteresis: float = 0.05, longest_s: float = 5.0) -> tuple[float | None, float | None]:
-    """(least signed distance m, duration s) of the contact that starts at ``c.t``, from the
-    recorded states: it lasts while the centre is nearer than radius + ``hysteresis`` to a
-    surface or inside a solid (the referee's rule)."""
-    k = (st_t >= c.t - 1e-9) & (st_t <= c.t + longest_s)
-    if not k.any():
-        return None, None
-    t, p = st_t[k], st_p[k]
-    sd = world.distance(p.astype(np.float32)).astype(float)
-    sd[world.inside(p)] *= -1.0
-    free = np.flatnonzero(sd > c.radius + hysteresis)
-    end = int(free[0]) if free.size else len(sd)
-    if end == 0:
-        return float(sd[0]), 0.0
-    return float(sd[:end].min()), float(t[min(end, len(t) - 1)] - t[0])
 
 
 def _wanted(suffix: str) -> bool:

@@ -180,7 +180,7 @@ def mean_speed(scenario) -> float | None:
 
 def fly_processes(args) -> dict | None:
     """Fly one mission through the process deployment; returns the report (also written)."""
-    from deploy.report import build_report, write_report
+    from deploy.report import build_report, contact_extras, write_report
 
     scenario = load_scenario(args.scenario)
     if args.total_time is not None:
@@ -277,7 +277,8 @@ def fly_processes(args) -> dict | None:
                                   "rtf": args.rtf, "exit_codes": codes, "logs": str(log_dir),
                                   "recording": None if args.record is None else str(args.record),
                                   "latency_samples_ms": {k: [round(x, 3) for x in v]
-                                                         for k, v in collector.log.latency_ms.items()}})
+                                                         for k, v in collector.log.latency_ms.items()},
+                                  **contact_extras(collector.log, scenario)})
     write_report(report, args.report)
     return report
 
@@ -296,4 +297,9 @@ def print_summary(report: dict, path) -> None:
         else:
             parts.append(f"{name} n/a")
     print("latency: " + "; ".join(parts))
+    contacts = [c for c in report.get("contacts") or [] if c.get("overlap_m") is not None]
+    if contacts:
+        print("contacts: " + "; ".join(
+            f"t={c['t']:.2f} s overlap {c['overlap_m']:.2f} m{' (centre inside)' if c['deepest_m'] < 0 else ''}"
+            for c in contacts) + "  (htp explain on a --record session says why)")
     print(f"report: {path}")

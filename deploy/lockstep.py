@@ -41,7 +41,7 @@ import numpy as np
 from common import messages as msgs
 from common.scenario import Scenario, load_scenario
 from common.settings import apply_settings
-from deploy.report import FlightLog, build_report, write_report
+from deploy.report import FlightLog, build_report, contact_extras, write_report
 
 log = logging.getLogger("htp.lockstep")
 
@@ -410,7 +410,7 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
     extras = {"end": end_kind, "wall_time_s": wall, "rtf_achieved": sim.t / wall if wall > 0 else None,
               "opt_delay": config.opt_delay, "sim_time_s": sim.t, "warm_up_ms": warm_ms,
               "wall_s_by_part": {k: round(v, 3) for k, v in spent.items()},
-              "session": operator.session()}
+              "session": operator.session(), **contact_extras(flight, sc, sim.world)}
     return build_report(flight, scenario=sc.name, mode=mode, pilot=pilot_name, seed=seed, deployment="lockstep",
                         total_time_s=sc.total_time_s, mean_speed_mps=reference_speed, gates_total=len(sc.gates),
                         end_time_s=sim.t, extras=extras)

@@ -118,6 +118,54 @@ class FlightLog:
         return np.array(self._t), np.stack(self._p), np.stack(self._v)
 
 
+def contact_depths(t: np.ndarray, p: np.ndarray, t_collisions, signed_distance, radius: float,
+                   hysteresis: float = 0.05, longest_s: float = 5.0) -> list[dict]:
+    """How deep each collision went, from the flown samples.
+
+    ``t`` (M,) s and ``p`` (M, 3) m: the flown states; ``t_collisions``: the sim times the
+    referee's collision events start; ``signed_distance(points (K, 3)) -> (K,)`` m, negative
+    inside a solid (``World.signed_distance``); ``radius`` m: the vehicle's.  A contact lasts
+    while the centre is nearer than ``radius + hysteresis`` to a surface or inside a solid
+    (the referee's rule), at most ``longest_s``.  Returns per collision ``{"t", "deepest_m"
+    (least signed distance of the centre: < 0 inside the solid, < radius overlapping it),
+    "overlap_m" (radius - deepest_m: how far the sphere went into it), "duration_s"}``; the
+    depth is that of the samples, so a coarse sampling sees a contact shallower than it was.
+    """
+    t, p = np.asarray(t, float), np.asarray(p, float).reshape(-1, 3)
+    out = []
+    for tc in t_collisions:
+        k = (t >= float(tc) - 1e-9) & (t <= float(tc) + longest_s)
+        if not k.any():
+            out.append({"t": float(tc), "deepest_m": None, "overlap_m": None, "duration_s": None})
+            continue
+        tk = t[k]
+        sd = np.asarray(signed_distance(p[k]), dtype=float)
+        free = np.flatnonzero(sd > radius + hysteresis)
+        end = int(free[0]) if free.size else sd.size
+        deepest = float(sd[:max(end, 1)].min())
+        out.append({"t": float(tc), "deepest_m": deepest, "overlap_m": radius - deepest,
+                    "duration_s": float(tk[min(end, tk.size - 1)] - tk[0])})
+    return out
+
+
+def contact_extras(log: "FlightLog", scenario, world=None) -> dict:
+    """Report extras from :func:`contact_depths` over a flight log's collisions: ``contacts``
+    (one dict per collision) and ``max_overlap_m`` (None without a collision).  The
+    scenario gives the vehicle radius and, unless ``world`` (a sim ``World``) is given, the
+    geometry (built only when there is a collision)."""
+    times = [e.t for e in log.events if e.kind == "collision"]
+    if not times:
+        return {"contacts": [], "max_overlap_m": None}
+    from services.sim.vehicle import VehicleParams
+    from services.sim.world import World
+
+    world = world if world is not None else World(scenario)
+    t, p, _ = log.flown
+    contacts = contact_depths(t, p, times, world.signed_distance, VehicleParams.from_overrides(scenario.vehicle).radius)
+    overlaps = [c["overlap_m"] for c in contacts if c["overlap_m"] is not None]
+    return {"contacts": contacts, "max_overlap_m": max(overlaps) if overlaps else None}
+
+
 def stats(values, keys=("mean", "median", "p95", "max")) -> dict:
     """Summary of a sample: mean, median, pNN (percentile NN), max, min; None when empty."""
     a = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)

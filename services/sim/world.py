@@ -272,6 +272,13 @@ class World:
         of soccer_field_changed, with 1 or 3 rays)."""
         return self.shapes.inside(points)
 
+    def signed_distance(self, points) -> np.ndarray:
+        """Distance (N,) m from world points (N, 3) to the nearest surface, negative inside
+        a solid (:meth:`distance` with the sign of :meth:`inside`)."""
+        d = self.distance(points).astype(np.float64)
+        d[self.inside(points)] *= -1.0
+        return d
+
     def closest(self, points) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """For world points (N, 3): distance (N,) m, closest surface points (N, 3), and the
         object ids (N,) int32 of the surfaces they lie on."""

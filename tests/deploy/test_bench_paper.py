@@ -54,27 +54,30 @@ def test_quick_bench_cli(tmp_path):
 
 
 def test_aggregate_and_ratios_follow_the_reports():
-    def rep(collided, gates, opts, iters):
+    def rep(collided, gates, opts, iters, overlap=None):
         return {"collided": collided, "gates_passed": gates, "gates_total": 10, "finished": True, "collisions": int(collided),
-                "mean_speed_mps": 4.3, "latency_ms": {},
+                "mean_speed_mps": 4.3, "latency_ms": {}, "max_overlap_m": overlap,
                 "replan_log": [{"status": "ok", "opt_ms": o, "iterations": i} for o, i in zip(opts, iters)]
                 + [{"status": "busy", "opt_ms": 0.0, "iterations": 0}]}
 
     S = bench_paper.RunSpec
     results = [(S("htp", 35.0, 0), rep(False, 10, [1.0, 2.0], [10, 20]), None),
-               (S("htp", 35.0, 1), rep(True, 9, [3.0], [30]), None),
+               (S("htp", 35.0, 1), rep(True, 9, [3.0], [30], overlap=0.05), None),
+               (S("htp", 35.0, 2), rep(True, 9, [3.0], [30], overlap=0.45), None),
                (S("non_hg", 35.0, 0), rep(True, 7, [4.0, 6.0], [40, 60]), None),
                (S("non_hg", 35.0, 1), None, "boom")]
     rows = bench_paper.aggregate(results)
     htp = next(r for r in rows if r["mode"] == "htp")
     non = next(r for r in rows if r["mode"] == "non_hg")
-    assert htp["runs"] == 2 and htp["success_rate"] == 0.5 and htp["all_gates_rate"] == 0.5
-    assert htp["opt_ms_mean"] == pytest.approx(2.0) and htp["opt_ms_median"] == pytest.approx(2.0)
-    assert htp["iterations_mean"] == pytest.approx(20.0) and htp["replans"] == 3
+    assert htp["runs"] == 3 and htp["success_rate"] == pytest.approx(1 / 3) and htp["all_gates_rate"] == pytest.approx(1 / 3)
+    assert htp["opt_ms_mean"] == pytest.approx(2.25) and htp["opt_ms_median"] == pytest.approx(2.5)
+    assert htp["iterations_mean"] == pytest.approx(22.5) and htp["replans"] == 4
+    assert htp["overlap_m_median"] == pytest.approx(0.25)          # over the collided runs that measured it
     assert non["runs"] == 1 and non["failed_runs"] == 1 and non["success_rate"] == 0.0
+    assert non["overlap_m_median"] is None                            # an old report without the key
     ratio = bench_paper.ratios(rows)
-    assert ratio["opt_ms_median"] == pytest.approx(2.0 / 5.0)
-    assert ratio["iterations_mean"] == pytest.approx(20.0 / 50.0)
+    assert ratio["opt_ms_median"] == pytest.approx(2.5 / 5.0)
+    assert ratio["iterations_mean"] == pytest.approx(22.5 / 50.0)
 
 
 def test_a_bad_planner_variant_is_refused_before_anything_flies(tmp_path, capsys):

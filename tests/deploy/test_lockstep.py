@@ -118,3 +118,19 @@ def test_htp_fly_refuses_a_bad_setting_before_anything_starts(tmp_path, capsys, 
               *(["--lockstep"] if lockstep else [])])
     assert exc.value.code == 2 and item in capsys.readouterr().err
     assert not report.exists() and not (tmp_path / "r-logs").exists()
+
+
+def test_a_flight_through_the_pole_is_one_collision_with_its_depth_in_the_report(htp_flight):
+    # the planner made blind (a 5 cm sensing range, no brake): the vehicle flies the prior's
+    # reference straight through the new pole (radius 0.3 m)
+    r = run_lockstep("short_course_changed", "non_hg", "none", seed=0,
+                     config=LockstepConfig(max_time_s=5.0, opt_delay="none",
+                                           planner_settings=("sensing_range=0.05", "brake=false")))
+    assert r["collisions"] == 1, r["events"]      # entry and exit face are one contact
+    [c] = r["contacts"]
+    assert "obstacle0" in next(e["detail"] for e in r["events"] if e["kind"] == "collision")
+    assert c["deepest_m"] == pytest.approx(-0.3, abs=0.02)        # through the pole's axis
+    assert r["max_overlap_m"] == pytest.approx(c["overlap_m"]) == pytest.approx(0.2 - c["deepest_m"])
+    assert 0.1 < c["duration_s"] < 0.5
+    # a report lists one contact per collision
+    assert len(htp_flight["contacts"]) == htp_flight["collisions"]

@@ -73,3 +73,23 @@ def test_written_json_reads_back_with_nulls(tmp_path):
     assert back["replan_log"][0]["costs"]["total"] is None
     assert CONTRACT_KEYS <= set(back)
     assert "gates 0/3" in summary_line(back)
+
+
+def test_contact_depths_follow_the_signed_distance_until_the_vehicle_is_free():
+    from deploy.report import contact_depths
+
+    # a wall x <= 0 (signed distance = x); the vehicle comes in to x = -0.3 and back out
+    t = np.arange(0.0, 2.0, 0.01)
+    x = np.abs(t - 1.0) * 1.0 - 0.3                  # 0.7 at t = 0, -0.3 at t = 1, 0.69 at the end
+    p = np.column_stack([x, np.zeros_like(x), np.zeros_like(x)])
+    t_hit = float(t[np.argmax(x < 0.2)])              # the referee's event: closer than the 0.2 m radius
+    [c] = contact_depths(t, p, [t_hit], lambda q: q[:, 0], radius=0.2)
+    assert c["deepest_m"] == pytest.approx(-0.3) and c["overlap_m"] == pytest.approx(0.5)
+    # in contact from x < 0.2 (t = 0.51) until x > 0.25 on the way out (t = 1.55, 1.56)
+    assert c["duration_s"] == pytest.approx(1.05, abs=0.015)
+    # a graze: the centre stays outside
+    [g] = contact_depths(t, p + [0.4, 0, 0], [t_hit + 0.4], lambda q: q[:, 0], radius=0.2)
+    assert g["deepest_m"] == pytest.approx(0.1) and g["overlap_m"] == pytest.approx(0.1)
+    # nothing flown after the event: unknown, not zero
+    [u] = contact_depths(t, p, [5.0], lambda q: q[:, 0], radius=0.2)
+    assert u["deepest_m"] is None and u["duration_s"] is None
