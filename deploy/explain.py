@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -38,6 +39,8 @@ import numpy as np
 from common import messages as msgs
 from common.recording import read_metadata, read_session
 from deploy.report import contact_depths
+
+log = logging.getLogger("htp.explain")
 
 SEEN_MARGIN_M = 0.1     # m beyond the vehicle radius: a mapped surface this near the contact point "is seen"
 CONTACT_HALF_S = 0.25   # s either side of the collision over which a trajectory's clearance is taken
@@ -113,8 +116,17 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
         scenario = load_scenario(scenario)
     radius = float(VehicleParams.from_overrides(scenario.vehicle).radius)
 
-    records = [m for m in read_session(path) if _wanted(m.suffix())]
-    states = [(m.log_time_ns, m.decode()) for m in records if m.suffix() == "sim/state"]
+    # pass 1: states and events (small); pass 2 streams the rest in receive order (tiles
+    # are 64 KiB each: a flight's are not held in memory)
+    states, events, skipped = [], [], 0
+    for m in read_session(path, ("sim/state", "sim/event")):
+        msg = _decoded(m)
+        if msg is None:
+            skipped += 1
+        elif isinstance(msg, msgs.State):
+            states.append((m.log_time_ns, msg))
+        else:
+            events.append(msg)
     if not states:
         raise ValueError(f"{path}: no sim/state messages recorded")
     st_w = np.array([w for w, _ in states], dtype=np.float64)
@@ -129,7 +141,6 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
     def position(t: float) -> np.ndarray:
         return np.array([np.interp(t, st_t, st_p[:, i]) for i in range(3)])
 
-    events = [m.decode() for m in records if m.suffix() == "sim/event"]
     out = [CollisionExplanation(t=float(e.t), detail=e.detail, position=position(float(e.t)).tolist(), radius=radius)
            for e in sorted(events, key=lambda e: e.t) if e.kind is msgs.EventKind.COLLISION]
     if not out:
@@ -138,31 +149,36 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
     points = np.array([c.position for c in out])
     edf = TiledEdf()
     flown: list[tuple[float, msgs.TrajectoryMsg]] = []   # (sim t received, message)
-    for m in records:
+    for m in read_session(path):
         suffix = m.suffix()
-        if suffix.startswith("map/edf"):
+        if not (suffix.startswith("map/edf") or suffix in ("planner/trajectory", "planner/log")):
+            continue
+        msg = _decoded(m)
+        if msg is None:
+            skipped += 1
+        elif isinstance(msg, msgs.EdfTile):
             try:
-                tile = m.decode()
-                edf.apply(tile.to_edf_wire())
-            except (msgs.DecodeError, ValueError):
+                edf.apply(msg.to_edf_wire())
+            except ValueError:          # a tile of another layout
+                skipped += 1
                 continue
             d, _ = edf.query(points)
             for c, di in zip(out, d):
                 if c.seen_depth_t is None and di < radius + SEEN_MARGIN_M:
-                    c.seen_depth_t, c.seen_received_t = float(tile.t), sim_time(m.log_time_ns)
-        elif suffix == "planner/trajectory":
-            traj_msg = m.decode()
+                    c.seen_depth_t, c.seen_received_t = float(msg.t), sim_time(m.log_time_ns)
+        elif isinstance(msg, msgs.TrajectoryMsg):
             t_rx = sim_time(m.log_time_ns)
-            flown.append((t_rx, traj_msg))
+            flown.append((t_rx, msg))
             for c in out:
                 if c.t - window_s <= t_rx <= c.t:
-                    c.trajectories.append(_look(traj_msg, t_rx, c, world, edf))
-        elif suffix == "planner/log":
-            entry = m.decode()
+                    c.trajectories.append(_look(msg, t_rx, c, world, edf))
+        elif isinstance(msg, msgs.PlannerLog):
             for c in out:
-                if c.t - window_s <= entry.t <= c.t:
-                    c.replans.append(ReplanLook(float(entry.t), str(entry.reason), str(entry.status),
-                                                float(entry.opt_ms), entry.message))
+                if c.t - window_s <= msg.t <= c.t:
+                    c.replans.append(ReplanLook(float(msg.t), str(msg.reason), str(msg.status),
+                                                float(msg.opt_ms), msg.message))
+    if skipped:
+        log.warning("%s: %d recorded messages could not be decoded and were skipped", path, skipped)
     for c in out:
         [contact] = contact_depths(st_t, st_p, [c.t], world.signed_distance, c.radius)
         c.deepest, c.contact_s = contact["deepest_m"], contact["duration_s"]
@@ -176,8 +192,12 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
     return out
 
 
-def _wanted(suffix: str) -> bool:
-    return suffix in ("sim/state", "sim/event", "planner/trajectory", "planner/log") or suffix.startswith("map/edf")
+def _decoded(m):
+    """A recorded message's typed form, or None when it does not decode (it is skipped)."""
+    try:
+        return m.decode()
+    except msgs.DecodeError:
+        return None
 
 
 def _look(traj_msg, t_rx: float, c: CollisionExplanation, world, edf) -> TrajectoryLook:

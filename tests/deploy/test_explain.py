@@ -144,3 +144,22 @@ def test_the_command_prints_writes_json_and_refuses_bad_input(tmp_path, capsys):
         w.write("htp/ex/sim/state", m.encode(st), WALL0)
     assert explain.run(_args(clean)) == 0
     assert "no collision" in capsys.readouterr().out
+
+
+def test_undecodable_messages_are_skipped_with_a_warning(tmp_path, caplog):
+    path = tmp_path / "late.mcap"
+    _write(path, Y_GRAZE, Y_GRAZE, tile_t=(0.40, 0.46))
+    bad = tmp_path / "bad.mcap"
+    from common.recording import read_metadata, read_session
+
+    with SessionWriter(bad, read_metadata(path)) as w:
+        for k, rec in enumerate(read_session(path)):
+            w.write(rec.key, rec.payload, rec.log_time_ns)
+            if k == 3:   # garbage under a trajectory, a tile and a state key
+                for key in ("htp/ex/planner/trajectory", "htp/ex/map/edf/1/2/3", "htp/ex/sim/state"):
+                    w.write(key, b"\xc1 not msgpack", rec.log_time_ns)
+    [good] = explain.explain_session(path)
+    with caplog.at_level("WARNING"):
+        [c] = explain.explain_session(bad)
+    assert c.verdict == good.verdict and c.seen_depth_t == good.seen_depth_t
+    assert "3 recorded messages could not be decoded" in caplog.text
