@@ -925,8 +925,8 @@ class PlannerLog(Message):
 
     def to_wire(self) -> dict:
         return {"t": float(self.t), "stamp_ns": int(self.stamp_ns), "seq": int(self.seq), "reason": str(self.reason),
-                "message": str(self.message)[:MAX_LOG_MESSAGE],
                 "status": str(getattr(self.status, "value", self.status)),
+                "message": str(self.message)[:MAX_LOG_MESSAGE],
                 "request_seq": self.request_seq, "trajectory_seq": self.trajectory_seq,
                 "opt_ms": float(self.opt_ms), "iterations": int(self.iterations),
                 "evaluations": int(self.evaluations),

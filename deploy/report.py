@@ -119,18 +119,21 @@ class FlightLog:
 
 
 def contact_depths(t: np.ndarray, p: np.ndarray, t_collisions, signed_distance, radius: float,
-                   hysteresis: float = 0.05, longest_s: float = 5.0) -> list[dict]:
+                   hysteresis: float | None = None, longest_s: float = 5.0) -> list[dict]:
     """How deep each collision went, from the flown samples.
 
     ``t`` (M,) s and ``p`` (M, 3) m: the flown states; ``t_collisions``: the sim times the
     referee's collision events start; ``signed_distance(points (K, 3)) -> (K,)`` m, negative
     inside a solid (``World.signed_distance``); ``radius`` m: the vehicle's.  A contact lasts
     while the centre is nearer than ``radius + hysteresis`` to a surface or inside a solid
-    (the referee's rule), at most ``longest_s``.  Returns per collision ``{"t", "deepest_m"
+    (the referee's rule; ``hysteresis`` defaults to its ``CONTACT_HYSTERESIS_M``), at most
+    ``longest_s``.  Returns per collision ``{"t", "deepest_m"
     (least signed distance of the centre: < 0 inside the solid, < radius overlapping it),
     "overlap_m" (radius - deepest_m: how far the sphere went into it), "duration_s"}``; the
     depth is that of the samples, so a coarse sampling sees a contact shallower than it was.
     """
+    if hysteresis is None:
+        from services.sim.referee import CONTACT_HYSTERESIS_M as hysteresis
     t, p = np.asarray(t, float), np.asarray(p, float).reshape(-1, 3)
     out = []
     for tc in t_collisions:

@@ -49,8 +49,8 @@ log = logging.getLogger("htp.planner")
 CURRENT_KEY = "planner/current"
 CONFIRM_PERIOD_S = 0.5     # wall s between re-sends of a re-timed trajectory not yet tracked
 CONFIRM_TRIES = 40         # re-sends at most
-MAP_SETTLE_S = 0.005       # wall s from a tile's arrival to the obstacle check it brings forward
 CONFIRM_TOL_M = 0.3        # m: a state this close to the trajectory, after it was sent, confirms it
+MAP_SETTLE_S = 0.005       # wall s from a tile's arrival to the obstacle check it brings forward
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -43,11 +43,14 @@ class RefereeEvent:
         return {"t": self.t, "kind": self.kind.value, "gate": self.gate, "detail": self.detail}
 
 
+CONTACT_HYSTERESIS_M = 0.05   # m beyond the radius the vehicle must come free before a new contact counts
+
+
 class Referee:
     """Judges a trajectory of vehicle positions, one physics step at a time."""
 
     def __init__(self, scenario: Scenario, world: World, radius: float, timeout_s: float,
-                 miss_radius: float = 4.0, bounds_margin: float = 0.5, contact_hysteresis: float = 0.05):
+                 miss_radius: float = 4.0, bounds_margin: float = 0.5, contact_hysteresis: float = CONTACT_HYSTERESIS_M):
         self.scenario, self.world = scenario, world
         self.radius, self.timeout_s = float(radius), float(timeout_s)
         self.miss_radius, self.bounds_margin = float(miss_radius), float(bounds_margin)
