@@ -120,6 +120,17 @@ def test_htp_fly_refuses_a_bad_setting_before_anything_starts(tmp_path, capsys, 
     assert not report.exists() and not (tmp_path / "r-logs").exists()
 
 
+@pytest.mark.parametrize("option", [["--record", "x.mcap"], ["--connect", "tcp/127.0.0.1:7447"], ["--rtf", "0.5"]])
+def test_htp_fly_lockstep_refuses_what_only_the_process_deployment_does(tmp_path, capsys, option):
+    from services.cli import main
+
+    report = tmp_path / "r.json"
+    with pytest.raises(SystemExit) as exc:
+        main(["fly", "--scenario", "short_course_changed", "--lockstep", "--report", str(report), *option])
+    assert exc.value.code == 2 and option[0] in capsys.readouterr().err
+    assert not report.exists()
+
+
 def test_a_flight_through_the_pole_is_one_collision_with_its_depth_in_the_report(htp_flight):
     # the planner made blind (a 5 cm sensing range, no brake): the vehicle flies the prior's
     # reference straight through the new pole (radius 0.3 m)
