@@ -77,8 +77,8 @@ def check_settings(args) -> None:
 
 # options of the process deployment that a lockstep flight (one process, no bus, as fast as it
 # can) cannot honour and whose silent loss would surprise: refused with --lockstep (--logs and
-# --timeout lose nothing there and are let through)
-PROCESS_ONLY = (("record", None), ("record_exclude", None), ("connect", None), ("rtf", 1.0), ("console_port", 0))
+# --timeout lose nothing there and are let through; --record writes the lockstep's own session)
+PROCESS_ONLY = (("record_exclude", None), ("connect", None), ("rtf", 1.0), ("console_port", 0))
 
 
 def run(args) -> int:
@@ -90,7 +90,7 @@ def run(args) -> int:
         if given:
             flags = ", ".join("--" + name.replace("_", "-") for name in given)
             print(f"htp fly: {flags}: only for the process deployment (a --lockstep flight has no bus "
-                  "to record or connect to and runs as fast as it can); drop --lockstep or the option",
+                  "to connect to or filter and runs as fast as it can); drop --lockstep or the option",
                   file=sys.stderr)
             raise SystemExit(2)
         return lockstep.run(args)

@@ -23,6 +23,9 @@ optimizer flies worse, as it would in flight.  Everything else is deterministic 
 the seed; ``opt_delay="none"`` (or a fixed number of seconds) makes the whole run
 reproducible bit for bit.
 
+``htp fly --lockstep --record PATH`` writes the flight as an MCAP session on the sim's clock
+(states, tiles, trajectories, planner logs, events; no clicks): ``htp explain PATH`` reads it.
+
 Stops at the sim's terminal event (finished, timeout, out of bounds).  A collision is
 recorded and the flight goes on (``stop_on_collision`` ends it instead): the referee
 decides, the report counts.
@@ -216,9 +219,37 @@ class _PlannerPort:
         return self.core.replan(mode=self.mode, guidance=g, t=None), g
 
 
+class _SessionTap:
+    """Writes a lockstep flight into an MCAP session laid out as ``htp record`` writes the bus
+    (keys ``htp/lockstep/<suffix>``, msgpack): states, EDF tiles, trajectories (at the time
+    they reach the vehicle), planner logs and referee events -- what ``htp explain`` reads;
+    no clicks, FPV or depth.  The clock is the sim's: every stamp and log time is
+    ``T0_NS + t`` (there is no wall clock to speak of in lockstep)."""
+
+    T0_NS = 1_000_000_000_000_000_000
+
+    def __init__(self, path, metadata: dict):
+        from common.recording import SessionWriter
+
+        self.writer = SessionWriter(path, metadata)
+        self.seq: dict[str, int] = {}
+
+    def put(self, msg, t: float) -> None:
+        suffix = getattr(msg, "key_suffix", None) or msg.KEY
+        stream = "map/edf" if suffix.startswith("map/edf") else suffix
+        n = self.seq.get(stream, 0)
+        self.seq[stream] = n + 1
+        msg = replace(msg, seq=n)         # numbered per stream, as a publisher does
+        ns = self.T0_NS + int(round(t * 1e9))
+        self.writer.write(f"htp/lockstep/{suffix}", msgs.encode(msg, stamp_ns=ns), ns)
+
+    def close(self) -> None:
+        self.writer.close()
+
+
 def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synthetic", total_time: float | None = None,
                  seed: int = 0, config: LockstepConfig = LockstepConfig(), planner_factory=None,
-                 progress=None) -> dict:
+                 progress=None, session_path: str | Path | None = None) -> dict:
     """Fly one mission with all cores in this process; returns the flight report dict.
 
     ``scenario``: a Scenario, a path or a bundled name; ``mode``: "htp" or "non_hg";
@@ -226,7 +257,8 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
     the baseline has no person); ``total_time``: mission time T, s (default: the
     scenario's); ``seed``: the pilot's and the sim's seed.  ``planner_factory(scenario)``
     builds the planner core (default ``PlannerCore(scenario)``).  ``progress(t)`` is called
-    with the sim time now and then.
+    with the sim time now and then.  ``session_path``: also write the flight into this MCAP session
+    (``_SessionTap``: for ``htp explain``).
     """
     from services.mapper.config import MapperConfig
     from services.mapper.core import MapperCore
@@ -298,6 +330,15 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
         segment = None if segment is None else tuple(int(i) for i in segment)
         flight.replan(t, reason, status, opt_ms, int(result.iterations), int(result.evaluations), segment,
                       _costs(result), applied, None if guidance is None else np.asarray(guidance, dtype=float))
+        if tap is not None:
+            if applied is not None:
+                why = msgs.TrajectoryReason.GUIDANCE if reason == "guidance" else msgs.TrajectoryReason.OBSTACLE
+                tap.put(msgs.TrajectoryMsg(t=t, seq=0, trajectory=result.trajectory, reason=why), applied)
+            tap.put(msgs.PlannerLog(t=t, seq=0, reason=reason, status=status, opt_ms=opt_ms,
+                                    iterations=int(result.iterations), evaluations=int(result.evaluations),
+                                    segment=segment, costs=_costs(result),
+                                    guidance=None if guidance is None else np.asarray(guidance, dtype=float),
+                                    message=str(getattr(result, "message", "") or "")), t)
         if req is not None:
             reply = msgs.ReplanReply(seq=req.seq, status=msgs.ReplanStatus(status), segment=segment,
                                      iterations=int(result.iterations), evaluations=int(result.evaluations),
@@ -308,101 +349,118 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
             flight.latency("click_to_reply", latency_ms)
 
     spent = dict.fromkeys(("sim", "depth_render", "mapper", "fpv_render", "pilot_operator", "planner"), 0.0)
+    tap = None
+    if session_path is not None:
+        tap = _SessionTap(session_path, {"ns": "lockstep", "scenario": sc.name, "mode": mode, "pilot": pilot_name,
+                                   "seed": str(seed), "total_time_s": str(sc.total_time_s), "deployment": "lockstep",
+                                   "excluded": "operator/*,sim/fpv,sim/depth"})
+        tap.put(msgs.TrajectoryMsg(t=sim.t, seq=0, trajectory=planner.trajectory,
+                                   reason=msgs.TrajectoryReason.INITIAL), sim.t)
 
-    while not sim.done and sim.t < t_stop:
-        w_step = time.perf_counter()
-        sim.step(dt)
-        spent["sim"] += time.perf_counter() - w_step
-        t = sim.t
-        state = sim.state()
-        flight.sample(t, state.p, state.v)
-        operator.on_state(state)
-        planner.state(state)
+    try:
+        while not sim.done and sim.t < t_stop:
+            w_step = time.perf_counter()
+            sim.step(dt)
+            spent["sim"] += time.perf_counter() - w_step
+            t = sim.t
+            state = sim.state()
+            flight.sample(t, state.p, state.v)
+            operator.on_state(state)
+            planner.state(state)
+            if tap is not None:
+                tap.put(msgs.State.of(state), t)
 
-        for ev in sim.events():
-            kind = str(getattr(ev.kind, "value", ev.kind))
-            flight.event(ev.t, kind, ev.gate, ev.detail)
+            for ev in sim.events():
+                kind = str(getattr(ev.kind, "value", ev.kind))
+                flight.event(ev.t, kind, ev.gate, ev.detail)
+                if tap is not None:
+                    tap.put(msgs.Event(t=ev.t, kind=msgs.EventKind(kind), gate=ev.gate, detail=ev.detail), ev.t)
+                if person is not None:
+                    person.on_event(ev)
+                if kind in TERMINAL:
+                    end_kind = kind
+                elif kind == "collision" and config.stop_on_collision:
+                    end_kind = "collision"
+            if end_kind is not None:
+                break
+            if t > planner.trajectory.t_end + config.settle_s:
+                end_kind = "trajectory_end"
+                break
+
+            if sim.depth_due():
+                w_r = time.perf_counter()
+                frame = sim.depth_frame()
+                w0 = time.perf_counter()
+                spent["depth_render"] += w0 - w_r
+                updates = mapper.integrate(frame)
+                w1 = time.perf_counter()
+                for u in updates:
+                    planner.tile(u)
+                    if tap is not None:
+                        tap.put(msgs.EdfTile.of(u, mapper.layout, mapper.d_max, t=frame.t), t)
+                w2 = time.perf_counter()
+                spent["mapper"] += w2 - w0
+                if updates:
+                    flight.latency("depth_to_tile", (w1 - w0) * 1e3)
+                    flight.latency("tile_to_planner", (w2 - w1) * 1e3)
+                    flight.count("tiles", len(updates))
+                flight.count("depth_frames")
+
+            clicks = []
+            w_p = time.perf_counter()
             if person is not None:
-                person.on_event(ev)
-            if kind in TERMINAL:
-                end_kind = kind
-            elif kind == "collision" and config.stop_on_collision:
-                end_kind = "collision"
-        if end_kind is not None:
-            break
-        if t > planner.trajectory.t_end + config.settle_s:
-            end_kind = "trajectory_end"
-            break
+                if sim.fpv_due():
+                    fpv = sim.fpv_frame()
+                    w_f = time.perf_counter()
+                    spent["fpv_render"] += w_f - w_p
+                    w_p = w_f
+                    operator.on_fpv(fpv)
+                    clicks = person.observe(fpv, t)
+                    flight.count("fpv_frames")
+                else:
+                    clicks = person.poll(t)
+            elif sim.fpv_due():
+                sim.skip_fpv()
+            for click in clicks:
+                outcome = operator.click(click)
+                rec = click.to_dict() if hasattr(click, "to_dict") else dict(vars(click))
+                rec["status"] = outcome.status.name.lower()
+                flight.click(rec)
+                if outcome.status is not ClickStatus.OK:
+                    flight.count("clicks_rejected")
+                    continue
+                if queued is not None:   # a newer click replaces the one waiting for the planner
+                    flight.replan(t, "guidance", "busy", guidance=queued.request.guidance)
+                    operator.on_reply(msgs.ReplanReply(seq=queued.request.seq, status=msgs.ReplanStatus.BUSY),
+                                      received_ns=queued.request.click_stamp_ns, t=t)
+                queued = _Job(outcome.request, t)
+            w_pl = time.perf_counter()
+            spent["pilot_operator"] += w_pl - w_p
 
-        if sim.depth_due():
-            w_r = time.perf_counter()
-            frame = sim.depth_frame()
-            w0 = time.perf_counter()
-            spent["depth_render"] += w0 - w_r
-            updates = mapper.integrate(frame)
-            w1 = time.perf_counter()
-            for u in updates:
-                planner.tile(u)
-            w2 = time.perf_counter()
-            spent["mapper"] += w2 - w0
-            if updates:
-                flight.latency("depth_to_tile", (w1 - w0) * 1e3)
-                flight.latency("tile_to_planner", (w2 - w1) * 1e3)
-                flight.count("tiles", len(updates))
-            flight.count("depth_frames")
-
-        clicks = []
-        w_p = time.perf_counter()
-        if person is not None:
-            if sim.fpv_due():
-                fpv = sim.fpv_frame()
-                w_f = time.perf_counter()
-                spent["fpv_render"] += w_f - w_p
-                w_p = w_f
-                operator.on_fpv(fpv)
-                clicks = person.observe(fpv, t)
-                flight.count("fpv_frames")
-            else:
-                clicks = person.poll(t)
-        elif sim.fpv_due():
-            sim.skip_fpv()
-        for click in clicks:
-            outcome = operator.click(click)
-            rec = click.to_dict() if hasattr(click, "to_dict") else dict(vars(click))
-            rec["status"] = outcome.status.name.lower()
-            flight.click(rec)
-            if outcome.status is not ClickStatus.OK:
-                flight.count("clicks_rejected")
-                continue
-            if queued is not None:   # a newer click replaces the one waiting for the planner
-                flight.replan(t, "guidance", "busy", guidance=queued.request.guidance)
-                operator.on_reply(msgs.ReplanReply(seq=queued.request.seq, status=msgs.ReplanStatus.BUSY),
-                                  received_ns=queued.request.click_stamp_ns, t=t)
-            queued = _Job(outcome.request, t)
-        w_pl = time.perf_counter()
-        spent["pilot_operator"] += w_pl - w_p
-
-        if t >= busy_until:
-            if queued is not None:
-                job, queued = queued, None
-                g = None if job.request.guidance is None else np.asarray(job.request.guidance, dtype=float)
-                record(t, "guidance", planner.request(t, g, job.request.t), g, job.request, job.t_click)
-            elif t >= next_check:
-                next_check = t + config.check_period_s
-                outcome, used = planner.auto(t)
-                if outcome is not None:
-                    # the planner's safety stop and its resume are obstacle replans with their own trigger
-                    trigger = str(getattr(outcome, "trigger", "obstacle"))
-                    reason = trigger if trigger in ("brake", "resume") else "obstacle"
-                    if reason != "obstacle":
-                        flight.count(f"{reason}s")
-                        if getattr(getattr(outcome, "brake", None), "late", False):
-                            flight.count("brakes_late")
-                    record(t, reason, outcome, used, None, None)
-        spent["planner"] += time.perf_counter() - w_pl
-        if progress is not None and t >= next_progress:
-            progress(t)
-            next_progress = t + 1.0
+            if t >= busy_until:
+                if queued is not None:
+                    job, queued = queued, None
+                    g = None if job.request.guidance is None else np.asarray(job.request.guidance, dtype=float)
+                    record(t, "guidance", planner.request(t, g, job.request.t), g, job.request, job.t_click)
+                elif t >= next_check:
+                    next_check = t + config.check_period_s
+                    outcome, used = planner.auto(t)
+                    if outcome is not None:
+                        # the planner's safety stop and its resume are obstacle replans with their own trigger
+                        trigger = str(getattr(outcome, "trigger", "obstacle"))
+                        reason = trigger if trigger in ("brake", "resume") else "obstacle"
+                        if reason != "obstacle":
+                            flight.count(f"{reason}s")
+                            if getattr(getattr(outcome, "brake", None), "late", False):
+                                flight.count("brakes_late")
+                        record(t, reason, outcome, used, None, None)
+            spent["planner"] += time.perf_counter() - w_pl
+            if progress is not None and t >= next_progress:
+                progress(t)
+                next_progress = t + 1.0
+    finally:
+        if tap is not None:
+            tap.close()
 
     if end_kind is None and not sim.done:
         end_kind = "max_time"
@@ -429,6 +487,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--report", type=Path, default=Path("out/flight.json"))
     parser.add_argument("--sim-set", action="append", default=[])
     parser.add_argument("--planner-set", action="append", default=[])
+    parser.add_argument("--record", type=Path, default=None, help="also write the flight as an MCAP session")
 
 
 def run(args) -> int:
@@ -438,7 +497,8 @@ def run(args) -> int:
     try:
         cfg = LockstepConfig(sim_settings=tuple(getattr(args, "sim_set", None) or ()),
                              planner_settings=tuple(getattr(args, "planner_set", None) or ()))
-        report = run_lockstep(args.scenario, args.mode, args.pilot, args.total_time, args.seed, cfg)
+        report = run_lockstep(args.scenario, args.mode, args.pilot, args.total_time, args.seed, cfg,
+                              session_path=getattr(args, "record", None))
     except ValueError as exc:
         raise SystemExit(f"htp fly --lockstep: {exc}") from None
     path = write_report(report, args.report)

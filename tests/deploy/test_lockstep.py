@@ -120,7 +120,8 @@ def test_htp_fly_refuses_a_bad_setting_before_anything_starts(tmp_path, capsys, 
     assert not report.exists() and not (tmp_path / "r-logs").exists()
 
 
-@pytest.mark.parametrize("option", [["--record", "x.mcap"], ["--connect", "tcp/127.0.0.1:7447"], ["--rtf", "0.5"]])
+@pytest.mark.parametrize("option", [["--record-exclude", "sim/state"], ["--connect", "tcp/127.0.0.1:7447"],
+                                    ["--rtf", "0.5"]])
 def test_htp_fly_lockstep_refuses_what_only_the_process_deployment_does(tmp_path, capsys, option):
     from services.cli import main
 
@@ -131,10 +132,14 @@ def test_htp_fly_lockstep_refuses_what_only_the_process_deployment_does(tmp_path
     assert not report.exists()
 
 
-def test_a_flight_through_the_pole_is_one_collision_with_its_depth_in_the_report(htp_flight):
+def test_a_flight_through_the_pole_is_one_collision_with_its_depth_in_the_report(htp_flight, tmp_path):
     # the planner made blind (a 5 cm sensing range, no brake): the vehicle flies the prior's
-    # reference straight through the new pole (radius 0.3 m)
-    r = run_lockstep("short_course_changed", "non_hg", "none", seed=0,
+    # reference straight through the new pole (radius 0.3 m); the flight is also recorded
+    from common.recording import read_metadata, read_session
+    from deploy.explain import explain_session
+
+    session = tmp_path / "blind.mcap"
+    r = run_lockstep("short_course_changed", "non_hg", "none", seed=0, session_path=session,
                      config=LockstepConfig(max_time_s=5.0, opt_delay="none",
                                            planner_settings=("sensing_range=0.05", "brake=false")))
     assert r["collisions"] == 1, r["events"]      # entry and exit face are one contact
@@ -145,3 +150,19 @@ def test_a_flight_through_the_pole_is_one_collision_with_its_depth_in_the_report
     assert 0.1 < c["duration_s"] < 0.5
     # a report lists one contact per collision
     assert len(htp_flight["contacts"]) == htp_flight["collisions"]
+
+    # the recording holds what htp explain needs, on the sim's clock
+    meta = read_metadata(session)
+    assert meta["deployment"] == "lockstep" and meta["scenario"] == "short_course_changed" and meta["mode"] == "non_hg"
+    kinds = {}
+    for rec in read_session(session):
+        stream = "map/edf" if rec.suffix().startswith("map/edf") else rec.suffix()
+        kinds[stream] = kinds.get(stream, 0) + 1
+    assert kinds["sim/state"] == pytest.approx(100 * r["sim_time_s"], abs=2)      # every state, 100 Hz
+    assert kinds["map/edf"] == r["counters"]["tiles"]
+    assert kinds["planner/trajectory"] == 1 + sum(x["applied_t"] is not None for x in r["replan_log"])
+    assert kinds["planner/log"] == len(r["replan_log"]) and kinds["sim/event"] == len(r["events"])
+    [why] = explain_session(session)
+    assert why.t == pytest.approx(c["t"]) and why.deepest == pytest.approx(c["deepest_m"], abs=1e-6)
+    assert why.seen_before_s is not None and why.seen_before_s < 1.0    # the pole, seen with the map's eyes
+    assert why.tracking_error < 0.05 and why.verdict.startswith("seen late")
