@@ -53,7 +53,8 @@ class TrajectoryLook:
     seq: int
     reason: str
     t_received: float          # sim s (recorder's view)
-    clearance_true: float      # m, min distance of its path to any surface around the collision (centre line)
+    clearance_true: float      # m, least signed distance of its path to a surface around the collision
+    #                            (centre line; < 0: through a solid)
     map_said: float            # m, the map's distance at that worst point when it was received
 
 
@@ -206,7 +207,7 @@ def _look(traj_msg, t_rx: float, c: CollisionExplanation, world, edf) -> Traject
     if hi <= lo:
         return TrajectoryLook(int(traj_msg.seq), traj_msg.reason.value, t_rx, float("nan"), float("nan"))
     pts = traj(np.linspace(lo, hi, 101))
-    true = world.distance(pts.astype(np.float32))
+    true = world.signed_distance(pts)      # signed: a path through a solid must not read as clear
     k = int(np.argmin(true))
     mapped, _ = edf.query(pts[k:k + 1])
     return TrajectoryLook(int(traj_msg.seq), traj_msg.reason.value, t_rx, float(true[k]), float(mapped[0]))

@@ -91,6 +91,10 @@ def test_a_flight_through_the_pole_is_one_contact_that_went_inside(tmp_path):
     _write(path, POLE[1], POLE[1], tile_t=None, x_hit=POLE[0] - POLE_R - 0.2)   # through the pole's axis
     [c] = explain.explain_session(path)
     assert c.deepest == pytest.approx(-POLE_R, abs=0.025)   # states 4 cm apart
+    # the trajectory flown runs through the pole: its clearance is negative, so no "tracking"
+    [look] = c.trajectories
+    assert look.clearance_true == pytest.approx(-POLE_R, abs=0.01)   # through the axis (unsigned: 0 at a face)
+    assert not c.verdict.startswith("tracking")
     # touching from 0.2 m before the surface to 0.25 m after it: (0.2 + 0.6 + 0.25) m at 4 m/s
     assert c.contact_s == pytest.approx(1.05 / 4.0, abs=0.03)
 
