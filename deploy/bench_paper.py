@@ -241,9 +241,7 @@ def _median(values) -> float | None:
 
 
 def _median_of(reports, name, key):
-    vals = [((r.get("latency_ms") or {}).get(name) or {}).get(key) for r in reports]
-    vals = [v for v in vals if v is not None]
-    return float(np.median(vals)) if vals else None
+    return _median([((r.get("latency_ms") or {}).get(name) or {}).get(key) for r in reports])
 
 
 def ratios(rows: list[dict]) -> dict:
