@@ -189,6 +189,11 @@ class ReplanConfig:
     #                                  component is below this (0 = off; same for both modes)
     maxeval: int = 400               # NLopt evaluation cap per attempt
     max_retries: int = 3             # extra attempts after a failed collision check
+    time_budget_ms: float = 0.0      # ms of wall time for the whole replan, attempts included (0 =
+    #                                  none): an attempt gets what is left (NLopt maxtime, its best
+    #                                  point so far) and none starts once it is spent; the status and
+    #                                  fallback rules are unchanged.  Bounds the reply to a click and the
+    #                                  time before an infeasible obstacle replan hands over to the brake
     retry_col_factor: float = 4.0    # collision weight multiplier per retry
     retry_box_factor: float = 1.5    # box multiplier per retry
     retry_min_gain: float = 0.0      # m: stop retrying when an attempt clears the obstacle by less than
@@ -236,6 +241,9 @@ class ReplanConfig:
             raise ValueError(f"ReplanConfig.retry_min_gain must be a number >= 0 m, got {self.retry_min_gain!r}")
         if self.hg_time not in ("closest", "arrival"):
             raise ValueError(f"ReplanConfig.hg_time must be 'closest' or 'arrival', got {self.hg_time!r}")
+        if not (isinstance(self.time_budget_ms, (int, float)) and math.isfinite(self.time_budget_ms)
+                and self.time_budget_ms >= 0):
+            raise ValueError(f"ReplanConfig.time_budget_ms must be a number >= 0 ms, got {self.time_budget_ms!r}")
         if self.samples_per_segment < 2 or self.maxeval < 1 or self.max_retries < 0:
             raise ValueError("ReplanConfig: samples_per_segment >= 2, maxeval >= 1, max_retries >= 0 required")
         if self.world_box is not None:
@@ -1098,7 +1106,8 @@ def _detour_start(problem: _Problem, field, config: ReplanConfig, box: float,
 
 
 def _solve(problem: _Problem, edf, config: ReplanConfig, weights: CostWeights, box: float,
-           x_start: np.ndarray | None = None, world: tuple[np.ndarray, np.ndarray] | None = None):
+           x_start: np.ndarray | None = None, world: tuple[np.ndarray, np.ndarray] | None = None,
+           max_time_s: float | None = None):
     obj = _Objective(problem, edf, config, weights)
     x0 = problem.x0.ravel()
     lb, ub = x0 - box, x0 + box
@@ -1128,6 +1137,8 @@ def _solve(problem: _Problem, edf, config: ReplanConfig, weights: CostWeights, b
     opt.set_ftol_rel(config.ftol_rel)
     opt.set_xtol_abs(config.xtol_abs)
     opt.set_maxeval(config.maxeval)
+    if max_time_s is not None:
+        opt.set_maxtime(max(max_time_s, 1e-4))
     try:
         opt.optimize(start)
     except (nlopt.ForcedStop, nlopt.RoundoffLimited, RuntimeError, ValueError):
@@ -1199,12 +1210,18 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     best = None   # (clearance, trajectory, costs) of the clearest failed attempt
     threshold = config.epsilon + config.check_margin + edf.bias   # m, the hard check
     world = config.inner_world(edf.bias)
+    deadline = t_wall + config.time_budget_ms / 1e3 if config.time_budget_ms > 0 else math.inf
+    out_of_time = False
     for attempt in range(config.max_retries + 1):
-        attempts = attempt + 1
         t0 = time.perf_counter()
+        if attempt > 0 and t0 >= deadline:
+            out_of_time = True
+            break
+        attempts = attempt + 1
         base = _quadratic_start(problem, weights, box) if config.quad_start else None
         x_start = _detour_start(problem, edf, config, box, hint, base) if config.detour_start else base
-        x, costs, obj = _solve(problem, edf, config, weights, box, x_start, world)
+        left = None if deadline == math.inf else deadline - time.perf_counter()
+        x, costs, obj = _solve(problem, edf, config, weights, box, x_start, world, left)
         solve_s += time.perf_counter() - t0
         iterations += obj.nlopt_evals
         improving += obj.iterations
@@ -1237,7 +1254,8 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     else:
         prior = _min_clearance(given, edf, plan, config.check_spacing, threshold)
         clearance, out, costs = best
-        message = (f"no collision-free span after {attempts} attempts (clearance {clearance:.3f} m < epsilon "
+        spent = f", time budget {config.time_budget_ms:g} ms spent" if out_of_time else ""
+        message = (f"no collision-free span after {attempts} attempts{spent} (clearance {clearance:.3f} m < epsilon "
                    f"{config.epsilon} m + margin {config.check_margin} m; current trajectory {prior:.3f} m)")
         if config.fallback and clearance >= prior + config.fallback_gain:
             fallback = Fallback.BEST_EFFORT

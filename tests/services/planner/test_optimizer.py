@@ -244,6 +244,30 @@ def test_config_validation():
 # --------------------------------------------------------------- infeasible: fallback
 
 
+def test_a_spent_time_budget_starts_no_further_attempt(course):
+    """``time_budget_ms``: once the replan's wall-time budget is spent no retry starts (and the
+    running attempt stops at it, NLopt maxtime); the infeasible outcome keeps its rules."""
+    sc, ref, edf, pole, t_pole = course
+    lo, hi = ref(t_pole) - [4.0, 4.0, 3.0], ref(t_pole) + [4.0, 4.0, 3.0]
+    wall = TiledEdf.from_dense(np.zeros(np.ceil((hi - lo) / 0.05).astype(int), np.float32), origin=lo,
+                               resolution=0.05, d_max=1.0)
+    free = replan(ref, ref, wall, t_pole - 2.0, "non_hg", None, ReplanConfig(max_retries=3, maxeval=30))
+    tight = replan(ref, ref, wall, t_pole - 2.0, "non_hg", None,
+                   ReplanConfig(max_retries=3, maxeval=400, time_budget_ms=1e-3))
+    assert free.attempts == 4 and "time budget" not in free.message
+    assert tight.status is ReplanStatus.INFEASIBLE and tight.attempts == 1
+    assert "time budget 0.001 ms spent" in tight.message and tight.trajectory is ref
+    assert 1 <= tight.iterations < 400          # maxtime cut the attempt short of maxeval
+    # a replan that succeeds within its budget is the same as without one
+    ok = replan(ref, ref, edf, t_pole - 2.0, "non_hg", None, ReplanConfig(time_budget_ms=10_000))
+    same = replan(ref, ref, edf, t_pole - 2.0, "non_hg", None)
+    assert ok.ok and ok.iterations == same.iterations
+    np.testing.assert_allclose(ok.trajectory.ctrl, same.trajectory.ctrl)
+    for bad in (-1.0, math.nan, "10"):
+        with pytest.raises(ValueError, match="time_budget_ms"):
+            ReplanConfig(time_budget_ms=bad)
+
+
 @pytest.fixture(scope="module")
 def fine_course(pole_field, time_nearest):
     sc = load_scenario("short_course_changed")
