@@ -21,6 +21,9 @@ from pathlib import Path
 import numpy as np
 
 NAMES = ("click_to_reply", "depth_to_tile", "tile_to_planner", "replan_to_applied")
+# their parts, as the nodes measure them: click -> query received, queued, optimized and replied
+# (planner); depth stamp -> integration start, integration (mapper)
+PARTS = ("request_to_planner", "planner_queue", "planner_serve", "depth_wait", "depth_integrate")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="first seed; run i uses seed + i")
     parser.add_argument("--quick", action="store_true", help="short_course_changed at its own mission time")
     parser.add_argument("--out", type=Path, default=Path("out/bench-latency"), help="reports and logs here")
+    parser.add_argument("--planner-set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="fly a planner variant: PlannerConfig override for every run (repeatable; dotted "
+                             "for nested fields), e.g. --planner-set replan.time_budget_ms=15")
     parser.add_argument("--transport", action="store_true",
                         help="only the bus: get round trips through a router to a worker-thread queryable")
 
@@ -113,28 +119,33 @@ def run(args) -> int:
             print(f"{name:<36}{a.size:>6}{np.median(a):>9.2f}{np.percentile(a, 95):>9.2f}{np.percentile(a, 99):>9.2f}")
         return 0
 
+    fly.check_settings(args)
     scenario, total = args.scenario, args.total_time
     if args.quick:
         scenario, total = "services/sim/scenarios/short_course_changed.toml", None
-    samples = {name: [] for name in NAMES}
+    samples = {name: [] for name in NAMES + PARTS}
     outcomes = []
     for i in range(args.runs):
         report_path = args.out / f"run{i}.json"
         fa = argparse.Namespace(scenario=scenario, mode=args.mode, pilot=args.pilot, total_time=total,
                                 seed=args.seed + i, lockstep=False, report=report_path, rtf=1.0, timeout=None,
                                 logs=args.out / f"run{i}-logs", record=None, record_exclude=None, connect=None,
-                                console_port=0, sim_set=[], planner_set=[])
+                                console_port=0, sim_set=[], planner_set=list(args.planner_set))
         report = fly.fly_processes(fa)
         if report is None:
             print(f"run {i}: the deployment did not come up (logs in {fa.logs})")
             return 1
         outcomes.append(report)
         # the raw samples are not in the report; re-read them from the per-run summary
-        for name in NAMES:
+        for name in NAMES + PARTS:
             samples[name].extend(_samples(report, name))
-    print(f"\nlatency, ms ({args.runs} run(s) of {Path(scenario).stem}, {args.mode}, {args.pilot} pilot, processes)")
+    variant = f", planner {' '.join(args.planner_set)}" if args.planner_set else ""
+    print(f"\nlatency, ms ({args.runs} run(s) of {Path(scenario).stem}, {args.mode}, {args.pilot} pilot, "
+          f"processes{variant})")
     print(f"{'latency':<20}{'n':>7}{'median':>9}{'p95':>9}{'p99':>9}{'max':>9}")
-    for name in NAMES:
+    for name in NAMES + PARTS:
+        if name == PARTS[0]:
+            print("  parts:")
         a = np.asarray(samples[name], dtype=float)
         if a.size == 0:
             print(f"{name:<20}{0:>7}{'-':>9}{'-':>9}{'-':>9}{'-':>9}")
@@ -145,7 +156,7 @@ def run(args) -> int:
     for i, r in enumerate(outcomes):
         print(f"{i:<5}{r['seed']:>5}{r['gates_passed']:>5}/{r['gates_total']:<2}{r['collisions']:>12}"
               f"{str(r['finished']):>10}{r['replans']:>9}{r.get('wall_time_s', math.nan):>8.0f}")
-    (args.out / "latency.json").write_text(json.dumps({n: samples[n] for n in NAMES}) + "\n")
+    (args.out / "latency.json").write_text(json.dumps({n: samples[n] for n in NAMES + PARTS}) + "\n")
     return 0
 
 

@@ -27,6 +27,14 @@ log = logging.getLogger("htp.up")
 
 SERVICES = ("router", "mapper", "planner", "operator", "sim")   # start order; stop order is the reverse
 
+# The sim stands for the world (physics, cameras) and the synthetic pilot for a person: on a
+# vehicle neither runs on its computer.  On one machine they share its cores with the system
+# under test, and a frame rendered while a replan runs delays the replan (2 cores: the sim
+# alone takes 40-70 % of one).  A lower CPU priority for them keeps that cost off the measured
+# latencies without starving them: the sim keeps its clock (it re-anchors only when 50 ms
+# behind, counted as late_steps) and the CPU is ~30 % idle in a flight.
+SIMULATED_NICE = 5
+
 
 @dataclass
 class ServiceSpec:
@@ -38,6 +46,7 @@ class ServiceSpec:
     max_restarts: int = 3
     restart: bool = True           # restart after a crash (not after a clean exit)
     grace_s: float = 5.0           # s between SIGINT and SIGTERM (and SIGTERM and SIGKILL)
+    nice: int = 0                  # niceness added to the process (see SIMULATED_NICE)
 
 
 @dataclass
@@ -77,6 +86,11 @@ class ProcessGroup:
         popen = subprocess.Popen(htp_command(spec.argv, self.log_level), stdout=log_file, stderr=subprocess.STDOUT,
                                  stdin=subprocess.DEVNULL, env=self.env, start_new_session=True,
                                  cwd=Path(__file__).resolve().parent.parent)
+        if spec.nice:
+            try:
+                os.setpriority(os.PRIO_PROCESS, popen.pid, os.getpriority(os.PRIO_PROCESS, 0) + spec.nice)
+            except OSError as exc:      # not permitted here: it runs at our priority
+                log.warning("%s: cannot set its niceness (+%d): %s", spec.name, spec.nice, exc)
         old = self.procs.get(spec.name)
         self.procs[spec.name] = _Proc(spec, popen, log_file, restarts=old.restarts if old else 0)
         log.debug("started %s (pid %d)", spec.name, popen.pid)
@@ -180,7 +194,7 @@ def service_specs(*, scenario: str, mode: str, pilot: str, seed: int, total_time
                                  *cfg("operator"), *operator_extra], max_restarts),
         ServiceSpec("sim", ["sim", "--scenario", scenario, "--seed", str(seed), "--rtf", str(rtf), *tt,
                             "--wait-for", "mapper,planner" + (",operator" if wait_for_operator else ""),
-                            *t_args, *cfg("sim"), *sim_extra], max_restarts),
+                            *t_args, *cfg("sim"), *sim_extra], max_restarts, nice=SIMULATED_NICE),
     ]
     return specs
 

@@ -21,6 +21,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import queue
 import sys
 import threading
@@ -34,6 +35,8 @@ from common.transport import (Bus, MetricsReporter, Shutdown, add_transport_argu
                               tune_for_latency)
 
 log = logging.getLogger("htp.operator")
+
+PILOT_NICE = 5   # niceness added to the synthetic pilot's process (the same as deploy/up.py's SIMULATED_NICE)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -140,6 +143,10 @@ def _pilot_child(conn, spec: str, seed: int, n_gates: int | None) -> None:
     import signal as _signal
 
     _signal.signal(_signal.SIGINT, _signal.SIG_IGN)   # the operator stops it
+    try:   # it models a person, who costs the vehicle no CPU (deploy/up.py, SIMULATED_NICE)
+        os.nice(PILOT_NICE)
+    except OSError:
+        pass
     pilot = make_pilot(spec, seed, n_gates)
     while True:
         try:
