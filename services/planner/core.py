@@ -381,11 +381,13 @@ class PlannerCore:
 
     # ------------------------------------------------------------------ replanning
     def handle_replan(self, mode: str | Mode, guidance=None, t_request: float | None = None,
-                      trigger: str = "request") -> ReplanOutcome:
+                      trigger: str = "request", interrupt=None) -> ReplanOutcome:
         """Replan for a request: ``mode`` "htp" | "non_hg", ``guidance`` (3,) m or None,
         ``t_request`` s or None (as soon as possible).  Raises ValueError for a bad mode,
         a non-finite guidance point or a time outside the trajectory; every other outcome is
-        a status (see the module docstring)."""
+        a status (see the module docstring).  ``interrupt``: see :func:`replan`; an
+        interrupted obstacle replan does not brake (the request that interrupted it replans
+        next, and the obstacle check after it may)."""
         mode = Mode(mode)
         if guidance is not None:
             guidance = np.asarray(guidance, dtype=float)
@@ -408,11 +410,11 @@ class PlannerCore:
         try:
             if guidance is not None:
                 self._guidance = (self._state.t, guidance)
-            return self._replan_locked(mode, guidance, t_request, trigger)
+            return self._replan_locked(mode, guidance, t_request, trigger, interrupt)
         finally:
             self._lock.release()
 
-    def _replan_locked(self, mode: Mode, guidance, t_request, trigger: str) -> ReplanOutcome:
+    def _replan_locked(self, mode: Mode, guidance, t_request, trigger: str, interrupt=None) -> ReplanOutcome:
         w_entry = time.perf_counter()
         t_entry = self._state.t if self._state is not None else self.reference.t0
         with self._data_lock:
@@ -424,10 +426,13 @@ class PlannerCore:
                                 version=self._version, message="too close to the end of the trajectory to replan")
             self.history.append(out)
             return out
-        result = replan(traj, self.reference, edf, t_start, mode, guidance, self.config.replan)
-        self._n_opt += 1
-        # running mean of the optimization time, s (sets the start-time margin)
-        self._mean_opt_s += (result.opt_ms / 1e3 - self._mean_opt_s) / min(self._n_opt, 20)
+        result = replan(traj, self.reference, edf, t_start, mode, guidance, self.config.replan, interrupt)
+        if result.interrupted:
+            self._last_auto_t = -math.inf     # not an attempt: the next check may replan at once
+        else:
+            self._n_opt += 1
+            # running mean of the optimization time, s (sets the start-time margin)
+            self._mean_opt_s += (result.opt_ms / 1e3 - self._mean_opt_s) / min(self._n_opt, 20)
         applies, status, discarded = result.applies, result.status, ""
         bad = unflyable(result.trajectory, self.scenario) if applies else None
         if bad:
@@ -435,7 +440,7 @@ class PlannerCore:
             applies, status, discarded = False, ReplanStatus.INFEASIBLE, f"; result discarded: {bad}"
         fallback = result.fallback.value if applies else "none"
         if (trigger == "obstacle" and self.config.brake and self._brake is None
-                and status is ReplanStatus.INFEASIBLE):
+                and status is ReplanStatus.INFEASIBLE and not result.interrupted):
             left = result.trajectory if applies else traj      # what the vehicle would fly on
             brake = self._plan_brake(left, edf, t_entry, w_entry)
             if isinstance(brake, tuple) and (bad := unflyable(brake[0], self.scenario)):
@@ -634,7 +639,7 @@ class PlannerCore:
         bias = field_bias(edf) if self.config.replan.voxel_bias else 0.0   # m, as the hard check
         return bool(np.min(d) < self.config.replan.epsilon + self.config.replan.check_margin + bias)
 
-    def auto_replan(self, t_now: float | None = None) -> ReplanOutcome | None:
+    def auto_replan(self, t_now: float | None = None, interrupt=None) -> ReplanOutcome | None:
         """Replan if :meth:`check_obstacle` fires (at most every ``auto_replan_interval_s``).
         In HTP mode a guidance point given within ``guidance_ttl_s`` that is still ahead of
         the vehicle is kept.  Returns the outcome, or None when nothing was needed."""
@@ -655,7 +660,7 @@ class PlannerCore:
             t_given, point = self._guidance
             if t_now - t_given <= self.config.guidance_ttl_s and (point - self._state.p) @ self._state.v > 0:
                 guidance = point
-        return self.handle_replan(self.config.mode, guidance, None, trigger="obstacle")
+        return self.handle_replan(self.config.mode, guidance, None, trigger="obstacle", interrupt=interrupt)
 
     # ------------------------------------------------------------------ node / lockstep interface
     # The planner node (services/planner/node.py) and the lockstep runner drive the core

@@ -15,7 +15,10 @@
   request is answered ``busy`` and the new one queued (the newest guidance wins);
 - replans on its own when the upcoming trajectory within the sensing range comes closer
   than epsilon to an obstacle of the current EDF (the core decides); checked whenever
-  tiles have been applied and at least every ``--check-period`` s;
+  tiles have been applied and at least every ``--check-period`` s.  Such a replan gives
+  way to a request that arrives while it runs: it stops at its best point (applied if it
+  is collision-free, never braking on it), the request is served, and the obstacle is
+  checked again right after;
 - publishes every new trajectory on ``planner/trajectory`` and every replan (also failed
   ones) on ``planner/log``; a get on ``planner/current`` answers the last one (a sim that
   restarts mid-flight asks for it).
@@ -152,6 +155,12 @@ class PlannerNode:
         if cur is not None:
             query.reply(self.bus.keys.key(CURRENT_KEY), msgs.encode(cur, stamp_ns=time.time_ns()))
 
+    def _request_waiting(self) -> bool:
+        """Whether a replan request waits for the worker (polled by its obstacle replans,
+        which give way: a person's click is not kept waiting behind them).  Unlocked: a
+        deque's length is read atomically."""
+        return bool(self.jobs)
+
     def _map_pending(self) -> bool:
         with self.cv:
             return bool(self.tiles)
@@ -234,7 +243,11 @@ class PlannerNode:
                 elif time.monotonic() >= next_check and self.have_state.is_set() and self.have_map:
                     next_check = time.monotonic() + self.args.check_period
                     trigger_ns = time.time_ns()
-                    outcome = self.core.auto_replan()
+                    outcome = self.core.auto_replan(interrupt=self._request_waiting)
+                    if getattr(getattr(outcome, "result", None), "interrupted", False):
+                        # a click came in: it is served next, and the obstacle checked right after it
+                        self.metrics.count("obstacle_replans_interrupted")
+                        next_check = time.monotonic()
                     if outcome is not None:
                         # the safety stop and its resume publish as obstacle trajectories, log their trigger
                         trigger = getattr(outcome, "trigger", "obstacle")

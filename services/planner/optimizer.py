@@ -293,6 +293,7 @@ class ReplanResult:
     fallback: Fallback = Fallback.NONE
     prior_clearance: float = math.nan
     improving_steps: int = 0    # evaluations that improved the best objective (see module doc)
+    interrupted: bool = False   # ``interrupt`` stopped it before a collision-free attempt (see replan)
 
     @property
     def ok(self) -> bool:
@@ -1107,8 +1108,9 @@ def _detour_start(problem: _Problem, field, config: ReplanConfig, box: float,
 
 def _solve(problem: _Problem, edf, config: ReplanConfig, weights: CostWeights, box: float,
            x_start: np.ndarray | None = None, world: tuple[np.ndarray, np.ndarray] | None = None,
-           max_time_s: float | None = None):
+           max_time_s: float | None = None, interrupt=None):
     obj = _Objective(problem, edf, config, weights)
+    obj.interrupted = False
     x0 = problem.x0.ravel()
     lb, ub = x0 - box, x0 + box
     if world is not None:     # inside the world less the margin, or no further out than now
@@ -1120,6 +1122,9 @@ def _solve(problem: _Problem, edf, config: ReplanConfig, weights: CostWeights, b
     gtol = config.gtol
 
     def objective(x, grad):
+        if interrupt is not None and interrupt():
+            obj.interrupted = True
+            raise nlopt.ForcedStop
         f = obj(x, grad)
         if gtol > 0 and grad.size and f <= obj.best_f:
             # KKT test: the gradient with the components that push against an active bound
@@ -1179,14 +1184,20 @@ def _min_clearance(traj: UniformBSpline, field, plan: "_Plan", spacing: float, t
 
 
 def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, mode: str | Mode,
-           guidance: np.ndarray | None, config: ReplanConfig = ReplanConfig()) -> ReplanResult:
+           guidance: np.ndarray | None, config: ReplanConfig = ReplanConfig(), interrupt=None) -> ReplanResult:
     """Replan the part of ``traj`` after ``t_now`` (see the module docstring).
 
     ``traj``: current trajectory; ``reference``: the reference (same knot grid); ``edf``:
     distance field with ``.query(points (N,3)) -> (dist (N,) m, grad (N,3))``; ``t_now`` s:
     earliest time the change may act; ``mode``: "htp" or "non_hg"; ``guidance``: (3,) m world
     point or None.  Raises ValueError on bad input (NaN guidance, missing field, t outside
-    the trajectory, trajectory and reference on different knots)."""
+    the trajectory, trajectory and reference on different knots).
+
+    ``interrupt``: a callable polled before every objective evaluation; when it returns
+    True the running attempt stops at its best point, is checked as usual, and no further
+    attempt starts (``interrupted`` in the result when that left it without a
+    collision-free span; the fallback rules still apply).  The planner node passes "a
+    request is waiting" for its own obstacle replans: a click does not wait behind them."""
     t_wall = time.perf_counter()
     mode, guidance = _check_inputs(traj, reference, edf, t_now, mode, guidance)
     edf = _FieldQuery(edf, config.use_compiled, config.voxel_bias)
@@ -1211,7 +1222,7 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     threshold = config.epsilon + config.check_margin + edf.bias   # m, the hard check
     world = config.inner_world(edf.bias)
     deadline = t_wall + config.time_budget_ms / 1e3 if config.time_budget_ms > 0 else math.inf
-    out_of_time = False
+    out_of_time = interrupted = False
     for attempt in range(config.max_retries + 1):
         t0 = time.perf_counter()
         if attempt > 0 and t0 >= deadline:
@@ -1221,7 +1232,7 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
         base = _quadratic_start(problem, weights, box) if config.quad_start else None
         x_start = _detour_start(problem, edf, config, box, hint, base) if config.detour_start else base
         left = None if deadline == math.inf else deadline - time.perf_counter()
-        x, costs, obj = _solve(problem, edf, config, weights, box, x_start, world, left)
+        x, costs, obj = _solve(problem, edf, config, weights, box, x_start, world, left, interrupt)
         solve_s += time.perf_counter() - t0
         iterations += obj.nlopt_evals
         improving += obj.iterations
@@ -1231,10 +1242,12 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
         if clearance >= threshold:
             status = ReplanStatus.OK
             break
+        if obj.interrupted:
+            interrupted = True
         stalled = best is not None and clearance < best[0] + config.retry_min_gain
         if best is None or clearance > best[0]:
             best = (clearance, candidate, costs)
-        if stalled and config.retry_min_gain > 0:
+        if interrupted or (stalled and config.retry_min_gain > 0):
             break
         if traj is not given:
             # the shifted course does not clear (an obstacle the scan ahead did not reach, a
@@ -1254,7 +1267,8 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     else:
         prior = _min_clearance(given, edf, plan, config.check_spacing, threshold)
         clearance, out, costs = best
-        spent = f", time budget {config.time_budget_ms:g} ms spent" if out_of_time else ""
+        spent = (f", time budget {config.time_budget_ms:g} ms spent" if out_of_time else
+                 ", interrupted" if interrupted else "")
         message = (f"no collision-free span after {attempts} attempts{spent} (clearance {clearance:.3f} m < epsilon "
                    f"{config.epsilon} m + margin {config.check_margin} m; current trajectory {prior:.3f} m)")
         if config.fallback and clearance >= prior + config.fallback_gain:
@@ -1267,4 +1281,4 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
                         evaluations=evaluations, opt_ms=(time.perf_counter() - t_wall) * 1e3,
                         solve_ms=solve_s * 1e3, costs=costs, attempts=attempts, min_clearance=clearance,
                         t_start=t_s, t_guidance=t_hg, t_end=t_e, message=message, fallback=fallback,
-                        prior_clearance=prior, improving_steps=improving)
+                        prior_clearance=prior, improving_steps=improving, interrupted=interrupted)

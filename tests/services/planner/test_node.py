@@ -35,6 +35,8 @@ class ScriptedCore:
         self.obstacle = False
         self.replans = []
         self.started = threading.Event()
+        self.obstacle_s = 0.0      # s an obstacle replan takes unless interrupted
+        self.auto_calls = []       # monotonic times of the obstacle replans begun
 
     @property
     def tiles(self):
@@ -46,10 +48,19 @@ class ScriptedCore:
     def set_edf(self, edf):
         self.edf = edf
 
-    def auto_replan(self):
+    def auto_replan(self, interrupt=None):
         if not self.obstacle:
             return None
         self.obstacle = False
+        self.auto_calls.append(time.monotonic())
+        end = time.monotonic() + self.obstacle_s
+        while time.monotonic() < end:      # a long obstacle replan that gives way to a request
+            if interrupt is not None and interrupt():
+                self.obstacle = True        # still there: the node must check again
+                return SimpleNamespace(status="infeasible", trajectory=None, segment=None, iterations=3,
+                                       evaluations=3, opt_ms=1.0, costs={}, message="interrupted",
+                                       result=SimpleNamespace(interrupted=True))
+            time.sleep(0.005)
         return self.handle_replan("htp", None, None, trigger="obstacle")
 
     def handle_replan(self, mode, guidance=None, t_request=None, trigger="request"):
@@ -239,3 +250,29 @@ def test_new_tiles_trigger_the_obstacle_check_without_waiting_for_the_period(pla
     while not logs and time.monotonic() < deadline:
         time.sleep(0.02)
     assert [(lg.reason, lg.status) for lg in logs] == [("obstacle", "ok")]
+
+
+def test_a_request_interrupts_a_running_obstacle_replan_which_is_checked_again_right_after(planner):
+    # a 30 s check period and a 5 s obstacle replan: only the interrupt serves the click in
+    # time, and only the re-check it schedules brings the obstacle replan back soon
+    core, client = planner(check_period=30.0)
+    core.obstacle_s = 5.0
+    logs = []
+    client.subscribe(m.PlannerLog, lambda msg, k, ns: logs.append(msg))
+    _feed(client, core)
+    time.sleep(0.3)
+    core.obstacle = True
+    client.put(client.keys.edf_tile(0, 0, 0), _tile())       # a tile brings the check forward
+    deadline = time.monotonic() + 5
+    while not core.auto_calls and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert core.auto_calls, "the obstacle replan did not start"
+    t0 = time.monotonic()
+    kind, reply = _ask(client, _req(7))
+    assert kind == "ok" and reply.status.value == "ok" and time.monotonic() - t0 < 2.5
+    deadline = time.monotonic() + 5
+    while len(core.auto_calls) < 2 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert len(core.auto_calls) >= 2 and core.auto_calls[1] - t0 < 2.5
+    assert ("obstacle", "infeasible") in [(lg.reason, lg.status) for lg in logs]
+    assert ("guidance", "ok") in [(lg.reason, lg.status) for lg in logs]

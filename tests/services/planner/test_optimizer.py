@@ -268,6 +268,36 @@ def test_a_spent_time_budget_starts_no_further_attempt(course):
             ReplanConfig(time_budget_ms=bad)
 
 
+def test_an_interrupt_stops_the_running_attempt_and_starts_no_other(course):
+    """``interrupt``: polled before every evaluation; once it says stop, the attempt ends at its
+    best point, is checked as usual, and no retry follows."""
+    sc, ref, edf, pole, t_pole = course
+    lo, hi = ref(t_pole) - [4.0, 4.0, 3.0], ref(t_pole) + [4.0, 4.0, 3.0]
+    wall = TiledEdf.from_dense(np.zeros(np.ceil((hi - lo) / 0.05).astype(int), np.float32), origin=lo,
+                               resolution=0.05, d_max=1.0)
+    calls = []
+
+    def after(n):
+        def interrupt():
+            calls.append(1)
+            return len(calls) > n
+        return interrupt
+
+    cut = replan(ref, ref, wall, t_pole - 2.0, "non_hg", None, ReplanConfig(max_retries=3, maxeval=30), after(5))
+    assert cut.status is ReplanStatus.INFEASIBLE and cut.interrupted and cut.attempts == 1
+    assert cut.iterations <= 6 and "interrupted" in cut.message and cut.trajectory is ref
+    calls.clear()
+    never = replan(ref, ref, wall, t_pole - 2.0, "non_hg", None, ReplanConfig(max_retries=3, maxeval=30),
+                   lambda: False)
+    assert never.attempts == 4 and not never.interrupted and "interrupted" not in never.message
+    # an attempt that is collision-free when interrupted is an ordinary ok result
+    ok = replan(ref, ref, edf, t_pole - 2.0, "non_hg", None, ReplanConfig(), lambda: True)
+    plain = replan(ref, ref, edf, t_pole - 2.0, "non_hg", None)
+    assert plain.ok and plain.iterations > 1
+    assert ok.iterations <= 1 and ok.attempts == 1
+    assert ok.interrupted is (not ok.ok)
+
+
 @pytest.fixture(scope="module")
 def fine_course(pole_field, time_nearest):
     sc = load_scenario("short_course_changed")

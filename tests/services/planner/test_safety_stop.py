@@ -217,6 +217,29 @@ def test_brake_off_flies_on(course, time_nearest):
     assert pole_clearance(pole, flown).min() < RADIUS     # what the brake is there for
 
 
+def test_an_interrupted_obstacle_replan_does_not_brake_and_the_next_check_goes_at_once(course, time_nearest):
+    """The node's obstacle replans give way to a waiting request (``interrupt``): such a one
+    must not brake on its unfinished result, nor hold the next check off for
+    ``auto_replan_interval_s``; the uninterrupted check right after it brakes as before."""
+    core, pole, t_pole = blocked_core(course, time_nearest)
+    t, cuts, brake = t_pole - 2.0, 0, None
+    while t <= t_pole and brake is None:
+        traj = core.trajectory
+        core.set_state(t, traj(t), traj(t, 1))
+        cut = core.auto_replan(t, interrupt=lambda: True)
+        if cut is not None:
+            assert cut.trigger == "obstacle" and cut.result.interrupted and "interrupted" in cut.message
+            assert core.braking is None and core.brakes == 0
+            cuts += 1
+            again = core.auto_replan(t)            # the same time: not held off by the interval
+            assert again is not None and not again.result.interrupted
+            if again.trigger == "brake":
+                brake = again
+        t += 0.02
+    assert cuts >= 1 and brake is not None and core.brakes == 1
+    assert pole_clearance(pole, brake.trajectory(np.linspace(t - 0.02, brake.brake.t_stop, 200))).min() >= RADIUS
+
+
 def _first_brake(course, time_nearest, lead_s, **settings):
     sc, pole, edf = course
     core = PlannerCore(sc, replace(no_detour_config(), **settings))
