@@ -41,6 +41,10 @@ class PlannerConfig:
     latency_safety: float = 2.0       # x the running mean optimization time is added to that
     guidance_ttl_s: float = 1.0       # s a guidance point stays in force for automatic replans (t_pred)
     auto_replan_interval_s: float = 0.1  # s between automatic replans of an unresolved obstacle
+    request_budget_ms: float = 0.0    # ms, time budget (ReplanConfig.time_budget_ms) of a replan that
+    #                                   answers a request -- a person waits for it; 0 = none.  Off: it
+    #                                   would cap HTP's click replans and not Non-HG's obstacle ones in
+    #                                   the paper's comparison (BENCHMARKS.md, "Latency")
     brake: bool = True                # stop short of a known collision when no replan avoids it
     brake_clearance: float = 0.35     # m (+ the voxel bias): a trajectory nearer than this to an obstacle
     #                                   is a known collision: the hard check's epsilon + check_margin --
@@ -100,7 +104,7 @@ class PlannerConfig:
                 or self.max_brakes_per_site < 0:
             raise ValueError("PlannerConfig.max_brakes_per_site must be an integer >= 0, "
                              f"got {self.max_brakes_per_site!r}")
-        for name in ("min_latency_s", "auto_replan_interval_s", "brake_onset_s", "brake_emergency_onset_s",
+        for name in ("min_latency_s", "auto_replan_interval_s", "request_budget_ms", "brake_onset_s", "brake_emergency_onset_s",
                      "brake_margin_s", "brake_backoff_m",
                      "resume_timeout_s", "resume_hold_s", "resume_patience_s"):
             v = getattr(self, name)

@@ -64,7 +64,7 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -426,7 +426,10 @@ class PlannerCore:
                                 version=self._version, message="too close to the end of the trajectory to replan")
             self.history.append(out)
             return out
-        result = replan(traj, self.reference, edf, t_start, mode, guidance, self.config.replan, interrupt)
+        config = self.config.replan
+        if trigger == "request" and self.config.request_budget_ms > 0 and not config.time_budget_ms:
+            config = replace(config, time_budget_ms=self.config.request_budget_ms)
+        result = replan(traj, self.reference, edf, t_start, mode, guidance, config, interrupt)
         if result.interrupted:
             self._last_auto_t = -math.inf     # not an attempt: the next check may replan at once
         else:

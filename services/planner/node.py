@@ -54,6 +54,7 @@ CONFIRM_PERIOD_S = 0.5     # wall s between re-sends of a re-timed trajectory no
 CONFIRM_TRIES = 40         # re-sends at most
 CONFIRM_TOL_M = 0.3        # m: a state this close to the trajectory, after it was sent, confirms it
 MAP_SETTLE_S = 0.005       # wall s from a tile's arrival to the obstacle check it brings forward
+SLOW_QUEUE_MS = 10.0       # a request that waited longer for the worker is logged with what held it
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -81,6 +82,7 @@ class _Job:
     request: msgs.ReplanRequest
     query: object
     received_ns: int
+    behind: str = "idle"       # what the worker was doing when the request arrived
 
 
 class PlannerNode:
@@ -101,6 +103,7 @@ class PlannerNode:
         self.last_tile_stamp = 0
         self.retime_checked = False
         self.confirm: dict | None = None   # a re-timed trajectory awaiting the vehicle's tracking
+        self.doing = "idle"                # the worker's current step (a waiting request logs it)
         from common.edf import TiledEdf
 
         self.edf = TiledEdf()          # the planner's map; follows the mapper's layout (first tile)
@@ -143,7 +146,7 @@ class PlannerNode:
             # Newest guidance wins: when the queue is full, the oldest waiting request is
             # answered busy and the new one takes its place (as in the lockstep runner).
             dropped = self.jobs.popleft() if len(self.jobs) >= self.args.queue else None
-            self.jobs.append(_Job(req, query, recv_ns))
+            self.jobs.append(_Job(req, query, recv_ns, self.doing))
             self.cv.notify()
         if dropped is not None:
             self.metrics.count("requests_busy")
@@ -185,8 +188,10 @@ class PlannerNode:
 
     def _apply_inputs(self, with_tiles: bool = True) -> int:
         """Hand the latest state and (``with_tiles``) the waiting tiles to the core; returns
-        the number of tiles applied."""
-        applied = 0
+        the number of tiles applied.  A request that arrives meanwhile goes first: the tiles
+        not yet applied go back to the front of the inbox (measured: requests waited up to
+        43 ms behind a burst of tiles)."""
+        applied, had_map = 0, self.have_map
         with self.cv:
             if with_tiles:
                 tiles, self.tiles = self.tiles, []
@@ -196,7 +201,11 @@ class PlannerNode:
         if state is not None:
             self.core.set_state(state.t, state.p, state.v)
             self.metrics.t = state.t
-        for tile in tiles:
+        for i, tile in enumerate(tiles):
+            if self.jobs and had_map:      # (the first map is applied whole: the request needs it)
+                with self.cv:
+                    self.tiles[:0] = tiles[i:]
+                break
             try:
                 self.edf.apply(tile.to_edf_wire())
             except ValueError as exc:   # a tile of another layout: dropped, counted
@@ -210,8 +219,8 @@ class PlannerNode:
             self.last_tile_stamp = max(self.last_tile_stamp, tile.stamp_ns)
             self.have_map = True
             applied += 1
-        if tiles:
-            self.metrics.count("tiles_applied", len(tiles))
+        if applied:
+            self.metrics.count("tiles_applied", applied)
         return applied
 
     def run(self, shutdown: Shutdown) -> None:
@@ -224,6 +233,7 @@ class PlannerNode:
                     # on, so that a shutdown is seen)
                     self.cv.wait(timeout=min(max(next_check - time.monotonic(), 0.001), 0.1))
                 job = self.jobs.popleft() if self.jobs else None
+                self.doing = "inputs"
             try:
                 # A waiting request goes first: the tiles of the last few ms wait for it
                 # (they are applied right after), the newest state does not.
@@ -239,8 +249,10 @@ class PlannerNode:
                 if self.confirm is not None:
                     self._confirm_tracking()
                 if job is not None:
+                    self.doing = "request"
                     self._serve(job)
                 elif time.monotonic() >= next_check and self.have_state.is_set() and self.have_map:
+                    self.doing = "obstacle check"
                     next_check = time.monotonic() + self.args.check_period
                     trigger_ns = time.time_ns()
                     outcome = self.core.auto_replan(interrupt=self._request_waiting)
@@ -249,11 +261,14 @@ class PlannerNode:
                         self.metrics.count("obstacle_replans_interrupted")
                         next_check = time.monotonic()
                     if outcome is not None:
+                        self.doing = "publish"
                         # the safety stop and its resume publish as obstacle trajectories, log their trigger
                         trigger = getattr(outcome, "trigger", "obstacle")
                         self._record(outcome, "obstacle", None, trigger_ns, None,
                                      log_reason=trigger if trigger in ("brake", "resume") else "obstacle")
+                self.doing = "idle"
             except Exception:
+                self.doing = "idle"
                 self.metrics.count("worker_errors")
                 log.exception("planner worker step failed (the service keeps running)")
                 if job is not None:
@@ -301,7 +316,11 @@ class PlannerNode:
     def _serve(self, job: _Job) -> None:
         req = job.request
         t_serve_ns = time.time_ns()
-        self.metrics.latency("planner_queue", (t_serve_ns - job.received_ns) / 1e6)
+        waited_ms = (t_serve_ns - job.received_ns) / 1e6
+        self.metrics.latency("planner_queue", waited_ms)
+        if waited_ms > SLOW_QUEUE_MS:
+            self.metrics.count(f"requests_waited_behind_{job.behind.replace(' ', '_')}")
+            log.info("request %d waited %.1f ms for the worker (busy with: %s)", job.request.seq, waited_ms, job.behind)
         try:
             outcome = self.core.handle_replan(req.mode.value, req.guidance, req.t, trigger="request")
         except ValueError as exc:   # a request the core refuses (time outside the trajectory, ...)

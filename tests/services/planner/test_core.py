@@ -302,3 +302,29 @@ def test_a_replan_result_outside_the_world_is_discarded_and_the_trajectory_stays
     assert out.status is ReplanStatus.INFEASIBLE and out.trajectory is None and out.fallback == "none"
     assert "result discarded" in out.message and "outside the world box" in out.message
     assert core.trajectory is before and core.version == 0
+
+
+def test_the_request_budget_bounds_only_replans_that_answer_a_request(scenario, time_nearest):
+    """``request_budget_ms``: a request's replan (a person waits for it) stops retrying once
+    it is spent; the planner's own obstacle replans keep every attempt."""
+    from dataclasses import replace
+
+    ref = PlannerCore(scenario).reference
+    pole = scenario.obstacles[0]
+    t_pole = time_nearest(ref, pole.center)
+    lo, hi = ref(t_pole) - [4.0, 4.0, 3.0], ref(t_pole) + [4.0, 4.0, 3.0]
+    wall = TiledEdf.from_dense(np.zeros(np.ceil((hi - lo) / 0.05).astype(int), np.float32), origin=lo,
+                               resolution=0.05, d_max=1.0)       # a solid slab: no attempt clears it
+    base = PlannerConfig(request_budget_ms=1e-3, brake=False)
+    config = replace(base, replan=replace(base.replan, maxeval=30))
+    core = PlannerCore(scenario, config)
+    core.set_edf(wall)
+    put_vehicle_at(core, t_pole - 1.2)          # the slab begins within the sensing range
+    asked = core.handle_replan("htp", ref(t_pole) + [0.0, 1.0, 0.0])
+    assert asked.status is ReplanStatus.INFEASIBLE and asked.result.attempts == 1
+    assert "time budget" in asked.message
+    own = core.auto_replan(t_pole - 1.2)
+    assert own is not None and own.trigger == "obstacle"
+    assert own.result.attempts == config.replan.max_retries + 1 and "time budget" not in own.message
+    with pytest.raises(ValueError, match="request_budget_ms"):
+        PlannerConfig(request_budget_ms=-1.0)

@@ -276,3 +276,26 @@ def test_a_request_interrupts_a_running_obstacle_replan_which_is_checked_again_r
     assert len(core.auto_calls) >= 2 and core.auto_calls[1] - t0 < 2.5
     assert ("obstacle", "infeasible") in [(lg.reason, lg.status) for lg in logs]
     assert ("guidance", "ok") in [(lg.reason, lg.status) for lg in logs]
+
+
+def test_a_waiting_request_goes_before_the_tiles_not_yet_applied():
+    """_apply_inputs stops between tiles when a request waits (and a map exists): the rest go
+    back to the front of the inbox, in order, for after the request."""
+    class _Pub:
+        def send(self, *a, **k):
+            pass
+
+    bus = SimpleNamespace(publisher=lambda *a, **k: _Pub())
+    metrics = SimpleNamespace(count=lambda *a, **k: None, latency=lambda *a, **k: None, t=None)
+    node = planner_node.PlannerNode(ScriptedCore(), bus, metrics, SimpleNamespace())
+    tiles = [m.EdfTile(t=1.0, index=(i, 0, 0), version=1, resolution=0.05, tile_size=4, origin=(0.0, 0.0, 0.0),
+                       d_max=1.0, codes=np.full((4, 4, 4), 65535, np.uint16)) for i in range(3)]
+    node.tiles = list(tiles)
+    node.jobs.append(planner_node._Job(None, None, 0))
+    assert node._apply_inputs() == 3 and node.tiles == []        # no map yet: the request needs them
+    later = [m.EdfTile(t=2.0, index=(i, 1, 0), version=1, resolution=0.05, tile_size=4, origin=(0.0, 0.0, 0.0),
+                       d_max=1.0, codes=np.full((4, 4, 4), 65535, np.uint16)) for i in range(3)]
+    node.tiles = list(later)
+    assert node._apply_inputs() == 0 and node.tiles == later      # a map and a waiting request: later
+    node.jobs.clear()
+    assert node._apply_inputs() == 3 and node.tiles == []
