@@ -35,3 +35,17 @@ def pole_field():
 def time_nearest():
     """``time_nearest(traj, xy)``: when a trajectory passes nearest to a point."""
     return _time_nearest
+
+
+def _solid_slab(center, half=(4.0, 4.0, 3.0), resolution=0.05) -> TiledEdf:
+    """TiledEdf that is solid (distance 0) everywhere in a box of half extents ``half`` m
+    around ``center`` (3,) m: no replan through it clears anything."""
+    lo, hi = np.asarray(center, float) - half, np.asarray(center, float) + half
+    return TiledEdf.from_dense(np.zeros(np.ceil((hi - lo) / resolution).astype(int), np.float32), origin=lo,
+                               resolution=resolution, d_max=1.0)
+
+
+@pytest.fixture(scope="session")
+def solid_slab():
+    """``solid_slab(center)``: a distance field that is solid all around ``center``."""
+    return _solid_slab

@@ -304,7 +304,7 @@ def test_a_replan_result_outside_the_world_is_discarded_and_the_trajectory_stays
     assert core.trajectory is before and core.version == 0
 
 
-def test_the_request_budget_bounds_only_replans_that_answer_a_request(scenario, time_nearest):
+def test_the_request_budget_bounds_only_replans_that_answer_a_request(scenario, time_nearest, solid_slab):
     """``request_budget_ms``: a request's replan (a person waits for it) stops retrying once
     it is spent; the planner's own obstacle replans keep every attempt."""
     from dataclasses import replace
@@ -312,9 +312,7 @@ def test_the_request_budget_bounds_only_replans_that_answer_a_request(scenario, 
     ref = PlannerCore(scenario).reference
     pole = scenario.obstacles[0]
     t_pole = time_nearest(ref, pole.center)
-    lo, hi = ref(t_pole) - [4.0, 4.0, 3.0], ref(t_pole) + [4.0, 4.0, 3.0]
-    wall = TiledEdf.from_dense(np.zeros(np.ceil((hi - lo) / 0.05).astype(int), np.float32), origin=lo,
-                               resolution=0.05, d_max=1.0)       # a solid slab: no attempt clears it
+    wall = solid_slab(ref(t_pole))              # no attempt clears it
     base = PlannerConfig(request_budget_ms=1e-3, brake=False)
     config = replace(base, replan=replace(base.replan, maxeval=30))
     core = PlannerCore(scenario, config)

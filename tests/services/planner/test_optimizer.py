@@ -113,13 +113,10 @@ def test_htp_needs_fewer_iterations_than_non_hg_on_a_guided_case(course):
     assert htp.evaluations < non_hg.evaluations
 
 
-def test_unavoidable_obstacle_is_infeasible_and_returns_the_input(course):
+def test_unavoidable_obstacle_is_infeasible_and_returns_the_input(course, solid_slab):
     sc, ref, edf, pole, t_pole = course
     # a solid slab across the whole corridor: every detour collides
-    lo, hi = ref(t_pole) - [4.0, 4.0, 3.0], ref(t_pole) + [4.0, 4.0, 3.0]
-    shape = np.ceil((hi - lo) / 0.05).astype(int)
-    dist = np.zeros(shape, np.float32)
-    wall = TiledEdf.from_dense(dist, origin=lo, resolution=0.05, d_max=1.0)
+    wall = solid_slab(ref(t_pole))
     res = replan(ref, ref, wall, t_pole - 2.0, "non_hg", None, ReplanConfig(max_retries=1, maxeval=50))
     assert res.status is ReplanStatus.INFEASIBLE
     assert res.trajectory is ref
@@ -127,13 +124,11 @@ def test_unavoidable_obstacle_is_infeasible_and_returns_the_input(course):
     assert "epsilon" in res.message
 
 
-def test_retries_stop_when_they_stop_gaining_clearance(course):
+def test_retries_stop_when_they_stop_gaining_clearance(course, solid_slab):
     """``retry_min_gain``: an attempt that clears the obstacle by less than that much more than
     the best before it ends the retries (inside a solid slab every attempt has clearance 0)."""
     sc, ref, edf, pole, t_pole = course
-    lo, hi = ref(t_pole) - [4.0, 4.0, 3.0], ref(t_pole) + [4.0, 4.0, 3.0]
-    wall = TiledEdf.from_dense(np.zeros(np.ceil((hi - lo) / 0.05).astype(int), np.float32), origin=lo,
-                               resolution=0.05, d_max=1.0)
+    wall = solid_slab(ref(t_pole))
     always = replan(ref, ref, wall, t_pole - 2.0, "non_hg", None, ReplanConfig(max_retries=3, maxeval=30))
     early = replan(ref, ref, wall, t_pole - 2.0, "non_hg", None,
                    ReplanConfig(max_retries=3, maxeval=30, retry_min_gain=0.005))
@@ -244,13 +239,11 @@ def test_config_validation():
 # --------------------------------------------------------------- infeasible: fallback
 
 
-def test_a_spent_time_budget_starts_no_further_attempt(course):
+def test_a_spent_time_budget_starts_no_further_attempt(course, solid_slab):
     """``time_budget_ms``: once the replan's wall-time budget is spent no retry starts (and the
     running attempt stops at it, NLopt maxtime); the infeasible outcome keeps its rules."""
     sc, ref, edf, pole, t_pole = course
-    lo, hi = ref(t_pole) - [4.0, 4.0, 3.0], ref(t_pole) + [4.0, 4.0, 3.0]
-    wall = TiledEdf.from_dense(np.zeros(np.ceil((hi - lo) / 0.05).astype(int), np.float32), origin=lo,
-                               resolution=0.05, d_max=1.0)
+    wall = solid_slab(ref(t_pole))
     free = replan(ref, ref, wall, t_pole - 2.0, "non_hg", None, ReplanConfig(max_retries=3, maxeval=30))
     tight = replan(ref, ref, wall, t_pole - 2.0, "non_hg", None,
                    ReplanConfig(max_retries=3, maxeval=400, time_budget_ms=1e-3))
@@ -268,13 +261,11 @@ def test_a_spent_time_budget_starts_no_further_attempt(course):
             ReplanConfig(time_budget_ms=bad)
 
 
-def test_an_interrupt_stops_the_running_attempt_and_starts_no_other(course):
+def test_an_interrupt_stops_the_running_attempt_and_starts_no_other(course, solid_slab):
     """``interrupt``: polled before every evaluation; once it says stop, the attempt ends at its
     best point, is checked as usual, and no retry follows."""
     sc, ref, edf, pole, t_pole = course
-    lo, hi = ref(t_pole) - [4.0, 4.0, 3.0], ref(t_pole) + [4.0, 4.0, 3.0]
-    wall = TiledEdf.from_dense(np.zeros(np.ceil((hi - lo) / 0.05).astype(int), np.float32), origin=lo,
-                               resolution=0.05, d_max=1.0)
+    wall = solid_slab(ref(t_pole))
     calls = []
 
     def after(n):
