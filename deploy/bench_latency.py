@@ -21,9 +21,11 @@ from pathlib import Path
 import numpy as np
 
 NAMES = ("click_to_reply", "depth_to_tile", "tile_to_planner", "replan_to_applied")
-# their parts, as the nodes measure them: click -> query received, queued, optimized and replied
-# (planner); depth stamp -> integration start, integration (mapper)
-PARTS = ("request_to_planner", "planner_queue", "planner_serve", "depth_wait", "depth_integrate")
+# their parts, as the nodes measure them: click stamp -> query sent (operator), -> query received,
+# queued, optimized and replied (planner), reply sent -> received (operator); depth stamp ->
+# integration start, integration (mapper)
+PARTS = ("operator_send", "request_to_planner", "planner_queue", "planner_serve", "reply_transport",
+         "depth_wait", "depth_integrate")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

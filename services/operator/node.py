@@ -365,6 +365,8 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                 record = core.on_reply(rep, received_ns=recv_ns, t=None if latest_state is None else latest_state.t)
             if record.latency_ms is not None:
                 metrics.latency("click_to_reply", record.latency_ms)
+            if rep.stamp_ns:      # the planner's send -> this callback (router hop, scheduling)
+                metrics.latency("reply_transport", (recv_ns - rep.stamp_ns) / 1e6)
             if feed is not None:
                 feed.on_reply(record)
             metrics.count(f"replies_{record.status}")
@@ -390,6 +392,8 @@ def run(args, shutdown: Shutdown | None = None) -> int:
             payload = msgs.encode(outcome.request)
             pub_req.send(outcome.request, stamp_ns=outcome.request.stamp_ns)
             bus.get_async(bus.keys.replan, on_reply, payload=payload, timeout=args.replan_timeout, label="replan")
+            # click stamp -> query sent: the operator's own share of click_to_reply
+            metrics.latency("operator_send", (time.time_ns() - outcome.request.stamp_ns) / 1e6)
 
         bus.declare_alive()
         bus.start_stats_log(shutdown)

@@ -159,6 +159,10 @@ class ReplanOutcome:
         return self.trajectory is not None
 
 
+REFUSED_WHILE_BRAKING = ("braking before an obstacle, or resuming after it: requests are taken again once the "
+                         "vehicle is back up to speed")
+
+
 def unflyable(traj: UniformBSpline, scenario: Scenario) -> str | None:
     """Why ``traj`` must not become the current trajectory, or None: a control point
     farther than ``WORLD_MARGIN_M`` m outside the world box (the sim drops such a message;
@@ -277,6 +281,14 @@ class PlannerCore:
             self.reference = trajectory
             self._trajectory = trajectory
             self._version += 1
+
+    def refuses_requests(self) -> bool:
+        """Whether a request would be answered ``busy`` now: while braking or resuming
+        (REFUSED_WHILE_BRAKING).  Reads two references only, so the planner node may ask from
+        its zenoh thread and answer at once instead of queueing the request behind the
+        obstacle replans that go on meanwhile."""
+        state = self._state
+        return self._brake is not None or (state is not None and state.t < self._resume_until)
 
     # ------------------------------------------------------------------ timing
     def expected_latency_s(self) -> float:
@@ -401,10 +413,9 @@ class PlannerCore:
             return ReplanOutcome(ReplanStatus.NO_STATE, mode=mode, trigger=trigger, message="no vehicle state yet")
         if not _has_map(self._edf):
             return ReplanOutcome(ReplanStatus.NO_MAP, mode=mode, trigger=trigger, message="no distance field yet")
-        if trigger != "obstacle" and (self._brake is not None or self._state.t < self._resume_until):
+        if trigger != "obstacle" and self.refuses_requests():
             return ReplanOutcome(ReplanStatus.BUSY, mode=mode, trigger=trigger, version=self._version,
-                                 message="braking before an obstacle, or resuming after it: requests are taken "
-                                         "again once the vehicle is back up to speed")
+                                 message=REFUSED_WHILE_BRAKING)
         if not self._lock.acquire(blocking=False):
             return ReplanOutcome(ReplanStatus.BUSY, mode=mode, trigger=trigger, message="a replan is running")
         try:

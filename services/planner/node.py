@@ -45,6 +45,7 @@ from common.scenario import load_scenario
 from common.settings import apply_settings
 from common.transport import (Bus, MetricsReporter, Shutdown, add_transport_arguments, transport_config_from_args,
                               tune_for_latency)
+from services.planner.core import REFUSED_WHILE_BRAKING
 
 log = logging.getLogger("htp.planner")
 
@@ -99,6 +100,7 @@ class PlannerNode:
         self.have_map = False
         self.traj_seq = 0
         self.log_seq = 0
+        self.log_lock = threading.Lock()   # planner/log entries come from two threads
         self.current: msgs.TrajectoryMsg | None = None   # the last published trajectory
         self.last_tile_stamp = 0
         self.retime_checked = False
@@ -141,6 +143,16 @@ class PlannerNode:
             return
         if not self.have_map and not self._map_pending():
             self._reply_now(query, req, msgs.ReplanStatus.NO_MAP)
+            return
+        refuses = getattr(self.core, "refuses_requests", None)
+        if refuses is not None and refuses():
+            # braking or resuming: the core would answer busy -- at once, not after the
+            # obstacle replans that keep the worker busy meanwhile (a click waited 40-50 ms)
+            self.metrics.count("requests_busy_braking")
+            self._reply_now(query, req, msgs.ReplanStatus.BUSY)
+            self._publish_log(reason="guidance", status="busy", request_seq=req.seq, trajectory_seq=None,
+                              opt_ms=0.0, iterations=0, evaluations=0, segment=None, costs={},
+                              guidance=req.guidance, message=REFUSED_WHILE_BRAKING)
             return
         with self.cv:
             # Newest guidance wins: when the queue is full, the oldest waiting request is
@@ -351,16 +363,25 @@ class PlannerNode:
         traj_seq = None
         if status == "ok" or getattr(result, "applies", False):   # ok, or the core's fallback
             traj_seq = self.publish_trajectory(msgs.TrajectoryReason(reason), request_seq, trigger_ns)
-        self.metrics.count(f"replans_{log_reason}_{status}")
-        self.pub_log.send(msgs.PlannerLog(
-            t=0.0 if self.state is None else self.state.t, seq=self.log_seq, reason=log_reason, status=status,
-            request_seq=request_seq, trajectory_seq=traj_seq, opt_ms=float(result.opt_ms),
-            iterations=int(result.iterations), evaluations=int(result.evaluations),
-            segment=None if result.segment is None else tuple(int(i) for i in result.segment),
-            costs=_finite(result.costs), guidance=None if guidance is None else np.asarray(guidance, dtype=float),
-            message=str(getattr(result, "message", "") or "")))
-        self.log_seq += 1
+        self._publish_log(reason=log_reason, status=status, request_seq=request_seq, trajectory_seq=traj_seq,
+                          opt_ms=float(result.opt_ms), iterations=int(result.iterations),
+                          evaluations=int(result.evaluations), segment=result.segment, costs=result.costs,
+                          guidance=guidance, message=str(getattr(result, "message", "") or ""))
         return traj_seq
+
+    def _publish_log(self, *, reason, status, request_seq, trajectory_seq, opt_ms, iterations, evaluations,
+                     segment, costs, guidance, message) -> None:
+        """One ``planner/log`` entry (from the worker, or the zenoh thread for a busy reply)."""
+        self.metrics.count(f"replans_{reason}_{status}")
+        with self.log_lock:
+            seq, self.log_seq = self.log_seq, self.log_seq + 1
+            self.pub_log.send(msgs.PlannerLog(
+                t=0.0 if self.state is None else self.state.t, seq=seq, reason=reason, status=status,
+                request_seq=request_seq, trajectory_seq=trajectory_seq, opt_ms=float(opt_ms),
+                iterations=int(iterations), evaluations=int(evaluations),
+                segment=None if segment is None else tuple(int(i) for i in segment),
+                costs=_finite(costs), guidance=None if guidance is None else np.asarray(guidance, dtype=float),
+                message=message))
 
 
 def _finite_or_none(x) -> float | None:

@@ -299,3 +299,29 @@ def test_a_waiting_request_goes_before_the_tiles_not_yet_applied():
     assert node._apply_inputs() == 0 and node.tiles == later      # a map and a waiting request: later
     node.jobs.clear()
     assert node._apply_inputs() == 3 and node.tiles == []
+
+
+def test_while_the_core_brakes_a_request_is_answered_busy_at_once_and_logged(planner):
+    # the worker is held for 3 s by an obstacle replan; a braking core refuses requests, and
+    # the node says so from its zenoh thread instead of queueing the request behind that
+    core, client = planner(check_period=30.0)
+    core.obstacle_s = 3.0
+    core.refuses_requests = lambda: True
+    logs = []
+    client.subscribe(m.PlannerLog, lambda msg, k, ns: logs.append(msg))
+    _feed(client, core)
+    time.sleep(0.3)
+    core.obstacle = True
+    client.put(client.keys.edf_tile(0, 0, 0), _tile())
+    deadline = time.monotonic() + 5
+    while not core.auto_calls and time.monotonic() < deadline:
+        time.sleep(0.01)
+    t0 = time.monotonic()
+    kind, reply = _ask(client, _req(9))
+    assert kind == "ok" and reply.status.value == "busy" and time.monotonic() - t0 < 1.0
+    deadline = time.monotonic() + 5
+    while not any(lg.request_seq == 9 for lg in logs) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    entry = next(lg for lg in logs if lg.request_seq == 9)
+    assert entry.status == "busy" and "braking" in entry.message
+    assert len(core.auto_calls) == 1          # the obstacle replan was not interrupted for it

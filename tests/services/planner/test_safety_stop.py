@@ -217,6 +217,26 @@ def test_brake_off_flies_on(course, time_nearest):
     assert pole_clearance(pole, flown).min() < RADIUS     # what the brake is there for
 
 
+def test_while_braking_requests_are_refused_and_the_core_says_so_to_any_thread(course, time_nearest):
+    from services.planner.core import REFUSED_WHILE_BRAKING
+
+    core, pole, t_pole = blocked_core(course, time_nearest)
+    assert not core.refuses_requests()
+    t, brake = t_pole - 2.0, None
+    while t <= t_pole and brake is None:
+        traj = core.trajectory
+        core.set_state(t, traj(t), traj(t, 1))
+        out = core.auto_replan(t)
+        if out is not None and out.trigger == "brake":
+            brake = out
+        else:
+            assert not core.refuses_requests()
+        t += 0.02
+    assert brake is not None and core.braking is not None and core.refuses_requests()
+    out = core.handle_replan("htp", core.trajectory(t + 1.0))
+    assert out.status is ReplanStatus.BUSY and out.message == REFUSED_WHILE_BRAKING
+
+
 def test_an_interrupted_obstacle_replan_does_not_brake_and_the_next_check_goes_at_once(course, time_nearest):
     """The node's obstacle replans give way to a waiting request (``interrupt``): such a one
     must not brake on its unfinished result, nor hold the next check off for
