@@ -577,6 +577,10 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
     from services.planner.config import PlannerConfig
 
     planner_settings = tuple(planner_settings)
+    if not any(s.split("=", 1)[0].strip() == "request_budget_ms" for s in planner_settings):
+        # the paper compares optimization to convergence: no budget on HTP's click replans
+        # (Non-HG makes none) unless the variant asks for one
+        planner_settings = ("request_budget_ms=0",) + planner_settings
     apply_settings(PlannerConfig(), planner_settings)     # refuse a bad variant up front
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -289,6 +289,7 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
             # optimizer times either (PlannerConfig wants latency_safety > 0: a negligible one).
             fixed = 0.0 if config.opt_delay == "none" else float(config.opt_delay)
             pcfg = replace(pcfg, latency_safety=1e-9, min_latency_s=max(pcfg.min_latency_s, fixed))
+            pcfg = pcfg.without_time_budgets()
 
         def planner_factory(s):
             return PlannerCore(s, pcfg)

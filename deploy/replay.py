@@ -191,7 +191,7 @@ def offline_core(scenario, mode: str = "htp", planner_settings=()):
     from services.planner.core import PlannerCore
 
     config = apply_settings(PlannerConfig(mode=mode), planner_settings)
-    core = PlannerCore(scenario, replace(config, min_latency_s=0.0, latency_safety=1e-9))
+    core = PlannerCore(scenario, replace(config, min_latency_s=0.0, latency_safety=1e-9).without_time_budgets())
     core.warm_up()
     return core
 

@@ -377,6 +377,17 @@ def run(args, shutdown: Shutdown | None = None) -> int:
         def send_click(click) -> None:
             with core_lock:
                 outcome = core.click(click)
+            # The query goes out first (the records of click and guidance after it: two puts
+            # fewer on the way to the planner); the request's own record just before it, so a
+            # recording holds it before the trajectory it brings (htp replay --offline).
+            # The baseline ignores the person: its guidance is published for comparison only.
+            if outcome.status is ClickStatus.OK and (args.mode != "non_hg" or args.query_non_hg):
+                payload = msgs.encode(outcome.request)
+                pub_req.send(outcome.request, stamp_ns=outcome.request.stamp_ns)
+                bus.get_async(bus.keys.replan, on_reply, payload=payload, timeout=args.replan_timeout,
+                              label="replan")
+                # click stamp -> query sent: the operator's own share of click_to_reply
+                metrics.latency("operator_send", (time.time_ns() - outcome.request.stamp_ns) / 1e6)
             if outcome.click is not None:
                 pub_click.send(outcome.click, stamp_ns=outcome.click.stamp_ns)
             metrics.count("clicks")
@@ -387,13 +398,6 @@ def run(args, shutdown: Shutdown | None = None) -> int:
             pub_guid.send(outcome.guidance, stamp_ns=outcome.guidance.stamp_ns)
             if feed is not None:
                 feed.on_guidance(outcome.guidance)
-            if args.mode == "non_hg" and not args.query_non_hg:
-                return   # the baseline ignores the person: guidance is published for comparison only
-            payload = msgs.encode(outcome.request)
-            pub_req.send(outcome.request, stamp_ns=outcome.request.stamp_ns)
-            bus.get_async(bus.keys.replan, on_reply, payload=payload, timeout=args.replan_timeout, label="replan")
-            # click stamp -> query sent: the operator's own share of click_to_reply
-            metrics.latency("operator_send", (time.time_ns() - outcome.request.stamp_ns) / 1e6)
 
         bus.declare_alive()
         bus.start_stats_log(shutdown)

@@ -41,10 +41,13 @@ class PlannerConfig:
     latency_safety: float = 2.0       # x the running mean optimization time is added to that
     guidance_ttl_s: float = 1.0       # s a guidance point stays in force for automatic replans (t_pred)
     auto_replan_interval_s: float = 0.1  # s between automatic replans of an unresolved obstacle
-    request_budget_ms: float = 0.0    # ms, time budget (ReplanConfig.time_budget_ms) of a replan that
-    #                                   answers a request -- a person waits for it; 0 = none.  Off: it
-    #                                   would cap HTP's click replans and not Non-HG's obstacle ones in
-    #                                   the paper's comparison (BENCHMARKS.md, "Latency")
+    request_budget_ms: float = 20.0   # ms, time budget (ReplanConfig.time_budget_ms) of a replan that
+    #                                   answers a request -- a person waits for it; 0 = none.  Cuts the
+    #                                   clicks whose replan runs every attempt (46 ms measured): click ->
+    #                                   reply p99 39 -> 32 ms (BENCHMARKS.md, "Latency").  Off where wall
+    #                                   time must not shape the result: lockstep without measured delay,
+    #                                   offline replay, and the paper bench (it measures optimization to
+    #                                   convergence, and would otherwise cap HTP's replans, not Non-HG's)
     brake: bool = True                # stop short of a known collision when no replan avoids it
     brake_clearance: float = 0.35     # m (+ the voxel bias): a trajectory nearer than this to an obstacle
     #                                   is a known collision: the hard check's epsilon + check_margin --
@@ -110,6 +113,11 @@ class PlannerConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"PlannerConfig.{name} must be a number >= 0, got {v!r}")
+
+    def without_time_budgets(self) -> "PlannerConfig":
+        """This config with no wall-time budget (request_budget_ms, replan.time_budget_ms): for
+        runs whose results must not depend on how fast the machine is."""
+        return replace(self, request_budget_ms=0.0, replan=replace(self.replan, time_budget_ms=0.0))
 
     def for_scenario(self, scenario) -> "PlannerConfig":
         """This config with the scenario's vehicle limits (``[vehicle] max_speed / max_accel``)

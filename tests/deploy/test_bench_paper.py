@@ -104,7 +104,14 @@ def test_the_planner_variant_reaches_every_run_and_the_record(tmp_path, monkeypa
     monkeypatch.setattr(bench_paper, "run_one", fake_run_one)
     data = bench_paper.bench("short_course_changed", totals=[10.0], runs=2, out=tmp_path, simplified_reps=2,
                              figures=False, progress=False, planner_settings=["replan.hg_time=arrival"])
-    assert seen == [("replan.hg_time=arrival",)] * 4 and len(data["errors"]) == 4
-    assert data["meta"]["planner_settings"] == ["replan.hg_time=arrival"]
+    # the click budget is off in the paper's comparison (optimization to convergence) ...
+    want = ("request_budget_ms=0", "replan.hg_time=arrival")
+    assert seen == [want] * 4 and len(data["errors"]) == 4
+    assert data["meta"]["planner_settings"] == list(want)
     assert data["simplified"]["htp"]["ok"] == 2
-    assert "Planner variant: `replan.hg_time=arrival`" in (tmp_path / "bench.md").read_text()
+    assert "Planner variant: `request_budget_ms=0`, `replan.hg_time=arrival`" in (tmp_path / "bench.md").read_text()
+    # ... unless the variant sets one
+    seen.clear()
+    bench_paper.bench("short_course_changed", totals=[10.0], runs=1, out=tmp_path / "b", simplified_reps=0,
+                      figures=False, progress=False, planner_settings=["request_budget_ms=15"])
+    assert seen == [("request_budget_ms=15",)] * 2

@@ -326,3 +326,14 @@ def test_the_request_budget_bounds_only_replans_that_answer_a_request(scenario, 
     assert own.result.attempts == config.replan.max_retries + 1 and "time budget" not in own.message
     with pytest.raises(ValueError, match="request_budget_ms"):
         PlannerConfig(request_budget_ms=-1.0)
+
+
+def test_runs_that_must_not_depend_on_the_machine_have_no_time_budget(scenario):
+    from deploy.replay import offline_core
+
+    cfg = PlannerConfig()
+    assert cfg.request_budget_ms > 0 and cfg.replan.time_budget_ms == 0
+    from dataclasses import replace
+    both = replace(cfg, replan=replace(cfg.replan, time_budget_ms=5.0)).without_time_budgets()
+    assert both.request_budget_ms == 0 and both.replan.time_budget_ms == 0
+    assert offline_core(scenario).config.request_budget_ms == 0      # regression re-runs compare answers
