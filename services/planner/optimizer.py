@@ -906,6 +906,7 @@ class _Objective:
         self.queries = 0
         self.best_f = math.inf
         self.best_x = problem.x0.ravel().copy()
+        self.interrupted = False     # set when _solve's interrupt stopped the attempt
         self.h, self.b, self.c = _quadratic(problem, weights)
         m = problem.n_samples
         self.basis = problem.basis
@@ -1110,7 +1111,6 @@ def _solve(problem: _Problem, edf, config: ReplanConfig, weights: CostWeights, b
            x_start: np.ndarray | None = None, world: tuple[np.ndarray, np.ndarray] | None = None,
            max_time_s: float | None = None, interrupt=None):
     obj = _Objective(problem, edf, config, weights)
-    obj.interrupted = False
     x0 = problem.x0.ravel()
     lb, ub = x0 - box, x0 + box
     if world is not None:     # inside the world less the margin, or no further out than now
