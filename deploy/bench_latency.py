@@ -121,7 +121,7 @@ def run(args) -> int:
             print(f"{name:<36}{a.size:>6}{np.median(a):>9.2f}{np.percentile(a, 95):>9.2f}{np.percentile(a, 99):>9.2f}")
         return 0
 
-    fly.check_settings(args)
+    fly.check_settings(args, prog="htp bench latency")
     scenario, total = args.scenario, args.total_time
     if args.quick:
         scenario, total = "services/sim/scenarios/short_course_changed.toml", None

@@ -61,7 +61,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "fields), e.g. --planner-set replan.hg_time=arrival")
 
 
-def check_settings(args) -> None:
+def check_settings(args, prog: str = "htp fly") -> None:
     """Refuse bad --sim-set / --planner-set before anything starts (SystemExit 2)."""
     from services.planner.config import PlannerConfig
     from services.sim.config import SimConfig
@@ -71,7 +71,7 @@ def check_settings(args) -> None:
         try:
             apply_settings(config, items)
         except ValueError as exc:
-            print(f"htp fly: {flag}: {exc}", file=sys.stderr)
+            print(f"{prog}: {flag}: {exc}", file=sys.stderr)
             raise SystemExit(2) from None
 
 
