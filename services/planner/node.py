@@ -11,8 +11,9 @@
   ``operator/guidance``;
 - serves ``planner/replan``: a request is validated on the zenoh thread (malformed ->
   ``reply_err {"error", "message"}``; no state / no map -> an immediate reply with that
-  status), then queued for the worker; when the bounded queue is full, the oldest waiting
-  request is answered ``busy`` and the new one queued (the newest guidance wins);
+  status; braking or resuming -> ``busy`` at once, as the core would answer it), then
+  queued for the worker; when the bounded queue is full, the oldest waiting request is
+  answered ``busy`` and the new one queued (the newest guidance wins);
 - replans on its own when the upcoming trajectory within the sensing range comes closer
   than epsilon to an obstacle of the current EDF (the core decides); checked whenever
   tiles have been applied and at least every ``--check-period`` s.  Such a replan gives
