@@ -72,6 +72,7 @@ class RunSpec:
     seed: int
     processes: bool = False
     planner_settings: tuple = ()    # "FIELD=VALUE" PlannerConfig overrides (--planner-set)
+    map_delay_s: float = 0.0        # lockstep: s from a depth frame to its tiles in the planner's map
 
     @property
     def name(self) -> str:
@@ -100,6 +101,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--planner-set", action="append", default=[], metavar="FIELD=VALUE",
                         help="fly a planner variant: PlannerConfig override for every run (repeatable; dotted "
                              "for nested fields), e.g. --planner-set replan.hg_time=arrival")
+    parser.add_argument("--map-delay", type=float, default=0.0, metavar="S",
+                        help="lockstep: s (sim) from a depth frame to its tiles in the planner's map, to play "
+                             "the process deployment's depth -> planner latency (default 0)")
     parser.add_argument("--from-reports", action="store_true",
                         help="fly nothing: rebuild bench.json, the table and the figures from OUT/reports")
 
@@ -122,7 +126,8 @@ def run_one(spec: RunSpec, scenario: str, report_dir: Path) -> dict:
     from deploy.lockstep import LockstepConfig, run_lockstep
 
     report = run_lockstep(scenario, spec.mode, pilot, total_time=spec.total_time_s, seed=spec.seed,
-                          config=LockstepConfig(planner_settings=spec.planner_settings))
+                          config=LockstepConfig(planner_settings=spec.planner_settings,
+                                                map_delay_s=spec.map_delay_s))
     write_report(report, path)
     return json.loads(path.read_text())
 
@@ -338,6 +343,8 @@ def markdown_table(rows: list[dict], simplified: dict | None, ratio: dict, meta:
     variant = meta.get("planner_settings") or []
     lines = [f"Paper bench: `{meta['command']}` — {meta['date']}, {meta['machine']}", "",
              *([f"Planner variant: {', '.join(f'`{v}`' for v in variant)}", ""] if variant else []),
+             *([f"Map delay (lockstep): {meta['map_delay_s']:g} s from a depth frame to its tiles in the planner's "
+                "map", ""] if meta.get("map_delay_s") else []),
              "| mode | T (s) | mean speed (m/s) | paper speed (m/s) | runs | collision-free | all gates | "
              "overlap m | opt ms mean | opt ms median | opt ms p95 | iterations mean | replans/run | paper |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -569,7 +576,7 @@ def load_reports(specs: list[RunSpec], report_dir: Path):
 def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MODES, out: Path = Path("out/bench_paper"),
           processes: bool = False, seed: int = 0, jobs: int = 1, figures: bool = True, simplified_reps: int = 30,
           command: str = "htp bench paper", progress: bool = True, from_reports: bool = False,
-          resume: bool = False, planner_settings=()) -> dict:
+          resume: bool = False, planner_settings=(), map_delay_s: float = 0.0) -> dict:
     """Run the bench; write bench.json, bench.md, reports/ and the figures into ``out``.
     ``from_reports``: fly nothing, rebuild everything from ``out/reports``.
     ``planner_settings``: "FIELD=VALUE" PlannerConfig overrides for every run and for the
@@ -584,7 +591,11 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
     apply_settings(PlannerConfig(), planner_settings)     # refuse a bad variant up front
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    specs = [RunSpec(m, float(t), seed + k, processes, planner_settings)
+    if not (math.isfinite(map_delay_s) and map_delay_s >= 0):
+        raise ValueError(f"map_delay_s must be >= 0 s, got {map_delay_s!r}")
+    if map_delay_s and processes:
+        raise ValueError("map_delay_s plays the deployment's map latency in lockstep; --processes has its own")
+    specs = [RunSpec(m, float(t), seed + k, processes, planner_settings, float(map_delay_s))
              for t in totals for m in modes for k in range(runs)]
     t_start = time.perf_counter()
     if from_reports:
@@ -599,7 +610,7 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
             "machine": f"{_cpu_model()}, {os.cpu_count()} CPUs, {platform.machine()}, Python {platform.python_version()}",
             "scenario": scenario, "deployment": "processes" if processes else "lockstep", "jobs": jobs,
             "wall_s": round(time.perf_counter() - t_start, 1), "from_reports": from_reports,
-            "planner_settings": list(planner_settings)}
+            "planner_settings": list(planner_settings), "map_delay_s": float(map_delay_s)}
     result = {"rows": rows, "ratios": ratio, "simplified": simplified, "meta": meta,
               "errors": [{"run": s.name, "error": e} for s, _, e in results if e],
               "runs": [{"run": s.name, "mode": s.mode, "total_time_s": s.total_time_s, "seed": s.seed,
@@ -633,7 +644,7 @@ def run(args) -> int:
     result = bench(args.scenario, totals, runs, tuple(args.modes), args.out, args.processes, args.seed, args.jobs,
                    not args.no_figures, 5 if args.quick and args.simplified_reps == 30 else args.simplified_reps,
                    command=f"htp {argv}", from_reports=args.from_reports, resume=args.resume,
-                   planner_settings=_checked_settings(args.planner_set))
+                   planner_settings=_checked_settings(args.planner_set), map_delay_s=args.map_delay)
     print((args.out / "bench.md").read_text(), end="")
     print(f"written: {args.out / 'bench.json'}, {args.out / 'bench.md'}"
           + (f", figures {', '.join(result.get('figures', []))}" if result.get("figures") else ""))

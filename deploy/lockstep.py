@@ -33,6 +33,7 @@ decides, the report counts.
 from __future__ import annotations
 
 import argparse
+import collections
 import logging
 import math
 import time
@@ -59,6 +60,8 @@ class LockstepConfig:
     check_period_s: float = 0.1      # s (sim), the planner's own obstacle check period
     guidance_ttl_s: float = 1.0      # s (sim), a guidance point older than this no longer steers obstacle replans
     opt_delay: str | float = "measured"   # "measured" (optimizer wall time), "none", or a fixed delay in s
+    map_delay_s: float = 0.0         # s (sim) from a depth frame to its tiles in the planner's map: the
+    #                                  process deployment's depth -> tile -> planner latency (0: at once)
     stop_on_collision: bool = False
     max_time_s: float | None = None  # s (sim), hard stop (default: the sim's own timeout)
     settle_s: float = 3.0            # s (sim) past the trajectory's end after which an unfinished
@@ -78,6 +81,9 @@ class LockstepConfig:
                 raise ValueError(f"opt_delay must be 'measured', 'none' or seconds, got {self.opt_delay!r}")
         elif not (math.isfinite(self.opt_delay) and self.opt_delay >= 0):
             raise ValueError(f"opt_delay must be >= 0 s, got {self.opt_delay!r}")
+        if not (isinstance(self.map_delay_s, (int, float)) and math.isfinite(self.map_delay_s)
+                and self.map_delay_s >= 0):
+            raise ValueError(f"map_delay_s must be a number >= 0 s, got {self.map_delay_s!r}")
 
 
 @dataclass
@@ -350,6 +356,7 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
             flight.latency("click_to_reply", latency_ms)
 
     spent = dict.fromkeys(("sim", "depth_render", "mapper", "fpv_render", "pilot_operator", "planner"), 0.0)
+    in_transit: collections.deque = collections.deque()   # (due sim time, frame time, tile updates)
     tap = None
     if session_path is not None:
         tap = _SessionTap(session_path, {"ns": "lockstep", "scenario": sc.name, "mode": mode, "pilot": pilot_name,
@@ -388,6 +395,12 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
                 end_kind = "trajectory_end"
                 break
 
+            while in_transit and in_transit[0][0] <= t:          # delayed tiles now due (map_delay_s)
+                _, frame_t, updates = in_transit.popleft()
+                for u in updates:
+                    planner.tile(u)
+                    if tap is not None:
+                        tap.put(msgs.EdfTile.of(u, mapper.layout, mapper.d_max, t=frame_t), t)
             if sim.depth_due():
                 w_r = time.perf_counter()
                 frame = sim.depth_frame()
@@ -395,7 +408,12 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
                 spent["depth_render"] += w0 - w_r
                 updates = mapper.integrate(frame)
                 w1 = time.perf_counter()
-                for u in updates:
+                if config.map_delay_s > 0:
+                    in_transit.append((t + config.map_delay_s, frame.t, updates))
+                    updates_now = []
+                else:
+                    updates_now = updates
+                for u in updates_now:
                     planner.tile(u)
                     if tap is not None:
                         tap.put(msgs.EdfTile.of(u, mapper.layout, mapper.d_max, t=frame.t), t)

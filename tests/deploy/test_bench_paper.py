@@ -115,3 +115,21 @@ def test_the_planner_variant_reaches_every_run_and_the_record(tmp_path, monkeypa
     bench_paper.bench("short_course_changed", totals=[10.0], runs=1, out=tmp_path / "b", simplified_reps=0,
                       figures=False, progress=False, planner_settings=["request_budget_ms=15"])
     assert seen == [("request_budget_ms=15",)] * 2
+
+
+def test_a_map_delay_reaches_every_lockstep_run_and_the_record(tmp_path, monkeypatch):
+    seen = []
+
+    def fake_run_one(spec, scenario, report_dir):
+        seen.append(spec.map_delay_s)
+        raise RuntimeError("not flown in this test")
+
+    monkeypatch.setattr(bench_paper, "run_one", fake_run_one)
+    data = bench_paper.bench("short_course_changed", totals=[10.0], runs=2, out=tmp_path, simplified_reps=0,
+                             figures=False, progress=False, map_delay_s=0.1)
+    assert seen == [0.1] * 4 and data["meta"]["map_delay_s"] == 0.1
+    assert "Map delay (lockstep): 0.1 s" in (tmp_path / "bench.md").read_text()
+    for bad, kw in ((-0.1, {}), (0.1, {"processes": True})):
+        with pytest.raises(ValueError, match="map_delay_s"):
+            bench_paper.bench("short_course_changed", totals=[10.0], runs=1, out=tmp_path / "x", progress=False,
+                              map_delay_s=bad, **kw)

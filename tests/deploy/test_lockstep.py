@@ -166,3 +166,27 @@ def test_a_flight_through_the_pole_is_one_collision_with_its_depth_in_the_report
     assert why.t == pytest.approx(c["t"]) and why.deepest == pytest.approx(c["deepest_m"], abs=1e-6)
     assert why.seen_before_s is not None and why.seen_before_s < 1.0    # the pole, seen with the map's eyes
     assert why.tracking_error < 0.05 and why.verdict.startswith("seen late")
+
+
+def test_a_map_delay_holds_every_tile_back_that_long(tmp_path):
+    """``map_delay_s``: the tiles of a depth frame reach the planner (and the recording) that
+    many sim seconds after the frame, the process deployment's depth -> planner latency."""
+    from common import messages as msgs
+    from common.recording import read_session
+
+    def lags(delay):
+        session = tmp_path / f"d{delay}.mcap"
+        run_lockstep("short_course_changed", "non_hg", "none", seed=0, session_path=session,
+                     config=LockstepConfig(max_time_s=2.0, opt_delay="none", map_delay_s=delay))
+        # (when it was applied: its stamp on the recording's clock, s; its depth frame's time, s)
+        return [(tile.stamp_ns / 1e9, tile.t) for tile in (msgs.decode(msgs.EdfTile, rec.payload)
+                                                           for rec in read_session(session)
+                                                           if rec.suffix().startswith("map/edf"))]
+
+    now, late = lags(0.0), lags(0.25)
+    assert now and late and len(late) <= len(now)
+    t0 = now[0][0] - now[0][1]                          # the recording's clock origin, s
+    assert all(abs((s - t0) - t) < 0.02 for s, t in now)          # applied at the frame's time
+    assert all(0.23 < (s - t0) - t < 0.27 for s, t in late)       # a quarter of a second later
+    with pytest.raises(ValueError, match="map_delay_s"):
+        LockstepConfig(map_delay_s=-0.1)
