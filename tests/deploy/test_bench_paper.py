@@ -94,40 +94,39 @@ def test_a_bad_planner_variant_is_refused_before_anything_flies(tmp_path, capsys
     assert not (tmp_path / "c").exists()
 
 
-def test_the_planner_variant_reaches_every_run_and_the_record(tmp_path, monkeypatch):
+@pytest.fixture
+def run_specs(monkeypatch):
+    """The RunSpecs the bench would fly (none is flown: each run fails at once)."""
     seen = []
 
     def fake_run_one(spec, scenario, report_dir):
-        seen.append(spec.planner_settings)
+        seen.append(spec)
         raise RuntimeError("not flown in this test")
 
     monkeypatch.setattr(bench_paper, "run_one", fake_run_one)
+    return seen
+
+
+def test_the_planner_variant_reaches_every_run_and_the_record(tmp_path, run_specs):
     data = bench_paper.bench("short_course_changed", totals=[10.0], runs=2, out=tmp_path, simplified_reps=2,
                              figures=False, progress=False, planner_settings=["replan.hg_time=arrival"])
     # the click budget is off in the paper's comparison (optimization to convergence) ...
     want = ("request_budget_ms=0", "replan.hg_time=arrival")
-    assert seen == [want] * 4 and len(data["errors"]) == 4
+    assert [s.planner_settings for s in run_specs] == [want] * 4 and len(data["errors"]) == 4
     assert data["meta"]["planner_settings"] == list(want)
     assert data["simplified"]["htp"]["ok"] == 2
     assert "Planner variant: `request_budget_ms=0`, `replan.hg_time=arrival`" in (tmp_path / "bench.md").read_text()
     # ... unless the variant sets one
-    seen.clear()
+    run_specs.clear()
     bench_paper.bench("short_course_changed", totals=[10.0], runs=1, out=tmp_path / "b", simplified_reps=0,
                       figures=False, progress=False, planner_settings=["request_budget_ms=15"])
-    assert seen == [("request_budget_ms=15",)] * 2
+    assert [s.planner_settings for s in run_specs] == [("request_budget_ms=15",)] * 2
 
 
-def test_a_map_delay_reaches_every_lockstep_run_and_the_record(tmp_path, monkeypatch):
-    seen = []
-
-    def fake_run_one(spec, scenario, report_dir):
-        seen.append(spec.map_delay_s)
-        raise RuntimeError("not flown in this test")
-
-    monkeypatch.setattr(bench_paper, "run_one", fake_run_one)
+def test_a_map_delay_reaches_every_lockstep_run_and_the_record(tmp_path, run_specs):
     data = bench_paper.bench("short_course_changed", totals=[10.0], runs=2, out=tmp_path, simplified_reps=0,
                              figures=False, progress=False, map_delay_s=0.1)
-    assert seen == [0.1] * 4 and data["meta"]["map_delay_s"] == 0.1
+    assert [s.map_delay_s for s in run_specs] == [0.1] * 4 and data["meta"]["map_delay_s"] == 0.1
     assert "Map delay (lockstep): 0.1 s" in (tmp_path / "bench.md").read_text()
     for bad, kw in ((-0.1, {}), (0.1, {"processes": True})):
         with pytest.raises(ValueError, match="map_delay_s"):
