@@ -357,6 +357,16 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
 
     spent = dict.fromkeys(("sim", "depth_render", "mapper", "fpv_render", "pilot_operator", "planner"), 0.0)
     in_transit: collections.deque = collections.deque()   # (due sim time, frame time, tile updates)
+
+    def deliver_tiles(now: float) -> None:
+        """Hand the mapper's tile updates due by sim time ``now`` to the planner (and the
+        recording): at their frame's time, or ``map_delay_s`` later."""
+        while in_transit and in_transit[0][0] <= now:
+            _, frame_t, updates = in_transit.popleft()
+            for u in updates:
+                planner.tile(u)
+                if tap is not None:
+                    tap.put(msgs.EdfTile.of(u, mapper.layout, mapper.d_max, t=frame_t), now)
     tap = None
     if session_path is not None:
         tap = _SessionTap(session_path, {"ns": "lockstep", "scenario": sc.name, "mode": mode, "pilot": pilot_name,
@@ -395,12 +405,7 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
                 end_kind = "trajectory_end"
                 break
 
-            while in_transit and in_transit[0][0] <= t:          # delayed tiles now due (map_delay_s)
-                _, frame_t, updates = in_transit.popleft()
-                for u in updates:
-                    planner.tile(u)
-                    if tap is not None:
-                        tap.put(msgs.EdfTile.of(u, mapper.layout, mapper.d_max, t=frame_t), t)
+            deliver_tiles(t)
             if sim.depth_due():
                 w_r = time.perf_counter()
                 frame = sim.depth_frame()
@@ -408,20 +413,14 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
                 spent["depth_render"] += w0 - w_r
                 updates = mapper.integrate(frame)
                 w1 = time.perf_counter()
-                if config.map_delay_s > 0:
-                    in_transit.append((t + config.map_delay_s, frame.t, updates))
-                    updates_now = []
-                else:
-                    updates_now = updates
-                for u in updates_now:
-                    planner.tile(u)
-                    if tap is not None:
-                        tap.put(msgs.EdfTile.of(u, mapper.layout, mapper.d_max, t=frame.t), t)
+                in_transit.append((t + config.map_delay_s, frame.t, updates))
+                deliver_tiles(t)
                 w2 = time.perf_counter()
                 spent["mapper"] += w2 - w0
                 if updates:
                     flight.latency("depth_to_tile", (w1 - w0) * 1e3)
-                    flight.latency("tile_to_planner", (w2 - w1) * 1e3)
+                    if not config.map_delay_s:
+                        flight.latency("tile_to_planner", (w2 - w1) * 1e3)
                     flight.count("tiles", len(updates))
                 flight.count("depth_frames")
 

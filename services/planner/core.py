@@ -191,6 +191,11 @@ class PlannerCore:
                  total_time_s: float | None = None):
         self.scenario = scenario
         self.config = config.for_scenario(scenario)
+        budget = self.config.request_budget_ms
+        # the replan settings of a request (a person waits for it): the request budget, unless a
+        # budget for every replan is set already
+        self._request_replan = (replace(self.config.replan, time_budget_ms=budget)
+                                if budget > 0 and not self.config.replan.time_budget_ms else self.config.replan)
         coarse = build_reference(scenario, total_time_s, self.config.reference)
         self.reference_coarse = coarse
         self.reference = coarse.refine(self.config.knot_refinement)
@@ -437,9 +442,7 @@ class PlannerCore:
                                 version=self._version, message="too close to the end of the trajectory to replan")
             self.history.append(out)
             return out
-        config = self.config.replan
-        if trigger == "request" and self.config.request_budget_ms > 0 and not config.time_budget_ms:
-            config = replace(config, time_budget_ms=self.config.request_budget_ms)
+        config = self._request_replan if trigger == "request" else self.config.replan
         result = replan(traj, self.reference, edf, t_start, mode, guidance, config, interrupt)
         if result.interrupted:
             self._last_auto_t = -math.inf     # not an attempt: the next check may replan at once
