@@ -30,9 +30,10 @@ SERVICES = ("router", "mapper", "planner", "operator", "sim")   # start order; s
 # The sim stands for the world (physics, cameras) and the synthetic pilot for a person: on a
 # vehicle neither runs on its computer.  On one machine they share its cores with the system
 # under test, and a frame rendered while a replan runs delays the replan (2 cores: the sim
-# alone takes 40-70 % of one).  A lower CPU priority for them keeps that cost off the measured
-# latencies without starving them: the sim keeps its clock (it re-anchors only when 50 ms
-# behind, counted as late_steps) and the CPU is ~30 % idle in a flight.
+# alone takes 40-70 % of one).  A lower CPU priority for them lets the system under test go
+# first when both want a core (measured: within the run-to-run noise, BENCHMARKS.md "Latency")
+# without starving them: the sim keeps its clock (it re-anchors only when 50 ms behind, counted
+# as late_steps) and the CPU is 20-40 % idle in a flight.
 SIMULATED_NICE = 5
 
 
