@@ -279,9 +279,7 @@ class PlannerNode:
                         trigger = getattr(outcome, "trigger", "obstacle")
                         self._record(outcome, "obstacle", None, trigger_ns, None,
                                      log_reason=trigger if trigger in ("brake", "resume") else "obstacle")
-                self.doing = "idle"
             except Exception:
-                self.doing = "idle"
                 self.metrics.count("worker_errors")
                 log.exception("planner worker step failed (the service keeps running)")
                 if job is not None:
@@ -290,6 +288,8 @@ class PlannerNode:
                         job.query.drop()
                     except Exception:
                         pass
+            finally:
+                self.doing = "idle"
 
     def _retime_on_first_state(self) -> None:
         """First state: re-time the core if the vehicle is off its trajectory, publish."""
@@ -365,9 +365,9 @@ class PlannerNode:
         if status == "ok" or getattr(result, "applies", False):   # ok, or the core's fallback
             traj_seq = self.publish_trajectory(msgs.TrajectoryReason(reason), request_seq, trigger_ns)
         self._publish_log(reason=log_reason, status=status, request_seq=request_seq, trajectory_seq=traj_seq,
-                          opt_ms=float(result.opt_ms), iterations=int(result.iterations),
-                          evaluations=int(result.evaluations), segment=result.segment, costs=result.costs,
-                          guidance=guidance, message=str(getattr(result, "message", "") or ""))
+                          opt_ms=result.opt_ms, iterations=result.iterations, evaluations=result.evaluations,
+                          segment=result.segment, costs=result.costs, guidance=guidance,
+                          message=str(getattr(result, "message", "") or ""))
         return traj_seq
 
     def _publish_log(self, *, reason, status, request_seq, trajectory_seq, opt_ms, iterations, evaluations,

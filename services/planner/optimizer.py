@@ -1242,8 +1242,7 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
         if clearance >= threshold:
             status = ReplanStatus.OK
             break
-        if obj.interrupted:
-            interrupted = True
+        interrupted = obj.interrupted      # (it ends the attempts: see below)
         stalled = best is not None and clearance < best[0] + config.retry_min_gain
         if best is None or clearance > best[0]:
             best = (clearance, candidate, costs)
