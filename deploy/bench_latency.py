@@ -23,9 +23,10 @@ import numpy as np
 NAMES = ("click_to_reply", "depth_to_tile", "tile_to_planner", "replan_to_applied")
 # their parts, as the nodes measure them: click stamp -> query sent (operator), -> query received,
 # queued, optimized and replied (planner), reply sent -> received (operator); depth stamp ->
-# integration start, integration (mapper)
+# integration start, integration, and depth stamp -> the tiles of its new obstacle voxels out
+# (published before the clearing: MapperCore.integrate) (mapper)
 PARTS = ("operator_send", "request_to_planner", "planner_queue", "planner_serve", "reply_transport",
-         "depth_wait", "depth_integrate")
+         "depth_wait", "depth_integrate", "depth_to_added")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -178,7 +178,7 @@ def run(args) -> int:
     core = MapperCore(config)
     client = TiledEdf(core.layout, core.d_max)
     cpu: list[float] = []
-    latency, stages, n_updates, n_points = [], {k: [] for k in ("hits", "occupancy", "edf", "encode")}, [], []
+    latency, stages, n_updates, n_points = [], {k: [] for k in ("hits", "added", "occupancy", "edf", "encode")}, [], []
     for frame in frames:
         f = _Frame(frame, not args.no_camera)
         start, cpu_start = time.perf_counter(), time.process_time()
@@ -188,7 +188,7 @@ def run(args) -> int:
         done = time.perf_counter()
         latency.append((done - start) * 1e3)
         cpu.append((time.process_time() - cpu_start) * 1e3)
-        for k in ("hits", "occupancy", "edf"):
+        for k in ("hits", "added", "occupancy", "edf"):   # added: frame in -> its new obstacles' tiles ready
             stages[k].append(core.last_timing_ms[k])
         stages["encode"].append((done - t_enc) * 1e3)
         n_updates.append(len(updates))

@@ -38,8 +38,9 @@ tiles that were never near an obstacle do not exist (they read as free under the
 client's policy, which is what they are).  A tile whose obstacle went away is kept and
 re-published as all-``d_max`` so clients drop the old obstacle.
 
-Versions: every update published by frame k carries version ``version_base + k``, so a
-tile's versions strictly increase.  A node should pass a wall-clock ``version_base``
+Versions: the updates of frame k carry version ``version_base + 2k`` (tiles near new
+obstacle voxels, published first) or ``version_base + 2k + 1`` (tiles near cleared ones), so
+a tile's versions strictly increase.  A node should pass a wall-clock ``version_base``
 (e.g. ``time.time_ns() // 1000``) so a restarted mapper's tiles supersede those a
 running planner still holds.
 """
@@ -48,7 +49,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from scipy import ndimage
@@ -197,11 +198,19 @@ class MapperCore:
         return _Frame(points.astype(np.float64, copy=False), pose, min(range_max, c.range_max), camera)
 
     # ------------------------------------------------------------------ per frame
-    def integrate(self, frame: Any) -> list[TileUpdate]:
+    def integrate(self, frame: Any, on_added: Callable[[list[TileUpdate]], None] | None = None) -> list[TileUpdate]:
         """Integrate one depth frame (anything with ``points`` (N, 3) world m, ``pose``
         (camera pose, .p/.q), ``range_max`` m and optionally ``camera`` (PinholeCamera) or
         ``K``/``width``/``height``); returns the tiles whose distances changed.
-        Raises ValueError (nothing changed) for a malformed or oversize frame."""
+        Raises ValueError (nothing changed) for a malformed or oversize frame.
+
+        New obstacles first: the hits and the tiles near the voxels that became occupied
+        are done before the free-space clearing (which takes 4 ms a frame at its median
+        in flight, BENCHMARKS.md "Mapper") and the tiles near the voxels it frees.  With
+        ``on_added``, the first batch is handed to it as soon as it is ready (a node
+        publishes it at once) and only the second is returned; without, both are
+        returned together.  The second batch's versions are higher, so a tile in both
+        ends at its final distances either way."""
         t0 = time.perf_counter()
         try:
             f = self._validate(frame)
@@ -211,16 +220,25 @@ class MapperCore:
         self._frames += 1
         t1 = time.perf_counter()
         hits = self._hit_voxels(f)
-        t2 = time.perf_counter()
-        cleared = self._clear(f, hits)
+        # Hits before clearing: the two touch disjoint voxels (a voxel hit now is never
+        # seen free), so the occupancy is the same in either order.
         occupied = self.grid.integrate_hits(hits)
+        t2 = time.perf_counter()
+        added = self._update_edf(occupied, np.zeros((0, 3), dtype=np.int64), phase=0)
         t3 = time.perf_counter()
-        updates = self._update_edf(occupied, cleared)
+        if on_added is not None and added:
+            on_added(added)
         t4 = time.perf_counter()
-        self._published += len(updates)
-        self.last_timing_ms = {"validate": (t1 - t0) * 1e3, "hits": (t2 - t1) * 1e3, "occupancy": (t3 - t2) * 1e3,
-                               "edf": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
-        return updates
+        cleared = self._clear(f, hits)
+        t5 = time.perf_counter()
+        removed = self._update_edf(np.zeros((0, 3), dtype=np.int64), cleared, phase=1)
+        t6 = time.perf_counter()
+        self.last_changed = (len(occupied), len(cleared))
+        self._published += len(added) + len(removed)
+        self.last_timing_ms = {"validate": (t1 - t0) * 1e3, "hits": (t2 - t1) * 1e3, "added": (t3 - t1) * 1e3,
+                               "occupancy": (t5 - t4) * 1e3, "edf": (t3 - t2 + t6 - t5) * 1e3,
+                               "total": (t6 - t0) * 1e3}
+        return removed if on_added is not None else added + removed
 
     def _hit_voxels(self, f: _Frame) -> np.ndarray:
         """Distinct voxels (M, 3) of the points within range and inside the mapped box."""
@@ -301,7 +319,7 @@ class MapperCore:
         groups = np.split(voxels[order], starts[1:])
         return [(g.min(axis=0), g.max(axis=0) + 1) for g in groups]
 
-    def _update_edf(self, added: np.ndarray, removed: np.ndarray) -> list[TileUpdate]:
+    def _update_edf(self, added: np.ndarray, removed: np.ndarray, phase: int = 0) -> list[TileUpdate]:
         """Update the tiles near voxels that became occupied (``added``) or free (``removed``).
 
         Removals: the box within d_max of the removed voxels is recomputed from the
@@ -335,10 +353,9 @@ class MapperCore:
                     dist = truncated_edt(occ, self.config.resolution, self.d_max, self.config.edt_method)
                 self._write_box(work, out_lo, dist, merge_min=True)
                 n_boxes += 1
-        self.last_changed = (len(added), len(removed))
-        self.last_dirty_tiles = len(work)
-        self.last_edt_boxes = n_boxes
-        version = self.version_base + self._frames
+        self.last_dirty_tiles = len(work) + (self.last_dirty_tiles if phase else 0)
+        self.last_edt_boxes = n_boxes + (self.last_edt_boxes if phase else 0)
+        version = self.version_base + 2 * self._frames + phase
         updates = []
         for tile, codes in work.items():
             update = self._store(tile, codes, version)

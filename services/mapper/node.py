@@ -110,6 +110,27 @@ def run(args, shutdown: Shutdown | None = None) -> int:
         metrics.start(shutdown)
         log.info("mapper up")
         tile_seq = 0
+
+        def publish(updates, msg) -> int:
+            """Encode, remember (for snapshots) and put ``updates`` of depth cloud ``msg``;
+            returns the stamp of the last one (ns)."""
+            nonlocal tile_seq
+            stamp = time.time_ns()
+            for update in updates:
+                tile = msgs.EdfTile.of(update, core.layout, core.d_max, t=msg.t, seq=tile_seq,
+                                       depth_seq=msg.seq, depth_stamp_ns=msg.stamp_ns)
+                tile_seq += 1
+                stamp = time.time_ns()
+                payload = msgs.encode(tile, stamp_ns=stamp)
+                key = bus.keys.key(tile.key_suffix)
+                with tiles_lock:
+                    tiles[key] = payload
+                # BLOCK: a dropped tile would leave the planner's map (and recordings) stale
+                bus.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+                bus.stats.add("published", "map/edf")
+            metrics.count("tiles_published", len(updates))
+            return stamp
+
         try:
             while not shutdown.requested:
                 msg = inbox.get(timeout=0.2)
@@ -117,8 +138,16 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                     continue
                 t_start_ns = time.time_ns()
                 metrics.latency("depth_wait", (t_start_ns - msg.stamp_ns) / 1e6)
+                last_stamp = None
+
+                def publish_added(updates, msg=msg) -> None:
+                    # new obstacles go out before the clearing is done (MapperCore.integrate)
+                    nonlocal last_stamp
+                    last_stamp = publish(updates, msg)
+                    metrics.latency("depth_to_added", (last_stamp - msg.stamp_ns) / 1e6)
+
                 try:
-                    updates = core.integrate(_CloudFrame(msg))
+                    updates = core.integrate(_CloudFrame(msg), on_added=publish_added)
                 except ValueError as exc:  # a cloud the core refuses is dropped, not fatal
                     metrics.count("depth_rejected")
                     log.warning("depth %d rejected by the mapper core: %s", msg.seq, exc)
@@ -126,22 +155,11 @@ def run(args, shutdown: Shutdown | None = None) -> int:
                 metrics.t = msg.t
                 metrics.count("clouds_integrated")
                 metrics.latency("depth_integrate", (time.time_ns() - t_start_ns) / 1e6)
-                for update in updates:
-                    tile = msgs.EdfTile.of(update, core.layout, core.d_max, t=msg.t, seq=tile_seq,
-                                           depth_seq=msg.seq, depth_stamp_ns=msg.stamp_ns)
-                    tile_seq += 1
-                    stamp = time.time_ns()
-                    payload = msgs.encode(tile, stamp_ns=stamp)
-                    key = bus.keys.key(tile.key_suffix)
-                    with tiles_lock:
-                        tiles[key] = payload
-                    # BLOCK: a dropped tile would leave the planner's map (and recordings) stale
-                    bus.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
-                    bus.stats.add("published", "map/edf")
                 if updates:
+                    last_stamp = publish(updates, msg)
+                if last_stamp is not None:
                     # one sample per cloud: until its last changed tile was out
-                    metrics.latency("depth_to_tile", (stamp - msg.stamp_ns) / 1e6)
-                metrics.count("tiles_published", len(updates))
+                    metrics.latency("depth_to_tile", (last_stamp - msg.stamp_ns) / 1e6)
         finally:
             metrics.flush()
             log.info("mapper stopping (%s); %s", shutdown.reason or "done", bus.stats.summary())

@@ -122,6 +122,10 @@ class OccupancyGrid:
         self._lo = params.steps(params.l_min)
         self._hi = params.steps(params.l_max)
         self._thr = params.steps(params.l_occupied)
+        # slot -> its occupied voxels' local indices (K, 3), dropped when one of them flips:
+        # scanning a 32^3 block for them costs ~0.1 ms, and a frame's clearing asks for every
+        # block in view while its voxels rarely change from one frame to the next
+        self._occupied_local: dict[int, np.ndarray] = {}
 
     # -- bookkeeping ---------------------------------------------------------------
     @property
@@ -214,7 +218,9 @@ class OccupancyGrid:
         keep[_NO_BLOCK] = False
         out = []
         for slot in np.flatnonzero(keep):
-            local = np.argwhere(self._pool[slot] > self._thr)
+            local = self._occupied_local.get(slot)
+            if local is None:
+                local = self._occupied_local[slot] = np.argwhere(self._pool[slot] > self._thr)
             if len(local):
                 out.append(local + self._slot_first[slot])
         return np.concatenate(out) if out else np.zeros((0, 3), dtype=np.int64)
@@ -255,6 +261,8 @@ class OccupancyGrid:
             slots = flat[flipped] // t3
             delta = np.where(now[flipped], 1, -1)
             np.add.at(self._count, slots, delta)
+            for slot in np.unique(slots):
+                self._occupied_local.pop(int(slot), None)
         return keys[flipped]
 
     def integrate_hits(self, keys: np.ndarray) -> np.ndarray:
@@ -280,8 +288,13 @@ class RangeImage:
     def __init__(self, image: np.ndarray, project, scale: float):
         self._project = project
         self.scale = scale  # blocks per (m of lateral size at 1 m range)
-        self.levels = np.stack([image if k == 0 else ndimage.minimum_filter(image, size=2 * k + 1, mode="nearest")
-                                for k in _FOOTPRINT_LEVELS])
+        if image.size and image.min() == image.max():
+            # uniform (a frame with no return in range: half the frames in flight): every
+            # min filter is the image itself
+            self.levels = np.broadcast_to(image, (len(_FOOTPRINT_LEVELS),) + image.shape)
+        else:
+            self.levels = np.stack([image if k == 0 else ndimage.minimum_filter(image, size=2 * k + 1, mode="nearest")
+                                    for k in _FOOTPRINT_LEVELS])
 
     @staticmethod
     def _min_image(rows: np.ndarray, cols: np.ndarray, ranges: np.ndarray, shape: tuple[int, int],

@@ -367,3 +367,61 @@ def test_solid_depth_makes_the_inside_behind_a_seen_surface_read_solid():
     assert reads[0.2] <= 0.03           # solid
     with pytest.raises(ValueError):
         MapperConfig(solid_depth=-0.1)
+
+
+def test_new_obstacles_are_handed_out_before_the_clearing_and_the_field_is_the_same():
+    """integrate(on_added=...): the tiles near voxels that became occupied reach the callback
+    before the free-space clearing runs; the clearing's tiles follow with a higher version;
+    and the two batches together leave a client exactly where one batch per frame does."""
+    before, after = load_scenario("short_course"), load_scenario("short_course_changed")
+    old, new = before.gates[2], after.gates[2]        # gate 3 moved 1.5 m along -y
+    pose = body_camera(old.center - 2.0 * old.normal, old.yaw, math.radians(20))
+    config = MapperConfig(world_max=tuple(before.world_size))
+    split, whole = MapperCore(config), MapperCore(config)
+    cam = DepthCamera(CAMERA, RANGE)
+    frames = _hover_frames(World(before), pose, 4) + [   # then closing in: new surfaces keep appearing
+        cam.render(World(after), body_camera(old.center - (2.0 - 0.1 * i) * old.normal, old.yaw, math.radians(20)),
+                   t=1.0 + 0.05 * i, seq=10 + i) for i in range(10)]
+    order: list[str] = []
+    clear = split._clear
+
+    def spy_clear(*args):
+        order.append("clear")
+        return clear(*args)
+
+    split._clear = spy_clear
+    client_split, client_whole = TiledEdf(), TiledEdf()
+    saw_both = False
+    for frame in frames:
+        order.clear()
+        first: list = []
+
+        def on_added(updates):
+            order.append("added")
+            first.extend(updates)
+
+        rest = split.integrate(frame, on_added=on_added)
+        added_voxels, cleared_voxels = split.last_changed
+        assert bool(first) == (added_voxels > 0)
+        if first:
+            assert order == ["added", "clear"]
+            for u in first:
+                client_split.apply(split.encode(u))
+            # before the clearing's tiles, the client already reads every occupied voxel as occupied
+            lay = split.layout
+            occupied = split.grid.occupied_in_box(lay.voxel_index(pose.p - RANGE), lay.voxel_index(pose.p + RANGE) + 1)
+            assert np.all(client_split.query(lay.voxel_center(occupied))[0] < 1e-6)
+        if first and rest:
+            saw_both = True
+            assert min(u.version for u in rest) == max(u.version for u in first) + 1
+        for u in rest:
+            client_split.apply(split.encode(u))
+        for u in whole.integrate(frame):
+            client_whole.apply(whole.encode(u))
+    assert saw_both                                   # the moved gate: new place added, old cleared
+    snap_split = {u.index: u.distances for u in split.snapshot()}
+    snap_whole = {u.index: u.distances for u in whole.snapshot()}
+    assert snap_split.keys() == snap_whole.keys()
+    assert all(np.array_equal(snap_split[k], snap_whole[k]) for k in snap_split)
+    pts = np.random.default_rng(1).uniform(new.center - 2.0, new.center + 2.0, (4000, 3))
+    np.testing.assert_array_equal(client_split.query(pts)[0], client_whole.query(pts)[0])

@@ -71,6 +71,32 @@ def test_dense_view_and_box_query_agree():
     assert {tuple(k) for k in boxed} == {tuple(k) for k in inside}
 
 
+def test_voxels_in_view_follow_every_flip():
+    """occupied_in_view keeps each block's occupied voxels between calls; hits and misses
+    that flip voxels must show in the next call, reinforcements change nothing."""
+    g = grid(8)
+    rng = np.random.default_rng(2)
+    eye, forward = np.zeros(3), np.array([1.0, 0.0, 0.0])
+    held: set = set()
+    steps = math.ceil((OccupancyParams().l_max - OccupancyParams().l_occupied) / -OccupancyParams().l_miss)
+    for round_ in range(12):
+        keys = unique_voxels(rng.integers(-30, 30, (80, 3)))
+        if round_ % 3 == 2:        # free some held voxels (a saturated voxel needs `steps` misses)
+            gone = np.array(sorted(held)[: len(held) // 2]).reshape(-1, 3)
+            for _ in range(steps + 1):
+                g.integrate_misses(gone)
+            held -= {tuple(k) for k in gone}
+        else:
+            for _ in range(4):     # saturate them
+                g.integrate_hits(keys)
+            held |= {tuple(k) for k in keys}
+        got = {tuple(k) for k in g.occupied_in_view(eye, forward, reach=10.0)}
+        all_occupied = {tuple(k) for k in g.occupied_in_box(np.array([-50] * 3), np.array([50] * 3))}
+        assert all_occupied == held
+        # the tiles in reach and not behind: every occupied voxel in front lies in one of them
+        assert {k for k in held if k[0] >= 8} <= got <= held
+
+
 def _wall_image(depth=2.0, hole=None):
     """Camera-frame points of a wall at z = depth filling the view (optionally with a hole of
     (col0, col1) pixel columns without return)."""
