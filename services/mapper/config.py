@@ -9,7 +9,7 @@ Example file::
 
     [mapper]
     resolution = 0.05
-    d_max = 1.0
+    d_max = 0.6
     tile_size = 32
     range_max = 2.5
     world_max = [55.0, 40.0, 5.0]
@@ -35,7 +35,12 @@ class MapperConfig:
 
     resolution: float = 0.05  # m, voxel edge (paper: 0.05 m grid)
     tile_size: int = 32  # voxels per tile edge (1.6 m tiles at 0.05 m)
-    d_max: float = 1.0  # m, EDF truncation; >= 4 x safety_epsilon so the collision term sees obstacles early
+    # m, EDF truncation.  The planner acts on distances below epsilon + its cost margin + half a
+    # voxel (0.25 + 0.20 + 0.025 = 0.475 m) and interpolates between voxel centres up to a voxel
+    # diagonal (0.087 m) beyond: 0.6 m keeps every distance it uses exact, and each EDT box is
+    # ~2.5x smaller than at 1.0 m (a frame's new-obstacle tiles p95 26 -> 13 ms, BENCHMARKS.md
+    # "Mapper").  At least 2 x safety_epsilon + 2 voxels.
+    d_max: float = 0.6
     safety_epsilon: float = 0.25  # m, the planner's safety threshold (only checked against d_max here)
     range_max: float = 2.5  # m, integration range (paper: 2.5 m sensing); a frame's own range_max caps it too
     max_points: int = 400_000  # points per frame; larger clouds are rejected (a 320x240 frame has <= 76 800)
@@ -75,9 +80,10 @@ class MapperConfig:
                 raise ValueError(f"MapperConfig.{name} must be a positive integer, got {value!r}")
         if self.tile_size < 4:
             raise ValueError(f"MapperConfig.tile_size must be >= 4, got {self.tile_size}")
-        if self.d_max < 4 * self.safety_epsilon - 1e-9:
-            raise ValueError(f"MapperConfig.d_max ({self.d_max} m) must be at least 4 x safety_epsilon "
-                             f"({4 * self.safety_epsilon} m)")
+        if self.d_max < 2 * self.safety_epsilon + 2 * self.resolution - 1e-9:
+            raise ValueError(f"MapperConfig.d_max ({self.d_max} m) must be at least 2 x safety_epsilon + 2 voxels "
+                             f"({2 * self.safety_epsilon + 2 * self.resolution:g} m): the planner uses distances up to "
+                             "about that")
         for name in ("world_min", "world_max"):
             value = tuple(float(v) for v in getattr(self, name))
             if len(value) != 3 or not all(math.isfinite(v) for v in value):
@@ -138,7 +144,7 @@ def load_config(path: str | Path, base: MapperConfig | None = None) -> MapperCon
 # flag -> (field, type, help)
 _FLAGS: dict[str, tuple[str, Any, str]] = {
     "--resolution": ("resolution", float, "voxel edge, m (default 0.05)"),
-    "--d-max": ("d_max", float, "EDF truncation distance, m (default 1.0; >= 4 x epsilon)"),
+    "--d-max": ("d_max", float, "EDF truncation distance, m (default 0.6; >= 2 x epsilon + 2 voxels)"),
     "--tile-size": ("tile_size", int, "voxels per tile edge (default 32)"),
     "--range-max": ("range_max", float, "integration range, m (default 2.5)"),
     "--max-points": ("max_points", int, "reject clouds with more points (default 400000)"),

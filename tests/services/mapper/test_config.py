@@ -14,7 +14,7 @@ def parse(argv):
 
 def test_defaults_follow_the_paper():
     c = MapperConfig()
-    assert (c.resolution, c.d_max, c.range_max, c.world_max) == (0.05, 1.0, 2.5, (55.0, 40.0, 5.0))
+    assert (c.resolution, c.d_max, c.range_max, c.world_max) == (0.05, 0.6, 2.5, (55.0, 40.0, 5.0))
 
 
 def test_file_then_flags(tmp_path):
@@ -38,7 +38,7 @@ def test_top_level_keys_are_accepted(tmp_path):
     "text, match",
     [
         ("[mapper]\nresoluton = 0.1\n", "unknown"),
-        ("[mapper]\nd_max = 0.5\n", "4 x safety_epsilon"),
+        ("[mapper]\nd_max = 0.5\n", "2 x safety_epsilon"),
         ("[mapper]\nresolution = -1\n", "resolution"),
         ("[mapper]\ntile_size = 2.5\n", "tile_size"),
         ("[mapper]\nedt_method = 'fast'\n", "edt_method"),

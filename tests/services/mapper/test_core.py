@@ -260,7 +260,7 @@ def test_removed_box_clears_and_edf_follows(intrinsics, wall):
     box = o3d.t.geometry.TriangleMesh.create_box(0.5, 0.5, 0.5)
     box.translate(o3d.core.Tensor([4.75, 4.75, 1.25], o3d.core.float32))
     pose = body_camera([3.5, 5.0, 1.5], 0.0)
-    config = MapperConfig()
+    config = MapperConfig(d_max=1.0)   # the wall behind lies 0.8 m from the probe
     core, client = MapperCore(config), TiledEdf()
     back = o3d.t.geometry.TriangleMesh.create_box(0.2, 6.0, 4.0)
     back.translate(o3d.core.Tensor([5.5, 2.0, 0.0], o3d.core.float32))
