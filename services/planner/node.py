@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import collections
 import logging
+import math
 import threading
 import sys
 import time
@@ -227,6 +228,7 @@ class PlannerNode:
                 continue
             if self.core.edf is not self.edf:
                 self.core.set_edf(self.edf)
+                self._check_truncation()
             now = time.time_ns()
             self.metrics.latency("tile_to_planner", (now - tile.stamp_ns) / 1e6)
             self.last_tile_stamp = max(self.last_tile_stamp, tile.stamp_ns)
@@ -235,6 +237,19 @@ class PlannerNode:
         if applied:
             self.metrics.count("tiles_applied", applied)
         return applied
+
+    def _check_truncation(self) -> None:
+        """Warn when the map is truncated below the distances the planner acts on (its cost's
+        epsilon + margin + half a voxel, plus a voxel diagonal for the interpolation): beyond
+        d_max every place reads as d_max, so a map truncated too short hides obstacles from
+        the cost and the check (MapperConfig.d_max)."""
+        r = self.core.config.replan
+        res = float(self.edf.layout.resolution)
+        needed = r.epsilon + r.epsilon_margin + 0.5 * res + math.sqrt(3.0) * res
+        if self.edf.d_max < needed - 1e-9:
+            log.warning("the map is truncated at d_max %.3f m, below the %.3f m the planner's collision cost "
+                        "and check read (epsilon %.2f + margin %.2f + voxel): raise the mapper's --d-max",
+                        self.edf.d_max, needed, r.epsilon, r.epsilon_margin)
 
     def run(self, shutdown: Shutdown) -> None:
         next_check = 0.0

@@ -16,6 +16,7 @@ from common import messages as m
 from common import transport as tr
 from common.bspline import UniformBSpline
 from services.planner import node as planner_node
+from services.planner.config import PlannerConfig
 
 pytestmark = pytest.mark.timeout(60)
 SCENARIO = "services/sim/scenarios/short_course_changed.toml"
@@ -27,6 +28,7 @@ class ScriptedCore:
 
     def __init__(self, delay=0.0):
         self.delay = delay
+        self.config = PlannerConfig()
         self.trajectory = UniformBSpline(0.0, 0.5, np.column_stack([np.linspace(3, 30, 26), np.full(26, 3.0),
                                                                     np.full(26, 1.5)]))
         self.threads = set()
@@ -325,3 +327,21 @@ def test_while_the_core_brakes_a_request_is_answered_busy_at_once_and_logged(pla
     entry = next(lg for lg in logs if lg.request_seq == 9)
     assert entry.status == "busy" and "braking" in entry.message
     assert len(core.auto_calls) == 1          # the obstacle replan was not interrupted for it
+
+
+@pytest.mark.parametrize("d_max, warned", [(0.3, True), (0.6, False)])
+def test_a_map_truncated_below_what_the_planner_reads_is_named_in_the_log(caplog, d_max, warned):
+    """The cost and the check read distances up to epsilon + margin + a voxel (0.56 m by
+    default): a mapper run with a shorter --d-max would hide obstacles from both."""
+    class _Pub:
+        def send(self, *a, **k):
+            pass
+
+    bus = SimpleNamespace(publisher=lambda *a, **k: _Pub())
+    metrics = SimpleNamespace(count=lambda *a, **k: None, latency=lambda *a, **k: None, t=None)
+    node = planner_node.PlannerNode(ScriptedCore(), bus, metrics, SimpleNamespace())
+    node.tiles = [m.EdfTile(t=1.0, index=(0, 0, 0), version=1, resolution=0.05, tile_size=4, origin=(0.0, 0.0, 0.0),
+                            d_max=d_max, codes=np.full((4, 4, 4), 65535, np.uint16))]
+    with caplog.at_level("WARNING", logger=planner_node.log.name):
+        assert node._apply_inputs() == 1
+    assert any("truncated at d_max" in r.getMessage() for r in caplog.records) == warned
