@@ -64,6 +64,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_transport_arguments(parser)
 
 
+def pilot_view(frame):
+    """What the pilot process is sent of an FPV frame: all the synthetic pilot looks at --
+    time, seq, size, intrinsics ``K``, camera ``pose`` and object ids -- without the encoded
+    image.  The pose and K matter: the pilot judges the drone's speed from the camera's travel
+    between frames, and from it when an obstacle or a gate is being passed and how wide to
+    click beside an obstacle (services/operator/pilot.py); without them it flew differently
+    here than in lockstep, which hands it the sim's frames."""
+    from types import SimpleNamespace
+
+    pose = getattr(frame, "pose", None)
+    k = getattr(frame, "K", None)
+    return SimpleNamespace(t=float(frame.t), seq=int(frame.seq), width=int(frame.width), height=int(frame.height),
+                           K=None if k is None else tuple(float(v) for v in k),
+                           pose=None if pose is None else SimpleNamespace(p=np.asarray(pose.p, dtype=float),
+                                                                         q=np.asarray(pose.q, dtype=float)),
+                           object_ids=np.asarray(frame.object_ids))
+
+
 class PilotProcess:
     """A pilot that runs in a child process, with the same ``observe`` / ``poll`` /
     ``on_event`` interface as the pilots of services/operator/pilot.py.
@@ -107,11 +125,7 @@ class PilotProcess:
         if self._looking:
             self.skipped_frames += 1
         else:
-            from types import SimpleNamespace
-
-            lite = SimpleNamespace(t=float(frame.t), seq=int(frame.seq), width=int(frame.width),
-                                   height=int(frame.height), object_ids=np.asarray(frame.object_ids))
-            self._conn.send(("frame", (lite, None if t is None else float(t))))
+            self._conn.send(("frame", (pilot_view(frame), None if t is None else float(t))))
             self._looking = True
         return self.poll(frame.t if t is None else t)
 

@@ -173,3 +173,29 @@ def test_console_pilot_serves_the_page_and_turns_browser_clicks_into_queries(ope
     asyncio.run(browse())
     assert _wait(lambda: len(rec.got["reply"]) == 1)
     assert rec.got["click"][0].source is m.ClickSource.CONSOLE
+
+
+def test_the_pilot_process_sees_what_the_lockstep_pilot_sees():
+    """pilot_view (what PilotProcess sends its child) of a frame that went over the wire makes
+    the synthetic pilot perceive the same speed and decide the same clicks as the sim's own
+    frame does in lockstep -- before, the view had no pose, so the child never knew the speed."""
+    from services.operator.pilot import SyntheticPilot
+
+    scenario = load_scenario(SCENARIO)
+    core = SimCore(scenario, SimConfig(fpv_width=320, fpv_height=240))
+    core.set_trajectory(build_reference(scenario))
+    lockstep = SyntheticPilot(3, n_gates=len(scenario.gates))
+    child = SyntheticPilot(3, n_gates=len(scenario.gates))
+    clicks = {"lockstep": [], "child": []}
+    while core.t < 6.0:
+        core.step(0.02)
+        if core.fpv_due():
+            frame = core.fpv_frame()
+            wire = m.decode(m.FpvFrame, m.encode(to_fpv_msg(frame)))
+            clicks["lockstep"] += lockstep.observe(frame)
+            clicks["child"] += child.observe(operator_node.pilot_view(wire))
+            assert child.speed == pytest.approx(lockstep.speed, rel=1e-6) if lockstep.speed else child.speed is None
+    assert lockstep.speed and lockstep.speed > 1.0
+    assert len(clicks["lockstep"]) >= 3
+    key = lambda c: (round(c.t, 6), round(c.u, 4), round(c.v, 4), c.intent, c.gate)   # noqa: E731
+    assert [key(c) for c in clicks["child"]] == [key(c) for c in clicks["lockstep"]]
