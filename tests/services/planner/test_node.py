@@ -280,23 +280,32 @@ def test_a_request_interrupts_a_running_obstacle_replan_which_is_checked_again_r
     assert ("guidance", "ok") in [(lg.reason, lg.status) for lg in logs]
 
 
-def test_a_waiting_request_goes_before_the_tiles_not_yet_applied():
-    """_apply_inputs stops between tiles when a request waits (and a map exists): the rest go
-    back to the front of the inbox, in order, for after the request."""
+def _offline_node() -> planner_node.PlannerNode:
+    """A PlannerNode on a ScriptedCore with no bus behind it (publishing goes nowhere)."""
     class _Pub:
         def send(self, *a, **k):
             pass
 
     bus = SimpleNamespace(publisher=lambda *a, **k: _Pub())
     metrics = SimpleNamespace(count=lambda *a, **k: None, latency=lambda *a, **k: None, t=None)
-    node = planner_node.PlannerNode(ScriptedCore(), bus, metrics, SimpleNamespace())
-    tiles = [m.EdfTile(t=1.0, index=(i, 0, 0), version=1, resolution=0.05, tile_size=4, origin=(0.0, 0.0, 0.0),
-                       d_max=1.0, codes=np.full((4, 4, 4), 65535, np.uint16)) for i in range(3)]
+    return planner_node.PlannerNode(ScriptedCore(), bus, metrics, SimpleNamespace())
+
+
+def _free_tile(index, t=1.0, d_max=1.0) -> m.EdfTile:
+    """An all-free 4^3 tile (every code at d_max)."""
+    return m.EdfTile(t=t, index=index, version=1, resolution=0.05, tile_size=4, origin=(0.0, 0.0, 0.0),
+                     d_max=d_max, codes=np.full((4, 4, 4), 65535, np.uint16))
+
+
+def test_a_waiting_request_goes_before_the_tiles_not_yet_applied():
+    """_apply_inputs stops between tiles when a request waits (and a map exists): the rest go
+    back to the front of the inbox, in order, for after the request."""
+    node = _offline_node()
+    tiles = [_free_tile((i, 0, 0)) for i in range(3)]
     node.tiles = list(tiles)
     node.jobs.append(planner_node._Job(None, None, 0))
     assert node._apply_inputs() == 3 and node.tiles == []        # no map yet: the request needs them
-    later = [m.EdfTile(t=2.0, index=(i, 1, 0), version=1, resolution=0.05, tile_size=4, origin=(0.0, 0.0, 0.0),
-                       d_max=1.0, codes=np.full((4, 4, 4), 65535, np.uint16)) for i in range(3)]
+    later = [_free_tile((i, 1, 0), t=2.0) for i in range(3)]
     node.tiles = list(later)
     assert node._apply_inputs() == 0 and node.tiles == later      # a map and a waiting request: later
     node.jobs.clear()
@@ -333,15 +342,8 @@ def test_while_the_core_brakes_a_request_is_answered_busy_at_once_and_logged(pla
 def test_a_map_truncated_below_what_the_planner_reads_is_named_in_the_log(caplog, d_max, warned):
     """The cost and the check read distances up to epsilon + margin + a voxel (0.56 m by
     default): a mapper run with a shorter --d-max would hide obstacles from both."""
-    class _Pub:
-        def send(self, *a, **k):
-            pass
-
-    bus = SimpleNamespace(publisher=lambda *a, **k: _Pub())
-    metrics = SimpleNamespace(count=lambda *a, **k: None, latency=lambda *a, **k: None, t=None)
-    node = planner_node.PlannerNode(ScriptedCore(), bus, metrics, SimpleNamespace())
-    node.tiles = [m.EdfTile(t=1.0, index=(0, 0, 0), version=1, resolution=0.05, tile_size=4, origin=(0.0, 0.0, 0.0),
-                            d_max=d_max, codes=np.full((4, 4, 4), 65535, np.uint16))]
+    node = _offline_node()
+    node.tiles = [_free_tile((0, 0, 0), d_max=d_max)]
     with caplog.at_level("WARNING", logger=planner_node.log.name):
         assert node._apply_inputs() == 1
     assert any("truncated at d_max" in r.getMessage() for r in caplog.records) == warned
