@@ -218,6 +218,7 @@ class MapperCore:
             self._rejected += 1
             raise
         self._frames += 1
+        self.last_dirty_tiles = self.last_edt_boxes = 0
         t1 = time.perf_counter()
         hits = self._hit_voxels(f)
         # Hits before clearing: the two touch disjoint voxels (a voxel hit now is never
@@ -325,8 +326,11 @@ class MapperCore:
         Removals: the box within d_max of the removed voxels is recomputed from the
         occupancy of that box plus a d_max halo.  Additions need no halo: the new field is
         ``min(old, distance to the added voxels)`` (exact for a truncated EDT), and the
-        distance to the added voxels only matters within d_max of them.  Removals go first,
-        so an addition in the same frame is merged into already-exact values."""
+        distance to the added voxels only matters within d_max of them.  Given both, removals
+        go first, so the additions are merged into already-exact values; :meth:`integrate`
+        calls it with the additions (``phase`` 0) and then with the removals (``phase`` 1),
+        whose boxes are recomputed from the occupancy, the new voxels included.  The updates
+        carry version ``version_base + 2 * frames + phase``."""
         h = self._halo
         work: dict[tuple[int, int, int], np.ndarray] = {}
         n_boxes = 0
@@ -353,8 +357,8 @@ class MapperCore:
                     dist = truncated_edt(occ, self.config.resolution, self.d_max, self.config.edt_method)
                 self._write_box(work, out_lo, dist, merge_min=True)
                 n_boxes += 1
-        self.last_dirty_tiles = len(work) + (self.last_dirty_tiles if phase else 0)
-        self.last_edt_boxes = n_boxes + (self.last_edt_boxes if phase else 0)
+        self.last_dirty_tiles += len(work)
+        self.last_edt_boxes += n_boxes
         version = self.version_base + 2 * self._frames + phase
         updates = []
         for tile, codes in work.items():
