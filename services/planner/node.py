@@ -107,6 +107,7 @@ class PlannerNode:
         self.last_tile_stamp = 0
         self.retime_checked = False
         self.confirm: dict | None = None   # a re-timed trajectory awaiting the vehicle's tracking
+        self._steps: collections.deque = collections.deque(maxlen=64)   # (ns, label): the worker's last steps
         self.doing = "idle"                # the worker's current step (a waiting request logs it)
         from common.edf import TiledEdf
 
@@ -238,6 +239,27 @@ class PlannerNode:
             self.metrics.count("tiles_applied", applied)
         return applied
 
+    @property
+    def doing(self) -> str:
+        """The worker's current step; setting it also notes the time, for :meth:`_trail`."""
+        return self._doing
+
+    @doing.setter
+    def doing(self, label: str) -> None:
+        self._doing = label
+        self._steps.append((time.time_ns(), label))
+
+    def _trail(self, since_ns: int, until_ns: int) -> str:
+        """The worker's steps between two wall times (ns), each with the ms it took of that
+        span, in order: "obstacle check 30.2 ms, inputs 0.4 ms" (what a request waited for)."""
+        steps = list(self._steps) + [(until_ns, None)]
+        spent: dict[str, float] = {}
+        for (start, label), (end, _) in zip(steps, steps[1:]):
+            overlap = min(end, until_ns) - max(start, since_ns)
+            if overlap > 0:
+                spent[label] = spent.get(label, 0.0) + overlap / 1e6
+        return ", ".join(f"{label} {ms:.1f} ms" for label, ms in spent.items()) or "nothing noted"
+
     def _check_truncation(self) -> None:
         """Warn when the map is truncated below the distances the planner acts on (its cost's
         epsilon + margin + half a voxel, plus a voxel diagonal for the interpolation): beyond
@@ -348,7 +370,8 @@ class PlannerNode:
         self.metrics.latency("planner_queue", waited_ms)
         if waited_ms > SLOW_QUEUE_MS:
             self.metrics.count(f"requests_waited_behind_{job.behind.replace(' ', '_')}")
-            log.info("request %d waited %.1f ms for the worker (busy with: %s)", job.request.seq, waited_ms, job.behind)
+            log.info("request %d waited %.1f ms for the worker (busy with: %s; spent on: %s)", job.request.seq,
+                     waited_ms, job.behind, self._trail(job.received_ns, t_serve_ns))
         try:
             outcome = self.core.handle_replan(req.mode.value, req.guidance, req.t, trigger="request")
         except ValueError as exc:   # a request the core refuses (time outside the trajectory, ...)

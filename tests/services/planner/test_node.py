@@ -347,3 +347,16 @@ def test_a_map_truncated_below_what_the_planner_reads_is_named_in_the_log(caplog
     with caplog.at_level("WARNING", logger=planner_node.log.name):
         assert node._apply_inputs() == 1
     assert any("truncated at d_max" in r.getMessage() for r in caplog.records) == warned
+
+
+def test_a_slow_request_is_logged_with_what_the_worker_spent_its_wait_on():
+    """_trail: the worker's steps overlapping the wait, each with its share, in order."""
+    node = _offline_node()
+    node._steps.clear()
+    ms = 1_000_000
+    for t, label in ((0, "inputs"), (10 * ms, "obstacle check"), (40 * ms, "inputs"), (41 * ms, "request")):
+        node._steps.append((t, label))
+    assert node._trail(5 * ms, 41 * ms) == "inputs 6.0 ms, obstacle check 30.0 ms"
+    assert node._trail(45 * ms, 47 * ms) == "request 2.0 ms"
+    node.doing = "publish"                       # setting the step notes it
+    assert node._steps[-1][1] == "publish" and node.doing == "publish"
