@@ -48,6 +48,7 @@ from common.settings import apply_settings
 from common.transport import (Bus, MetricsReporter, Shutdown, add_transport_arguments, transport_config_from_args,
                               tune_for_latency)
 from services.planner.core import REFUSED_WHILE_BRAKING
+from services.planner.optimizer import field_bias
 
 log = logging.getLogger("htp.planner")
 
@@ -266,8 +267,7 @@ class PlannerNode:
         d_max every place reads as d_max, so a map truncated too short hides obstacles from
         the cost and the check (MapperConfig.d_max)."""
         r = self.core.config.replan
-        res = float(self.edf.layout.resolution)
-        needed = r.epsilon + r.epsilon_margin + 0.5 * res + math.sqrt(3.0) * res
+        needed = r.epsilon + r.epsilon_margin + field_bias(self.edf) + math.sqrt(3.0) * self.edf.layout.resolution
         if self.edf.d_max < needed - 1e-9:
             log.warning("the map is truncated at d_max %.3f m, below the %.3f m the planner's collision cost "
                         "and check read (epsilon %.2f + margin %.2f + voxel): raise the mapper's --d-max",
