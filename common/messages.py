@@ -807,8 +807,11 @@ class TrajectoryReason(str, Enum):
 @dataclass(frozen=True, eq=False)
 class TrajectoryMsg(Message):
     """A new whole trajectory for the vehicle (a UniformBSpline).  Extensions: ``reason``,
-    ``replan_seq`` (the request it answers, if any) and ``trigger_stamp_ns`` (wall clock of what
-    triggered the replan: the request's stamp or the tile's), for the replan -> applied latency."""
+    ``replan_seq`` (the request it answers, if any), ``trigger_stamp_ns`` (wall clock of what
+    triggered the replan: the request's stamp or the tile's), for the replan -> applied latency,
+    and ``t_apply`` (sim time, s: the vehicle keeps flying its current trajectory until then and
+    switches exactly then -- a replan that kept only position, velocity and acceleration at its
+    start changed the curve before it; absent: switch as soon as it arrives)."""
 
     KEY: ClassVar[str] = "planner/trajectory"
     MAX_BYTES: ClassVar[int] = 4 * 1024 * 1024
@@ -819,6 +822,7 @@ class TrajectoryMsg(Message):
     replan_seq: int | None = None
     trigger_stamp_ns: int | None = None
     stamp_ns: int = 0
+    t_apply: float | None = None
 
     def to_wire(self) -> dict:
         d = {"t": float(self.t), "stamp_ns": int(self.stamp_ns), "seq": int(self.seq),
@@ -827,6 +831,8 @@ class TrajectoryMsg(Message):
             d["replan_seq"] = int(self.replan_seq)
         if self.trigger_stamp_ns is not None:
             d["trigger_stamp_ns"] = int(self.trigger_stamp_ns)
+        if self.t_apply is not None:
+            d["t_apply"] = float(self.t_apply)
         return d
 
     @classmethod
@@ -839,7 +845,8 @@ class TrajectoryMsg(Message):
                    reason=TrajectoryReason(_as_str(reason, f"{w}.reason", {r.value for r in TrajectoryReason})),
                    replan_seq=None if rs is None else _as_int(rs, f"{w}.replan_seq"),
                    trigger_stamp_ns=None if ts is None else _as_int(ts, f"{w}.trigger_stamp_ns"),
-                   stamp_ns=_stamp(d, w))
+                   stamp_ns=_stamp(d, w),
+                   t_apply=None if d.get("t_apply") is None else _time(d, w, limits, "t_apply"))
 
 
 # --------------------------------------------------------------------------------------

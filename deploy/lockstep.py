@@ -331,7 +331,8 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
         applied = None
         if status == "ok" or getattr(result, "applies", False):   # ok, or the planner's fallback
             applied = t + delay
-            sim.set_trajectory(result.trajectory, t_apply=applied)
+            switch = getattr(result, "t_apply", None)    # a start that must switch at its knot
+            sim.set_trajectory(result.trajectory, t_apply=applied if switch is None else max(applied, switch))
             flight.latency("replan_to_applied", delay * 1e3)
         segment = getattr(result, "segment", None)
         segment = None if segment is None else tuple(int(i) for i in segment)

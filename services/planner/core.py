@@ -148,6 +148,8 @@ class ReplanOutcome:
     result: ReplanResult | None = None
     fallback: str = "none"
     brake: BrakeInfo | None = None
+    t_apply: float | None = None    # s: the vehicle switches to ``trajectory`` exactly then, not
+    #                                 before (ReplanResult.t_apply); None: as soon as it arrives
 
     @property
     def ok(self) -> bool:
@@ -209,6 +211,8 @@ class PlannerCore:
         self._n_opt = 0
         self._guidance: tuple[float, np.ndarray] | None = None  # (time given, point)
         self._last_auto_t = -math.inf
+        self._t_switch = -math.inf       # s: t_apply of the current trajectory (before it the vehicle
+        #                                  flies the one it had: no replan may start earlier)
         self.history: list[ReplanOutcome] = []
         self._brake: BrakeInfo | None = None           # set while braking (until the resume)
         self._resume_until = -math.inf                  # s: the resume ramp is up to speed then
@@ -265,6 +269,7 @@ class PlannerCore:
                              "(a re-timed one: adopt_retimed)")
         with self._data_lock:
             self._trajectory = trajectory
+            self._t_switch = -math.inf     # applied at once
             self._version += 1
 
     def shares_reference_grid(self, trajectory: UniformBSpline) -> bool:
@@ -285,6 +290,7 @@ class PlannerCore:
         with self._data_lock:
             self.reference = trajectory
             self._trajectory = trajectory
+            self._t_switch = -math.inf     # applied at once
             self._version += 1
 
     def refuses_requests(self) -> bool:
@@ -301,9 +307,11 @@ class PlannerCore:
         return self.config.min_latency_s + self.config.latency_safety * self._mean_opt_s
 
     def start_time(self, t_request: float | None) -> float:
-        """The time a replan asked for at ``t_request`` (None = now) starts from, s."""
+        """The time a replan asked for at ``t_request`` (None = now) starts from, s: not before
+        the current trajectory's switch time (``ReplanOutcome.t_apply``) either, since up to it
+        the vehicle flies a curve the current trajectory no longer holds."""
         t_now = self._state.t if self._state is not None else self.reference.t0
-        earliest = t_now + self.expected_latency_s()
+        earliest = max(t_now + self.expected_latency_s(), self._t_switch)
         return earliest if t_request is None else max(float(t_request), earliest)
 
     # ------------------------------------------------------------------ re-timing
@@ -349,6 +357,7 @@ class PlannerCore:
             with self._data_lock:
                 self.reference = traj
                 self._trajectory = traj
+                self._t_switch = -math.inf     # applied at once
                 self._version += 1
             self._last_auto_t = -math.inf
         return True
@@ -467,6 +476,7 @@ class PlannerCore:
                 spline, info, segment = brake
                 with self._data_lock:
                     self._trajectory = spline
+                    self._t_switch = -math.inf     # applied at once
                     self._version += 1
                     self._brake = info
                     self._braked_from = left
@@ -487,10 +497,11 @@ class PlannerCore:
             with self._data_lock:
                 self._trajectory = result.trajectory
                 self._version += 1
+                self._t_switch = -math.inf if result.t_apply is None else result.t_apply
         out = ReplanOutcome(status, result.trajectory if applies else None, result.segment,
                             result.iterations, result.evaluations, result.opt_ms, dict(result.costs),
                             result.t_start, self._version, mode, trigger, result_message, result,
-                            fallback=fallback)
+                            fallback=fallback, t_apply=result.t_apply if applies else None)
         self.history.append(out)
         return out
 
@@ -592,6 +603,7 @@ class PlannerCore:
                 saved = (self.reference, self._trajectory, self._version, len(self.history))
                 self.reference = shifted
                 self._trajectory = ramp
+                self._t_switch = -math.inf     # applied at once
                 self._version += 1
             retime_ms = (time.perf_counter() - w0) * 1e3
             if not (_has_map(self._edf) and self.check_obstacle(t_now)):
@@ -614,6 +626,7 @@ class PlannerCore:
                 traj = ramp      # a best effort that leaves the world box is worse than the course
                 with self._data_lock:
                     self._trajectory = ramp
+                    self._t_switch = -math.inf     # applied at once
             out = ReplanOutcome(inner.status, traj, inner.segment, inner.iterations, inner.evaluations,
                                 (time.perf_counter() - w0) * 1e3, inner.costs, inner.t_start, self._version,
                                 inner.mode, "resume", f"resumed after the brake (ramp scale {scale:.2f}); "

@@ -191,12 +191,13 @@ class PlannerNode:
         query.drop()
 
     # -- worker thread --------------------------------------------------------------
-    def publish_trajectory(self, reason: msgs.TrajectoryReason, replan_seq=None, trigger_ns=None) -> int:
+    def publish_trajectory(self, reason: msgs.TrajectoryReason, replan_seq=None, trigger_ns=None,
+                           t_apply: float | None = None) -> int:
         seq = self.traj_seq
         self.traj_seq += 1
         t = 0.0 if self.state is None else self.state.t
         msg = msgs.TrajectoryMsg(t=t, seq=seq, trajectory=self.core.trajectory, reason=reason,
-                                 replan_seq=replan_seq, trigger_stamp_ns=trigger_ns)
+                                 replan_seq=replan_seq, trigger_stamp_ns=trigger_ns, t_apply=t_apply)
         self.current = msg
         self.pub_traj.send(msg)
         self.metrics.count("trajectories")
@@ -401,7 +402,8 @@ class PlannerNode:
         log_reason = reason if log_reason is None else log_reason
         traj_seq = None
         if status == "ok" or getattr(result, "applies", False):   # ok, or the core's fallback
-            traj_seq = self.publish_trajectory(msgs.TrajectoryReason(reason), request_seq, trigger_ns)
+            traj_seq = self.publish_trajectory(msgs.TrajectoryReason(reason), request_seq, trigger_ns,
+                                               getattr(result, "t_apply", None))
         self._publish_log(reason=log_reason, status=status, request_seq=request_seq, trajectory_seq=traj_seq,
                           opt_ms=result.opt_ms, iterations=result.iterations, evaluations=result.evaluations,
                           segment=result.segment, costs=result.costs, guidance=guidance,

@@ -6,11 +6,14 @@ The trajectory and the reference share one knot grid (``t0 + i * dt``).  A repla
 may take effect from time ``t_now`` (the caller adds the expected optimization latency):
 
 * starts at the first knot ``t_s >= t_now`` (knot index ``s``).  The vehicle's state
-  (position ... snap) at a knot depends on the 5 control points ``s .. s+4``; those and
-  every earlier one are **fixed**, so the new trajectory equals the old one on
-  ``[t0, t_s]`` and is C4 there -- the vehicle's state stays continuous whenever the new
-  trajectory arrives before ``t_s``;
-* frees control points ``a = s+5 .. b``.  ``b`` is chosen so the horizon covers the
+  (position ... snap) at a knot depends on the 5 control points ``s .. s+4``; by default
+  (``start_continuity`` 4) those and every earlier one are **fixed**, so the new
+  trajectory equals the old one on ``[t0, t_s]`` and is C4 there -- the vehicle's state
+  stays continuous whenever the new trajectory arrives before ``t_s``.  With
+  ``start_continuity`` c < 4 only position .. the c-th derivative at ``t_s`` are kept:
+  points ``s .. s+c`` follow the free ones (``_start_coupling``), the change acts sooner,
+  and the vehicle must switch at ``t_s`` (``ReplanResult.t_apply``);
+* frees control points ``a = s+c+1 .. b`` (``s+5`` by default).  ``b`` is chosen so the horizon covers the
   target time: the guidance time ``t_hg`` (``hg_time``: the time of the current
   trajectory's point nearest the guidance point, or its arrival time -- its distance from
   the vehicle along the path; the operator sets that distance to speed x t_pred) and the end of any
@@ -141,6 +144,14 @@ class ReplanConfig:
     feasibility_fraction: float = 0.9  # L_fea acts beyond this fraction of the limits (paper V-C-4)
     algorithm: Algorithm = Algorithm.MMA
     samples_per_segment: int = 10    # collision / feasibility samples per knot interval (eq. 12)
+    start_continuity: int = 4        # derivatives of the vehicle's state kept at the replan's start
+    #                                  knot t_s: 4 (position .. snap) fixes the 5 control points the
+    #                                  state depends on, and the new curve equals the old one up to
+    #                                  t_s whenever it arrives; 2 (position, velocity, acceleration,
+    #                                  as the paper's baseline [6] keeps) lets jerk and snap jump
+    #                                  there, so the change acts a knot or two sooner, but moves the
+    #                                  curve before t_s: the vehicle must switch at t_s exactly
+    #                                  (ReplanResult.t_apply)
     box: float = 0.75                # m, half-width of the feasible domain per control point (a
     #                                  replan moves a point at most this far; retries widen it)
     min_free: int = 3                # free control points at least
@@ -244,6 +255,8 @@ class ReplanConfig:
         if not (isinstance(self.time_budget_ms, (int, float)) and math.isfinite(self.time_budget_ms)
                 and self.time_budget_ms >= 0):
             raise ValueError(f"ReplanConfig.time_budget_ms must be a number >= 0 ms, got {self.time_budget_ms!r}")
+        if isinstance(self.start_continuity, bool) or self.start_continuity not in (0, 1, 2, 3, 4):
+            raise ValueError(f"ReplanConfig.start_continuity must be an integer in 0..4, got {self.start_continuity!r}")
         if self.samples_per_segment < 2 or self.maxeval < 1 or self.max_retries < 0:
             raise ValueError("ReplanConfig: samples_per_segment >= 2, maxeval >= 1, max_retries >= 0 required")
         if self.world_box is not None:
@@ -294,6 +307,9 @@ class ReplanResult:
     prior_clearance: float = math.nan
     improving_steps: int = 0    # evaluations that improved the best objective (see module doc)
     interrupted: bool = False   # ``interrupt`` stopped it before a collision-free attempt (see replan)
+    t_apply: float | None = None   # s: the vehicle must switch to ``trajectory`` exactly then (t_start),
+    #                                not before -- its curve before t_start differs from the input's
+    #                                (ReplanConfig.start_continuity < 4); None: any time before t_start
 
     @property
     def ok(self) -> bool:
@@ -573,6 +589,13 @@ class _Problem:
     ref_rows: np.ndarray      # (2, F): position and velocity rows at t_e
     ref_off: np.ndarray       # (2, 3)
     ref_target: np.ndarray    # (2, 3): reference position and velocity at t_e
+    window_map: np.ndarray    # (L, F) E: the window's control points are E @ X + window_off
+    window_off: np.ndarray    # (L, 3)
+    window_first: int         # index of the window's first control point in the trajectory
+
+    def trajectory(self, traj: UniformBSpline, x: np.ndarray) -> UniformBSpline:
+        """``traj`` with the window's control points for the free points ``x`` (F, 3)."""
+        return traj.replace_ctrl(self.window_first, self.window_map @ x + self.window_off)
 
 
 def _first_knot_at_or_after(traj: UniformBSpline, t: float) -> int:
@@ -670,24 +693,47 @@ def _check_inputs(traj, reference, edf, t_now, mode, guidance) -> tuple[Mode, np
     return mode, guidance
 
 
+@lru_cache(maxsize=16)
+def _start_coupling(degree: int, n_dep: int) -> np.ndarray:
+    """(n_dep, degree - n_dep): how the first ``n_dep`` control points of a segment must move
+    when the next ``degree - n_dep`` move by dC, for the segment's start state (position and
+    the first ``n_dep - 1`` derivatives) to stay what it was: dC_dep = -M @ dC.  The state at
+    a knot is D @ C over those ``degree`` points (D: the basis' derivatives at u = 0); M =
+    D_dd^-1 D_dr, independent of the knot spacing (row scaling by dt^-nu cancels)."""
+    d = np.stack([segment_weights(np.array(0.0), degree, 1.0, nu)[:degree] for nu in range(n_dep)])
+    m = np.linalg.solve(d[:, :n_dep], d[:, n_dep:])
+    m.setflags(write=False)
+    return m
+
+
 @lru_cache(maxsize=64)
 def _window_matrices(n_w: int, n_free: int, first_free: int, samples: int, degree: int, dt: float,
                      w_acc: float, w_jerk: float):
     """Constant matrices of a window of ``n_w`` control points (``n_w - degree`` segments)
-    whose points ``first_free .. first_free + n_free - 1`` are free.  They depend only on
-    the window's shape, so they are computed once and reused by every replan:
-    sample rows (3M, n_w) of position, velocity and acceleration at ``samples`` midpoints
-    per segment, split into free / fixed columns, and the smoothness form split likewise."""
+    whose points ``first_free .. first_free + n_free - 1`` are free and whose first
+    ``first_free`` points depend on them (ReplanConfig.start_continuity: the window's start
+    state up to derivative ``first_free - 1`` stays the given trajectory's).  They depend
+    only on the window's shape, so they are computed once and reused by every replan.
+
+    The window's control points are ``C = E @ X + F`` for the free points X (F, 3):
+    ``E`` (n_w, F) here, ``F`` per problem (:func:`_build_problem`).  Returned: the sample
+    rows (3M, n_w) of position, velocity and acceleration at ``samples`` midpoints per
+    segment, ``E``, the samples' basis ``rows @ E`` (3M, F), the smoothness form ``A``
+    (n_w, n_w) with ``E^T A E`` and ``A E``, and M."""
     n_seg = n_w - degree
     u = (np.arange(samples) + 0.5) / samples
     t_local = (np.arange(n_seg)[:, None] + u).ravel() * dt
     rows = np.vstack([collocation_matrix(t_local, 0.0, dt, n_w, degree, nu) for nu in (0, 1, 2)])
-    free = np.zeros(n_w, bool)
-    free[first_free:first_free + n_free] = True
+    e = np.zeros((n_w, n_free))
+    e[first_free + np.arange(n_free), np.arange(n_free)] = 1.0
+    n_dep = min(first_free, degree)
+    if n_dep < degree:      # the dependent points follow the free ones among the start's points
+        coupling = _start_coupling(degree, n_dep)
+        e[:n_dep] = -coupling @ e[n_dep:degree]
     a_full = (w_acc * smoothness_matrix(2, n_w, degree, dt) + w_jerk * smoothness_matrix(3, n_w, degree, dt))
-    out = (np.ascontiguousarray(rows[:, free]), np.ascontiguousarray(rows[:, ~free]), free,
-           np.ascontiguousarray(a_full[np.ix_(free, free)]), a_full[np.ix_(free, ~free)],
-           a_full[np.ix_(~free, ~free)], t_local.size)
+    a_e = a_full @ e
+    out = (np.ascontiguousarray(rows), e, np.ascontiguousarray(rows @ e), a_full,
+           np.ascontiguousarray(e.T @ a_e), a_e, t_local.size)
     for arr in out:
         if isinstance(arr, np.ndarray):
             arr.setflags(write=False)
@@ -734,7 +780,7 @@ def _plan_horizon(traj: UniformBSpline, field, t_now: float, guidance: np.ndarra
                   config: ReplanConfig) -> _Plan:
     k = traj.degree
     s = _first_knot_at_or_after(traj, t_now)
-    a = s + k
+    a = s + min(config.start_continuity, k - 1) + 1
     n = traj.n_ctrl
     if a + config.min_free - 1 > n - 1:
         raise ValueError(f"replan: time {t_now:.6g} s is too close to the trajectory's end "
@@ -780,8 +826,9 @@ def _guided_tail(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray,
     ``tail_max_shift`` m long).  The shift of a
     control point follows its Greville time t: it rises from 0 at ``t_s`` to whole at
     ``t_e`` (quintic smoothstep), stays whole until ``t_e + tail_hold_s``, then fades out
-    over ``tail_fade_s``.  Control points only move, the fixed ones before ``plan.a`` not
-    at all, so the curve stays C4 and equal to ``traj`` up to ``t_s``.  The free points'
+    over ``tail_fade_s``.  Control points only move, the ones before ``plan.a`` not at all
+    (with a C4 start the curve stays equal to ``traj`` up to ``t_s``; with a lower
+    ``start_continuity`` the problem moves the dependent points back onto the start state).  The free points'
     start and feasible box are centred on the shifted ones; the control points after the
     horizon (where the span rejoins) are the shifted course.
 
@@ -820,25 +867,38 @@ def _guided_tail(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray,
 
 def _build_problem(traj: UniformBSpline, reference: UniformBSpline, plan: _Plan, mode: Mode,
                    guidance: np.ndarray | None, config: ReplanConfig, weights: CostWeights,
-                   ref_shift: np.ndarray | None = None) -> _Problem:
+                   ref_shift: np.ndarray | None = None, given: UniformBSpline | None = None) -> _Problem:
     """Precompute the constant parts of the objective for ``plan``; ``ref_shift`` (3,) m
-    moves the L_ref position target at ``t_e`` (the guided tail's offset, _guided_tail)."""
+    moves the L_ref position target at ``t_e`` (the guided tail's offset, _guided_tail).
+    ``given``: the trajectory whose state at ``t_s`` the new one keeps (default ``traj``;
+    ``traj`` may be its guided-tail shift, which moves points the start state depends on)."""
     k = traj.degree
+    given = traj if given is None else given
     seg_b = min(plan.b, traj.n_segments - 1)
     w0, w1 = plan.s, seg_b + k            # window: every control point shaping segments s .. seg_b
     n_w = w1 - w0 + 1
     n_free = plan.b - plan.a + 1
-    basis, rows_fixed, free, a_ff, a_fc, a_cc, m = _window_matrices(
-        n_w, n_free, plan.a - w0, config.samples_per_segment, k, traj.dt, weights.acc, weights.jerk)
+    first_free = plan.a - w0
+    rows, e, basis, a_full, quad_a, a_e, m = _window_matrices(
+        n_w, n_free, first_free, config.samples_per_segment, k, traj.dt, weights.acc, weights.jerk)
     ctrl_w = traj.ctrl[w0:w1 + 1]
-    c_fixed = ctrl_w[~free]
-    offset = rows_fixed @ c_fixed
-    quad_b = a_fc @ c_fixed
-    quad_c = float(np.sum(c_fixed * (a_cc @ c_fixed)))
+    x0 = np.array(ctrl_w[first_free:first_free + n_free])
+    # C = E X + F: F holds the fixed points (E's rows are 0 there) and the dependent points'
+    # constant part -- the given start points, moved against how the rest of the start's
+    # points differ from the given ones beyond E (_start_coupling)
+    f = np.array(ctrl_w, dtype=float)
+    f[first_free:first_free + n_free] = 0.0
+    n_dep = min(first_free, k)
+    if n_dep < k:
+        anchor = given.ctrl[w0:w0 + k]
+        f[:n_dep] = anchor[:n_dep] + _start_coupling(k, n_dep) @ (anchor[n_dep:] - f[n_dep:k])
+    offset = rows @ f
+    quad_b = a_e.T @ f
+    quad_c = float(np.sum(f * (a_full @ f)))
 
     def row(t, nu):
         r = _row_at(t - (traj.t0 + w0 * traj.dt), n_w, k, traj.dt, nu)
-        return r[free], r[~free] @ c_fixed
+        return r @ e, r @ f
 
     if mode is Mode.HTP and guidance is not None:
         hg_row, hg_off = row(plan.t_hg, 0)
@@ -850,10 +910,10 @@ def _build_problem(traj: UniformBSpline, reference: UniformBSpline, plan: _Plan,
     ref_target = np.stack([reference(plan.t_e), reference(plan.t_e, 1)])
     if ref_shift is not None:
         ref_target[0] += ref_shift
-    return _Problem(x0=np.array(ctrl_w[free]), basis=basis, offset=offset, n_samples=m,
-                    dt_sample=traj.dt / config.samples_per_segment, quad_a=a_ff, quad_b=quad_b, quad_c=quad_c,
+    return _Problem(x0=x0, basis=basis, offset=offset, n_samples=m,
+                    dt_sample=traj.dt / config.samples_per_segment, quad_a=quad_a, quad_b=quad_b, quad_c=quad_c,
                     hg_row=hg_row, hg_off=hg_off, p_hg=p_hg, ref_rows=np.stack([rp, rv]),
-                    ref_off=np.stack([op, ov]), ref_target=ref_target)
+                    ref_off=np.stack([op, ov]), ref_target=ref_target, window_map=e, window_off=f, window_first=w0)
 
 
 LIPSCHITZ = math.sqrt(3.0)  # bound on |grad| of a trilinear interpolant of a 1-Lipschitz grid
@@ -1216,7 +1276,7 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     ref_shift = None
     if guidance is not None and config.guided_tail and not config.hg_at_end and not plan.collides:
         traj, ref_shift = _guided_tail(traj, plan, guidance, config, edf.bias)   # both modes: the same problem
-    problem = _build_problem(traj, reference, plan, mode, guidance, config, weights, ref_shift)
+    problem = _build_problem(traj, reference, plan, mode, guidance, config, weights, ref_shift, given)
     hint = guidance if (mode is Mode.HTP and guidance is not None) else None
     best = None   # (clearance, trajectory, costs) of the clearest failed attempt
     threshold = config.epsilon + config.check_margin + edf.bias   # m, the hard check
@@ -1237,7 +1297,7 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
         iterations += obj.nlopt_evals
         improving += obj.iterations
         evaluations += obj.evaluations
-        candidate = traj.replace_ctrl(plan.a, x)
+        candidate = problem.trajectory(traj, x)
         clearance = _min_clearance(candidate, edf, plan, config.check_spacing, threshold)
         if clearance >= threshold:
             status = ReplanStatus.OK
@@ -1280,4 +1340,5 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
                         evaluations=evaluations, opt_ms=(time.perf_counter() - t_wall) * 1e3,
                         solve_ms=solve_s * 1e3, costs=costs, attempts=attempts, min_clearance=clearance,
                         t_start=t_s, t_guidance=t_hg, t_end=t_e, message=message, fallback=fallback,
-                        prior_clearance=prior, improving_steps=improving, interrupted=interrupted)
+                        prior_clearance=prior, improving_steps=improving, interrupted=interrupted,
+                        t_apply=t_s if config.start_continuity < traj.degree - 1 else None)

@@ -2,7 +2,8 @@
 
 Publishes ``sim/state`` (100 Hz), ``sim/depth`` (20 Hz), ``sim/fpv`` (~15 Hz) and
 ``sim/event``; subscribes ``planner/trajectory`` and hands the newest one to the vehicle
-controller at the next step.  The clock starts once a first trajectory has arrived (and the
+controller at the next step, or at its ``t_apply`` when it names one (the vehicle flies the
+trajectory it has until that knot).  The clock starts once a first trajectory has arrived (and the
 services named by ``--wait-for`` are up), then runs at ``--rtf`` sim seconds per wall second
 (0 = as fast as the machine allows).  After a terminal event (finished, timeout, out of
 bounds) it stops stepping and stays up until SIGINT/SIGTERM (or exits with
@@ -218,7 +219,10 @@ def _loop(core, config, args, bus, metrics, inbox, shutdown, pub_state, pub_dept
         msg = inbox.take()
         if msg is not None:
             try:
-                core.set_trajectory(msg.trajectory)
+                core.set_trajectory(msg.trajectory, t_apply=msg.t_apply)
+                if msg.t_apply is not None and msg.t_apply < core.t:
+                    # it came after the knot it was planned from: taken now, a small jump
+                    metrics.count("trajectories_late_for_their_switch")
             except ValueError as exc:   # a trajectory the vehicle cannot take is refused, not fatal
                 metrics.count("rejected/trajectory")
                 log.warning("trajectory %d refused: %s", msg.seq, exc)

@@ -112,6 +112,15 @@ def test_trajectory_decodes_to_a_spline_that_evaluates_like_the_original():
         assert np.allclose(s(ts, nu), back(ts, nu))
 
 
+def test_a_trajectory_carries_its_switch_time_only_when_it_has_one():
+    s = _spline()
+    plain = m.TrajectoryMsg(t=1.0, seq=3, trajectory=s)
+    assert "t_apply" not in plain.to_wire()
+    assert m.decode(m.TrajectoryMsg, m.encode(plain)).t_apply is None
+    timed = m.decode(m.TrajectoryMsg, m.encode(m.TrajectoryMsg(t=1.0, seq=4, trajectory=s, t_apply=1.25)))
+    assert timed.t_apply == 1.25
+
+
 # -- rejections --------------------------------------------------------------------------
 
 def _reject(cls, wire_or_bytes, code: ErrorCode, limits=m.DEFAULT_LIMITS) -> DecodeError:
@@ -260,6 +269,13 @@ def test_trajectory_rejections():
         bad = m.trajectory_to_wire(_spline())
         bad[key] = val
         _reject(m.TrajectoryMsg, {**t, "trajectory": bad}, code)
+
+
+def test_a_bad_switch_time_is_rejected():
+    t = examples()[9].to_wire()
+    _reject(m.TrajectoryMsg, {**t, "t_apply": math.nan}, ErrorCode.NOT_FINITE)
+    _reject(m.TrajectoryMsg, {**t, "t_apply": -1.0}, ErrorCode.OUT_OF_RANGE)
+    _reject(m.TrajectoryMsg, {**t, "t_apply": "soon"}, ErrorCode.WRONG_TYPE)
 
 
 def test_fpv_and_tile_shape_checks():

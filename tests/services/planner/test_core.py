@@ -77,6 +77,28 @@ def test_replan_avoids_the_pole_and_starts_after_now(scenario, pole_edf, time_ne
     np.testing.assert_allclose(core.trajectory(t), core.reference(t), atol=1e-9)
 
 
+def test_a_replan_that_must_switch_at_its_knot_says_so_and_the_next_does_not_start_before_it(
+        scenario, pole_edf, time_nearest):
+    from dataclasses import replace
+
+    cfg = PlannerConfig()
+    core = PlannerCore(scenario, replace(cfg, replan=replace(cfg.replan, start_continuity=2)))
+    core.set_edf(pole_edf)
+    t_now = time_nearest(core.reference, scenario.obstacles[0].center) - 2.0
+    put_vehicle_at(core, t_now)
+    first = core.handle_replan("non_hg", None)
+    assert first.ok and first.t_apply == first.t_start > t_now
+    # the vehicle is still before that knot and on its old curve: a replan asked for at once
+    # starts at the knot (or later), from the state the vehicle will have there
+    put_vehicle_at(core, t_now + 0.005)
+    assert core.start_time(t_now + 0.005) >= first.t_apply
+    second = core.handle_replan("non_hg", None, t_request=t_now + 0.005)
+    assert second.t_start >= first.t_apply
+    # a trajectory applied at once (a replay, the brake) has no switch time to wait for
+    core.set_trajectory(core.reference)
+    assert core.start_time(t_now + 0.005) == pytest.approx(t_now + 0.005 + core.expected_latency_s())
+
+
 def test_check_obstacle_sees_only_the_sensing_range(scenario, pole_edf, time_nearest):
     core = PlannerCore(scenario)
     core.set_edf(pole_edf)

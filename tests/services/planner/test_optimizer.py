@@ -64,6 +64,40 @@ def test_new_trajectory_is_continuous_with_the_old_at_the_start(course):
     np.testing.assert_allclose(res.trajectory.ctrl[b + 1:], ref.ctrl[b + 1:])
 
 
+@pytest.mark.parametrize("c", [2, 3])
+def test_a_lower_start_continuity_keeps_that_many_derivatives_and_asks_for_a_switch_at_the_knot(course, c):
+    sc, ref, edf, pole, t_pole = course
+    res = replan(ref, ref, edf, t_pole - 2.0, "htp", guidance_beside(ref, pole, t_pole),
+                 ReplanConfig(start_continuity=c))
+    assert res.ok and res.t_apply == res.t_start
+    for nu in range(c + 1):     # the vehicle's state up to the c-th derivative does not jump at t_s
+        np.testing.assert_allclose(res.trajectory(res.t_start, nu), ref(res.t_start, nu), atol=1e-6)
+    # the next derivative may, and the points before the free ones moved: the curve before t_s is
+    # no longer the old one (why the vehicle must not take it before t_apply)
+    assert np.abs(res.trajectory(res.t_start + 1e-9, c + 1) - ref(res.t_start, c + 1)).max() > 1.0
+    s_knot = round((res.t_start - ref.t0) / ref.dt)
+    assert res.segment[0] == s_knot + c + 1
+    assert not np.allclose(res.trajectory.ctrl[s_knot:s_knot + c + 1], ref.ctrl[s_knot:s_knot + c + 1])
+    np.testing.assert_allclose(res.trajectory.ctrl[:s_knot], ref.ctrl[:s_knot])
+
+
+def test_the_default_c4_start_needs_no_switch_time(course):
+    sc, ref, edf, pole, t_pole = course
+    res = replan(ref, ref, edf, t_pole - 2.0, "htp", guidance_beside(ref, pole, t_pole))
+    assert res.ok and res.t_apply is None
+
+
+def test_a_c2_start_still_clears_a_pole_the_c4_start_sees_too_late(course):
+    """One second before the pole (x2 grid, 0.36 s knots) the C4 start leaves too little
+    of the span to swerve; keeping only position, velocity and acceleration bends sooner."""
+    sc, ref, edf, pole, t_pole = course
+    g = guidance_beside(ref, pole, t_pole)
+    late = {c: replan(ref, ref, edf, t_pole - 1.0, "htp", g, ReplanConfig(start_continuity=c)) for c in (4, 2)}
+    assert late[4].status is ReplanStatus.INFEASIBLE
+    assert late[2].ok, late[2].message
+    assert clearance(late[2].trajectory, edf, late[2].t_start, late[2].t_start + 2.0) >= EPS
+
+
 def test_guidance_pulls_the_segment_end_towards_the_guidance_point(course, empty_field):
     sc, ref, edf, pole, t_pole = course
     t_now = 2.0
@@ -151,9 +185,10 @@ def test_every_algorithm_avoids_the_pole(course, algorithm):
 
 
 @pytest.mark.parametrize("mode", [Mode.HTP, Mode.NON_HG])
-def test_fused_objective_gradient_matches_finite_differences(course, mode):
+@pytest.mark.parametrize("start_continuity", [4, 2])
+def test_fused_objective_gradient_matches_finite_differences(course, mode, start_continuity):
     sc, ref, edf, pole, t_pole = course
-    cfg = ReplanConfig()
+    cfg = ReplanConfig(start_continuity=start_continuity)
     guidance = guidance_beside(ref, pole, t_pole)
     for compiled in (True, False):
         field = _FieldQuery(edf, compiled)
@@ -234,6 +269,9 @@ def test_config_validation():
     for bad in ({"tail_fade_s": 0.0}, {"tail_hold_s": -1.0}, {"tail_max_shift": math.nan}):
         with pytest.raises(ValueError, match="tail_"):
             ReplanConfig(**bad)
+    for bad in (5, -1, True, 2.5):
+        with pytest.raises(ValueError, match="start_continuity"):
+            ReplanConfig(start_continuity=bad)
 
 
 # --------------------------------------------------------------- infeasible: fallback

@@ -26,12 +26,13 @@ def _wait(pred, timeout):
     return pred()
 
 
-@pytest.fixture
-def sim():
+def _running_sim(rtf: str):
+    """A sim node on a loopback bus at ``rtf`` (0 = as fast as it can), and a client bus;
+    yields (client, thread) and stops both."""
     ep, ns = tr.loopback_endpoint(), "ts"
     p = argparse.ArgumentParser()
     sim_node.add_arguments(p)
-    args = p.parse_args(["--scenario", SCENARIO, "--listen", ep, "--ns", ns, "--rtf", "0", "--exit-on-finish",
+    args = p.parse_args(["--scenario", SCENARIO, "--listen", ep, "--ns", ns, "--rtf", rtf, "--exit-on-finish",
                          "--linger", "0.2", "--set", "fpv_width=160", "--set", "fpv_height=120"])
     shutdown = tr.Shutdown(install=False)
     th = threading.Thread(target=sim_node.run, args=(args,), kwargs={"shutdown": shutdown}, daemon=True)
@@ -43,6 +44,16 @@ def sim():
     shutdown.request("test over")
     th.join(20)
     assert not th.is_alive()
+
+
+@pytest.fixture
+def sim():
+    yield from _running_sim("0")
+
+
+@pytest.fixture
+def sim_real_time():
+    yield from _running_sim("1")
 
 
 def test_sim_flies_the_reference_and_publishes_every_stream(sim):
@@ -110,3 +121,27 @@ def test_a_sim_that_joins_late_asks_the_planner_for_the_current_trajectory(sim):
     client.queryable(client.keys.key("planner/current"), serve)
     th.join(90)      # no trajectory is ever published: the sim flies the one it asked for
     assert not th.is_alive() and asked and states
+
+
+def test_a_trajectory_with_a_switch_time_is_flown_from_then_not_before(sim_real_time):
+    client, th = sim_real_time
+    scenario = load_scenario(SCENARIO)
+    ref = build_reference(scenario)
+    states = []
+    client.subscribe(m.State, lambda msg, k, ns: states.append(msg))
+    pub = client.publisher(m.TrajectoryMsg, reliable_block=True)
+    assert pub.wait_for_subscribers(5)
+    pub.send(m.TrajectoryMsg(t=0.0, seq=0, trajectory=ref, reason=m.TrajectoryReason.INITIAL))
+    assert _wait(lambda: states and states[-1].t > 1.0, 20)
+    t_sent = states[-1].t
+    t_apply = t_sent + 1.5
+    up = ref.replace_ctrl(0, ref.ctrl + [0.0, 0.0, 1.0])      # the same course 1 m higher
+    pub.send(m.TrajectoryMsg(t=t_sent, seq=1, trajectory=up, t_apply=t_apply))
+    assert _wait(lambda: states[-1].t > t_apply + 1.5, 20)
+    t = np.array([s.t for s in states])
+    dz = np.array([s.p[2] for s in states]) - ref(t)[:, 2]
+    before = (t > t_sent) & (t < t_apply)
+    after = (t > t_apply + 1.0) & (t < t_apply + 1.5)
+    assert before.sum() > 50 and after.sum() > 20
+    assert np.abs(dz[before]).max() < 0.1        # the old course until the switch
+    assert dz[after].min() > 0.6                 # the new one after it
