@@ -59,6 +59,7 @@ CONFIRM_TRIES = 40         # re-sends at most
 CONFIRM_TOL_M = 0.3        # m: a state this close to the trajectory, after it was sent, confirms it
 MAP_SETTLE_S = 0.005       # wall s from a tile's arrival to the obstacle check it brings forward
 SLOW_QUEUE_MS = 10.0       # a request that waited longer for the worker is logged with what held it
+SLOW_SERVE_MS = 15.0       # a request served slower than this is logged with where the time went
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -373,6 +374,7 @@ class PlannerNode:
             self.metrics.count(f"requests_waited_behind_{job.behind.replace(' ', '_')}")
             log.info("request %d waited %.1f ms for the worker (busy with: %s; spent on: %s)", job.request.seq,
                      waited_ms, job.behind, self._trail(job.received_ns, t_serve_ns))
+        cpu0_ns = time.thread_time_ns()
         try:
             outcome = self.core.handle_replan(req.mode.value, req.guidance, req.t, trigger="request")
         except ValueError as exc:   # a request the core refuses (time outside the trajectory, ...)
@@ -381,7 +383,10 @@ class PlannerNode:
             job.query.drop()
             return
         result = outcome
-        traj_seq = self._record(outcome, "guidance", req.seq, req.stamp_ns, req.guidance)
+        t_replanned_ns = time.time_ns()
+        # the vehicle's trajectory first, then the person's reply; the log entry waits for both
+        traj_seq = self._publish_result(outcome, "guidance", req.seq, req.stamp_ns)
+        t_published_ns = time.time_ns()
         reply = msgs.ReplanReply(seq=req.seq, status=msgs.ReplanStatus(_status(result)),
                                  trajectory=result.trajectory if getattr(result, "applies", _status(result) == "ok")
                                  else None,
@@ -392,23 +397,41 @@ class PlannerNode:
                                  t_start=_finite_or_none(getattr(result, "t_start", None)))
         job.query.reply(self.bus.keys.replan, msgs.encode(reply))
         job.query.drop()
-        self.metrics.latency("planner_serve", (time.time_ns() - t_serve_ns) / 1e6)
+        t_replied_ns = time.time_ns()
+        serve_ms = (t_replied_ns - t_serve_ns) / 1e6
+        self.metrics.latency("planner_serve", serve_ms)
+        if serve_ms > SLOW_SERVE_MS:
+            # the worker's own CPU time says whether it computed or waited for a core (or the GIL)
+            cpu_ms = (time.thread_time_ns() - cpu0_ns) / 1e6
+            self.metrics.count("requests_served_slowly")
+            log.info("request %d served in %.1f ms: replan %.1f ms (optimizer %.1f ms, %d evaluations), "
+                     "trajectory published %.1f ms, reply sent %.1f ms; the worker ran %.1f ms of it (%.0f %%)",
+                     req.seq, serve_ms, (t_replanned_ns - t_serve_ns) / 1e6, float(result.opt_ms),
+                     int(result.evaluations), (t_published_ns - t_replanned_ns) / 1e6,
+                     (t_replied_ns - t_published_ns) / 1e6, cpu_ms, 100.0 * cpu_ms / serve_ms)
+        self._publish_log_of(outcome, "guidance", req.seq, traj_seq, req.guidance)
 
     def _record(self, result, reason: str, request_seq, trigger_ns, guidance,
                 log_reason: str | None = None) -> int | None:
         """Publish the new trajectory (if any) and the replan's log entry (its reason
         ``log_reason``, default ``reason``: "brake" / "resume" for the core's safety stop)."""
-        status = _status(result)
-        log_reason = reason if log_reason is None else log_reason
-        traj_seq = None
-        if status == "ok" or getattr(result, "applies", False):   # ok, or the core's fallback
-            traj_seq = self.publish_trajectory(msgs.TrajectoryReason(reason), request_seq, trigger_ns,
-                                               getattr(result, "t_apply", None))
-        self._publish_log(reason=log_reason, status=status, request_seq=request_seq, trajectory_seq=traj_seq,
-                          opt_ms=result.opt_ms, iterations=result.iterations, evaluations=result.evaluations,
-                          segment=result.segment, costs=result.costs, guidance=guidance,
-                          message=str(getattr(result, "message", "") or ""))
+        traj_seq = self._publish_result(result, reason, request_seq, trigger_ns)
+        self._publish_log_of(result, reason if log_reason is None else log_reason, request_seq, traj_seq, guidance)
         return traj_seq
+
+    def _publish_result(self, result, reason: str, request_seq, trigger_ns) -> int | None:
+        """Publish the replan's trajectory if it has one to fly (ok, or the core's fallback);
+        returns its seq, else None."""
+        if _status(result) == "ok" or getattr(result, "applies", False):
+            return self.publish_trajectory(msgs.TrajectoryReason(reason), request_seq, trigger_ns,
+                                           getattr(result, "t_apply", None))
+        return None
+
+    def _publish_log_of(self, result, log_reason: str, request_seq, traj_seq, guidance) -> None:
+        self._publish_log(reason=log_reason, status=_status(result), request_seq=request_seq,
+                          trajectory_seq=traj_seq, opt_ms=result.opt_ms, iterations=result.iterations,
+                          evaluations=result.evaluations, segment=result.segment, costs=result.costs,
+                          guidance=guidance, message=str(getattr(result, "message", "") or ""))
 
     def _publish_log(self, *, reason, status, request_seq, trajectory_seq, opt_ms, iterations, evaluations,
                      segment, costs, guidance, message) -> None:

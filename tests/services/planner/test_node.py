@@ -4,6 +4,7 @@ and logs, own obstacle replans, and a planner that keeps serving after garbage."
 from __future__ import annotations
 
 import argparse
+import re
 import threading
 import time
 from types import SimpleNamespace
@@ -280,15 +281,17 @@ def test_a_request_interrupts_a_running_obstacle_replan_which_is_checked_again_r
     assert ("guidance", "ok") in [(lg.reason, lg.status) for lg in logs]
 
 
-def _offline_node() -> planner_node.PlannerNode:
-    """A PlannerNode on a ScriptedCore with no bus behind it (publishing goes nowhere)."""
+def _offline_node(sent: list | None = None, core=None) -> planner_node.PlannerNode:
+    """A PlannerNode on a ScriptedCore with no bus behind it; what it publishes is appended
+    to ``sent`` (the message objects), if given."""
     class _Pub:
-        def send(self, *a, **k):
-            pass
+        def send(self, msg, *a, **k):
+            if sent is not None:
+                sent.append(msg)
 
-    bus = SimpleNamespace(publisher=lambda *a, **k: _Pub())
+    bus = SimpleNamespace(publisher=lambda *a, **k: _Pub(), keys=SimpleNamespace(replan="htp/t/planner/replan"))
     metrics = SimpleNamespace(count=lambda *a, **k: None, latency=lambda *a, **k: None, t=None)
-    return planner_node.PlannerNode(ScriptedCore(), bus, metrics, SimpleNamespace())
+    return planner_node.PlannerNode(core or ScriptedCore(), bus, metrics, SimpleNamespace())
 
 
 def _free_tile(index, t=1.0, d_max=1.0) -> m.EdfTile:
@@ -360,3 +363,30 @@ def test_a_slow_request_is_logged_with_what_the_worker_spent_its_wait_on():
     assert node._trail(45 * ms, 47 * ms) == "request 2.0 ms"
     node.doing = "publish"                       # setting the step notes it
     assert node._steps[-1][1] == "publish" and node.doing == "publish"
+
+
+def test_a_request_is_answered_after_its_trajectory_goes_out_and_before_its_log_entry(caplog):
+    """The vehicle gets the trajectory first, the person the reply next; the log entry (for
+    recorders) waits for both.  A slow serve is logged with where its time went, and the
+    worker's CPU share says whether it computed or waited (here it sleeps: a small share)."""
+    sent = []
+
+    class _Query:
+        def reply(self, key, payload):
+            sent.append(m.decode(m.ReplanReply, payload))
+
+        def drop(self):
+            sent.append("dropped")
+
+    node = _offline_node(sent, ScriptedCore(delay=0.03))
+    req = m.ReplanRequest(seq=7, stamp_ns=time.time_ns(), mode=m.ReplanMode.HTP, guidance=np.array([5.0, 3.0, 1.5]))
+    with caplog.at_level("INFO", logger="htp.planner"):
+        node._serve(planner_node._Job(req, _Query(), time.time_ns()))
+    kinds = [type(x).__name__ if not isinstance(x, str) else x for x in sent]
+    assert kinds == ["TrajectoryMsg", "ReplanReply", "dropped", "PlannerLog"]
+    assert sent[1].seq == 7 and sent[1].status is m.ReplanStatus.OK and sent[3].request_seq == 7
+    line = next(r.getMessage() for r in caplog.records if "request 7 served in" in r.getMessage())
+    assert float(re.search(r"replan ([\d.]+) ms", line).group(1)) >= 30.0
+    assert "trajectory published" in line and "reply sent" in line
+    share = float(line.rsplit("(", 1)[1].split("%")[0])
+    assert share < 50
