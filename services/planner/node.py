@@ -60,6 +60,11 @@ CONFIRM_TOL_M = 0.3        # m: a state this close to the trajectory, after it w
 MAP_SETTLE_S = 0.005       # wall s from a tile's arrival to the obstacle check it brings forward
 SLOW_QUEUE_MS = 10.0       # a request that waited longer for the worker is logged with what held it
 SLOW_SERVE_MS = 15.0       # a request served slower than this is logged with where the time went
+INITIAL_REPEAT_S = 0.05    # s: the initial trajectory goes out twice this far apart.  A zenoh session
+#                            spends ~10 ms of CPU once, in the put that follows its first large one by
+#                            more than ~10 ms (measured with bare zenoh, 6 kB payloads; none at 100 B):
+#                            without the repeat that was the first click's trajectory -- "request 0
+#                            served in 17-23 ms: trajectory published 12-18 ms" in 4 of 10 flights
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -295,7 +300,10 @@ class PlannerNode:
                     next_check = min(next_check, time.monotonic() + MAP_SETTLE_S)
                 if not self.have_state.is_set() and time.monotonic() >= next_initial:
                     self.publish_trajectory(msgs.TrajectoryReason.INITIAL)
-                    next_initial = time.monotonic() + 1.0
+                    # again soon after the first: a zenoh session's second large put, ~10 ms
+                    # after its first, costs ~10 ms of CPU once (measured, zenoh 1.x; see
+                    # INITIAL_REPEAT_S) -- paid here, not by the first click's trajectory
+                    next_initial = time.monotonic() + (INITIAL_REPEAT_S if self.traj_seq == 1 else 1.0)
                 if self.have_state.is_set() and not self.retime_checked:
                     self._retime_on_first_state()
                 if self.confirm is not None:
