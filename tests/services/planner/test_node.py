@@ -390,3 +390,30 @@ def test_a_request_is_answered_after_its_trajectory_goes_out_and_before_its_log_
     assert "trajectory published" in line and "reply sent" in line
     share = float(line.rsplit("(", 1)[1].split("%")[0])
     assert share < 50
+
+
+def test_the_initial_trajectory_goes_out_twice_at_first_then_once_a_second_until_a_state():
+    """The repeat soon after the first takes a zenoh session's one-time cost off the first
+    click (planner_node.INITIAL_REPEAT_S); the vehicle gets the same trajectory again."""
+    times = []
+
+    class _Sent(list):
+        def append(self, msg):
+            times.append(time.monotonic())
+            super().append(msg)
+
+    sent = _Sent()
+    node = _offline_node(sent)
+    node.args = SimpleNamespace(check_period=0.02)
+    shutdown = tr.Shutdown(install=False)
+    th = threading.Thread(target=node.run, args=(shutdown,), daemon=True)
+    th.start()
+    time.sleep(1.3)
+    shutdown.request("test over")
+    th.join(5)
+    initial = [(t, s) for t, s in zip(times, sent) if isinstance(s, m.TrajectoryMsg)]
+    assert [s.reason for _, s in initial] == [m.TrajectoryReason.INITIAL] * 3
+    assert initial[0][1].trajectory is initial[1][1].trajectory
+    gaps = np.diff([t for t, _ in initial])
+    assert gaps[0] == pytest.approx(planner_node.INITIAL_REPEAT_S, abs=0.04)
+    assert gaps[1] == pytest.approx(1.0, abs=0.1)
