@@ -60,11 +60,13 @@ CONFIRM_TOL_M = 0.3        # m: a state this close to the trajectory, after it w
 MAP_SETTLE_S = 0.005       # wall s from a tile's arrival to the obstacle check it brings forward
 SLOW_QUEUE_MS = 10.0       # a request that waited longer for the worker is logged with what held it
 SLOW_SERVE_MS = 15.0       # a request served slower than this is logged with where the time went
-INITIAL_REPEAT_S = 0.05    # s: the initial trajectory goes out twice this far apart.  A zenoh session
-#                            spends ~10 ms of CPU once, in the put that follows its first large one by
-#                            more than ~10 ms (measured with bare zenoh, 6 kB payloads; none at 100 B):
-#                            without the repeat that was the first click's trajectory -- "request 0
-#                            served in 17-23 ms: trajectory published 12-18 ms" in 4 of 10 flights
+WARM_UP_RESEND_S = 0.05    # s after the first state the current trajectory is sent once more.  A zenoh
+#                            session spends ~10 ms of CPU once, in the put that follows its first large
+#                            *transmitted* one by more than ~10 ms (measured with bare zenoh: 6 kB
+#                            payloads, none at 100 B).  Without the resend that was the first click's
+#                            trajectory -- "request 0 served in 17-23 ms: trajectory published 12-18
+#                            ms" in 4 of 10 flights; repeating the initial trajectory 50 ms after the
+#                            first did it in 2 of 16 (before the sim subscribes nothing is transmitted)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -114,6 +116,7 @@ class PlannerNode:
         self.last_tile_stamp = 0
         self.retime_checked = False
         self.confirm: dict | None = None   # a re-timed trajectory awaiting the vehicle's tracking
+        self._warm_up_at: float | None = None   # monotonic s of the warm-up resend (WARM_UP_RESEND_S)
         self._steps: collections.deque = collections.deque(maxlen=64)   # (ns, label): the worker's last steps
         self.doing = "idle"                # the worker's current step (a waiting request logs it)
         from common.edf import TiledEdf
@@ -300,12 +303,17 @@ class PlannerNode:
                     next_check = min(next_check, time.monotonic() + MAP_SETTLE_S)
                 if not self.have_state.is_set() and time.monotonic() >= next_initial:
                     self.publish_trajectory(msgs.TrajectoryReason.INITIAL)
-                    # again soon after the first: a zenoh session's second large put, ~10 ms
-                    # after its first, costs ~10 ms of CPU once (measured, zenoh 1.x; see
-                    # INITIAL_REPEAT_S) -- paid here, not by the first click's trajectory
-                    next_initial = time.monotonic() + (INITIAL_REPEAT_S if self.traj_seq == 1 else 1.0)
+                    next_initial = time.monotonic() + 1.0
                 if self.have_state.is_set() and not self.retime_checked:
                     self._retime_on_first_state()
+                    self._warm_up_at = time.monotonic() + WARM_UP_RESEND_S
+                if self._warm_up_at is not None and time.monotonic() >= self._warm_up_at:
+                    # the vehicle flies: send its trajectory once more (same seq, it changes
+                    # nothing), so that the session's one-time cost is paid now (WARM_UP_RESEND_S)
+                    self._warm_up_at = None
+                    if self.current is not None:
+                        self.pub_traj.send(self.current)
+                        self.metrics.count("trajectory_resends")
                 if self.confirm is not None:
                     self._confirm_tracking()
                 if job is not None:

@@ -392,9 +392,9 @@ def test_a_request_is_answered_after_its_trajectory_goes_out_and_before_its_log_
     assert share < 50
 
 
-def test_the_initial_trajectory_goes_out_twice_at_first_then_once_a_second_until_a_state():
-    """The repeat soon after the first takes a zenoh session's one-time cost off the first
-    click (planner_node.INITIAL_REPEAT_S); the vehicle gets the same trajectory again."""
+def test_once_the_vehicle_flies_its_trajectory_is_sent_once_more_then_not_again():
+    """The resend takes a zenoh session's one-time cost off the first click
+    (planner_node.WARM_UP_RESEND_S); it is the same message, which the sim takes unchanged."""
     times = []
 
     class _Sent(list):
@@ -408,12 +408,24 @@ def test_the_initial_trajectory_goes_out_twice_at_first_then_once_a_second_until
     shutdown = tr.Shutdown(install=False)
     th = threading.Thread(target=node.run, args=(shutdown,), daemon=True)
     th.start()
-    time.sleep(1.3)
-    shutdown.request("test over")
-    th.join(5)
-    initial = [(t, s) for t, s in zip(times, sent) if isinstance(s, m.TrajectoryMsg)]
-    assert [s.reason for _, s in initial] == [m.TrajectoryReason.INITIAL] * 3
-    assert initial[0][1].trajectory is initial[1][1].trajectory
-    gaps = np.diff([t for t, _ in initial])
-    assert gaps[0] == pytest.approx(planner_node.INITIAL_REPEAT_S, abs=0.04)
-    assert gaps[1] == pytest.approx(1.0, abs=0.1)
+    try:
+        assert _wait_for(lambda: len(sent) >= 1, 2.0)
+        time.sleep(0.2)
+        assert len(sent) == 1           # no state yet: the initial trajectory only (again after 1 s)
+        node.on_state(_state(), "", time.time_ns())
+        t_state = time.monotonic()
+        time.sleep(0.5)
+    finally:
+        shutdown.request("test over")
+        th.join(5)
+    trajs = [(t, s) for t, s in zip(times, sent) if isinstance(s, m.TrajectoryMsg)]
+    assert [s.reason for _, s in trajs] == [m.TrajectoryReason.INITIAL] * 2
+    assert trajs[1][1] is trajs[0][1]                       # the same message, same seq
+    assert trajs[1][0] - t_state == pytest.approx(planner_node.WARM_UP_RESEND_S, abs=0.04)
+
+
+def _wait_for(pred, timeout):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not pred():
+        time.sleep(0.01)
+    return pred()
