@@ -11,7 +11,9 @@ reads back what the system knew and did before it, all from the recording:
 - **trajectories** received in the ``window`` s before the collision: each one's reason,
   the true clearance of its path around the collision time (against the scenario's meshes,
   ``services.sim.world.World``) and what the map said there when it was published;
-- **tracking**: the vehicle's distance from the trajectory it was flying at the collision;
+- **tracking**: the vehicle's distance from the trajectory it was flying at the collision, and
+  over the ``LAG_WINDOW_S`` before it how far the vehicle's acceleration trailed the reference's
+  (the trajectory in force at each state) and the reference's largest jerk;
 - **contact**: how long it lasted and how deep the vehicle's centre went (signed distance
   from the recorded states: a graze stays outside, a flight through a box goes inside);
 - **replans** in the window (``planner/log``): reason, status, optimization time and, for
@@ -44,6 +46,9 @@ log = logging.getLogger("htp.explain")
 
 SEEN_MARGIN_M = 0.1     # m beyond the vehicle radius: a mapped surface this near the contact point "is seen"
 CONTACT_HALF_S = 0.25   # s either side of the collision over which a trajectory's clearance is taken
+LAG_WINDOW_S = 0.6      # s before a collision over which the vehicle's acceleration is compared with the
+#                         reference's: the vehicle lags a reference whose acceleration turns faster than it
+#                         can tilt (a 4.3 m/s flight drifted 0.34 m off after a 9 m/s^2 lag, jerk 124 m/s^3)
 
 
 @dataclass
@@ -82,6 +87,11 @@ class CollisionExplanation:
     deepest: float | None = None              # m, least signed distance of the vehicle centre to a
     #                                           surface during the contact (< 0: inside the solid)
     contact_s: float | None = None            # s the contact lasted (states until sd > radius + 0.05)
+    accel_lag: float | None = None            # m/s^2, largest |reference acceleration - the vehicle's| in
+    #                                           the LAG_WINDOW_S before the collision (the reference: the
+    #                                           trajectory in force at each state)
+    accel_lag_t: float | None = None          # sim s it was largest
+    ref_jerk: float | None = None             # m/s^3, the reference's largest jerk in that window
     trajectories: list[TrajectoryLook] = field(default_factory=list)
     replans: list[ReplanLook] = field(default_factory=list)
     verdict: str = ""
@@ -133,8 +143,9 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
     st_w = np.array([w for w, _ in states], dtype=np.float64)
     st_t = np.array([s.t for _, s in states])
     st_p = np.array([s.p for _, s in states])
+    st_a = np.array([s.a for _, s in states])
     order = np.argsort(st_t, kind="stable")
-    st_w, st_t, st_p = st_w[order], st_t[order], st_p[order]
+    st_w, st_t, st_p, st_a = st_w[order], st_t[order], st_p[order], st_a[order]
 
     def sim_time(wall_ns: int) -> float:
         return float(np.interp(wall_ns, st_w, st_t))
@@ -169,7 +180,8 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
                     c.seen_depth_t, c.seen_received_t = float(msg.t), sim_time(m.log_time_ns)
         elif isinstance(msg, msgs.TrajectoryMsg):
             t_rx = sim_time(m.log_time_ns)
-            flown.append((t_rx, msg))
+            # in force from its receipt, or from its switch time (a start that keeps only pos .. acc)
+            flown.append((t_rx if msg.t_apply is None else max(t_rx, float(msg.t_apply)), msg))
             for c in out:
                 if c.t - window_s <= t_rx <= c.t:
                     c.trajectories.append(_look(msg, t_rx, c, world, edf))
@@ -184,6 +196,7 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
         [contact] = contact_depths(st_t, st_p, [c.t], world.signed_distance, c.radius)
         c.deepest, c.contact_s = contact["deepest_m"], contact["duration_s"]
         before = [(t, tm) for t, tm in flown if t <= c.t]
+        _accel_lag(c, before, st_t, st_a)
         if before:
             traj = before[-1][1].trajectory
             c.tracked_seq = int(before[-1][1].seq)
@@ -191,6 +204,27 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
                 c.tracking_error = float(np.linalg.norm(traj(c.t) - np.asarray(c.position)))
         c.verdict = _verdict(c)
     return out
+
+
+def _accel_lag(c: CollisionExplanation, flown: list, st_t: np.ndarray, st_a: np.ndarray) -> None:
+    """Set ``c.accel_lag`` / ``accel_lag_t`` / ``ref_jerk`` over the LAG_WINDOW_S before the
+    collision from the states' accelerations and the trajectories in force (``flown``: (sim s
+    in force, TrajectoryMsg) in time order)."""
+    idx = np.flatnonzero((st_t >= c.t - LAG_WINDOW_S) & (st_t <= c.t))
+    starts = [t for t, _ in flown]
+    lag = np.full(idx.size, -np.inf)
+    jerk = np.zeros(idx.size)
+    for n, i in enumerate(idx):
+        k = int(np.searchsorted(starts, st_t[i], side="right")) - 1
+        if k < 0:
+            continue
+        traj = flown[k][1].trajectory
+        if traj.t0 <= st_t[i] <= traj.t_end:
+            lag[n] = float(np.linalg.norm(traj(float(st_t[i]), 2) - st_a[i]))
+            jerk[n] = float(np.linalg.norm(traj(float(st_t[i]), 3)))
+    if idx.size and np.isfinite(lag.max()):
+        n = int(np.argmax(lag))
+        c.accel_lag, c.accel_lag_t, c.ref_jerk = float(lag[n]), float(st_t[idx[n]]), float(jerk.max())
 
 
 def _decoded(m):
@@ -217,6 +251,9 @@ def _verdict(c: CollisionExplanation) -> str:
     tracked = next((tl for tl in reversed(c.trajectories) if tl.seq == c.tracked_seq), None)
     if tracked is not None and np.isfinite(tracked.clearance_true) and tracked.clearance_true >= c.radius:
         err = "" if c.tracking_error is None else f"; the vehicle was {c.tracking_error:.2f} m off it"
+        if c.accel_lag is not None:
+            err += (f"; its acceleration trailed the reference's by up to {c.accel_lag:.1f} m/s^2 (t={c.accel_lag_t:.2f}"
+                    f" s; the reference's jerk up to {c.ref_jerk:.0f} m/s^3)")
         return (f"tracking: the trajectory flown (seq {tracked.seq}) cleared every surface by "
                 f"{tracked.clearance_true:.3f} m >= the {c.radius:.2f} m radius{err}")
     ahead = c.seen_before_s

@@ -40,9 +40,11 @@ def _pole_tile(t: float) -> m.EdfTile:
     return m.EdfTile.of(TileUpdate(index, 1, d), layout, 1.0, t=t)
 
 
-def _write(path, traj_y: float, state_y: float, tile_t: tuple[float, float] | None, replans=(), x_hit=17.0):
-    """A session: the trajectory at t = 0, states at 100 Hz, the pole's tile (depth frame
-    time, receive time) if given, planner logs (t, reason, status), the collision at x = ``x_hit``."""
+def _write(path, traj_y: float, state_y: float, tile_t: tuple[float, float] | None, replans=(), x_hit=17.0,
+           state_a=(0.0, 0.0, 0.0)):
+    """A session: the trajectory at t = 0, states at 100 Hz (acceleration ``state_a``), the pole's
+    tile (depth frame time, receive time) if given, planner logs (t, reason, status), the
+    collision at x = ``x_hit``."""
     traj = _line(traj_y)
     ts = np.arange(0.0, 1.5, 0.01)
     tc = float(np.interp(x_hit, traj(ts)[:, 0], ts))
@@ -53,7 +55,7 @@ def _write(path, traj_y: float, state_y: float, tile_t: tuple[float, float] | No
 
     with SessionWriter(path, {"scenario": "short_course_changed"}) as w:
         put(w, m.TrajectoryMsg(t=0.0, seq=0, trajectory=traj, reason=m.TrajectoryReason.INITIAL), 0.0)
-        items = [(t, m.State(t=t, p=traj(t) + np.array([0.0, state_y - traj_y, 0.0]), v=traj(t, 1), a=np.zeros(3),
+        items = [(t, m.State(t=t, p=traj(t) + np.array([0.0, state_y - traj_y, 0.0]), v=traj(t, 1), a=np.asarray(state_a, float),
                              q=np.array([1.0, 0, 0, 0]), w=np.zeros(3), seq=k)) for k, t in enumerate(ts)]
         if tile_t is not None:
             items.append((tile_t[1], _pole_tile(tile_t[0])))
@@ -101,11 +103,37 @@ def test_a_flight_through_the_pole_is_one_contact_that_went_inside(tmp_path):
 
 def test_a_trajectory_that_cleared_the_surface_makes_it_a_tracking_error(tmp_path):
     path = tmp_path / "track.mcap"
-    _write(path, traj_y=POLE[1] + POLE_R + 0.45, state_y=Y_GRAZE, tile_t=(0.1, 0.12))
+    _write(path, traj_y=POLE[1] + POLE_R + 0.45, state_y=Y_GRAZE, tile_t=(0.1, 0.12), state_a=(0.0, -4.0, 0.0))
     [c] = explain.explain_session(path)
     assert c.tracking_error == pytest.approx(0.30, abs=1e-3)
     assert c.trajectories[0].clearance_true == pytest.approx(0.45, abs=0.01)
     assert c.verdict.startswith("tracking")
+    # the reference flies straight (no acceleration, no jerk); the states say the vehicle accelerated
+    assert c.accel_lag == pytest.approx(4.0, abs=1e-6) and c.ref_jerk == pytest.approx(0.0, abs=1e-6)
+    assert c.t - explain.LAG_WINDOW_S - 0.01 <= c.accel_lag_t <= c.t
+    assert "trailed the reference's by up to 4.0 m/s^2" in c.verdict
+
+
+def test_a_trajectory_is_in_force_from_its_switch_time_not_from_its_receipt(tmp_path):
+    """A trajectory received at t = 0.1 s with t_apply = 1.4 s: the collision (t ~ 1.1 s)
+    happened on the first one, 0.30 m off the second's line but on the first's."""
+    path = tmp_path / "switch.mcap"
+    first, later = _line(Y_GRAZE), _line(Y_GRAZE + 0.3)
+    ts = np.arange(0.0, 1.5, 0.01)
+    tc = float(np.interp(17.0, first(ts)[:, 0], ts))
+    with SessionWriter(path, {"scenario": "short_course_changed"}) as w:
+        def put(msg, t_rx):
+            w.write(f"htp/ex/{msg.KEY}", m.encode(msg), WALL0 + int(round(t_rx * 1e9)))
+        put(m.TrajectoryMsg(t=0.0, seq=0, trajectory=first, reason=m.TrajectoryReason.INITIAL), 0.0)
+        for k, t in enumerate(ts):
+            put(m.State(t=t, p=first(t), v=first(t, 1), a=np.zeros(3), q=np.array([1.0, 0, 0, 0]), w=np.zeros(3),
+                        seq=k), t)
+            if k == 10:
+                put(m.TrajectoryMsg(t=t, seq=1, trajectory=later, t_apply=1.4), t)
+            if abs(t - tc) < 0.005:
+                put(m.Event(t=tc, kind=m.EventKind.COLLISION, detail="hit obstacle0:cylinder"), t)
+    [c] = explain.explain_session(path)
+    assert c.tracked_seq == 0 and c.tracking_error == pytest.approx(0.0, abs=1e-3)
 
 
 @pytest.mark.parametrize("tile_t", [None, (1.3, 1.35)])
