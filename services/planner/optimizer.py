@@ -13,8 +13,8 @@ may take effect from time ``t_now`` (the caller adds the expected optimization l
   ``start_continuity`` c < 4 only position .. the c-th derivative at ``t_s`` are kept:
   points ``s .. s+c`` follow the free ones (``_start_coupling``), the change acts sooner,
   and the vehicle must switch at ``t_s`` (``ReplanResult.t_apply``);
-* frees control points ``a = s+c+1 .. b`` (``s+5`` by default).  ``b`` is chosen so the horizon covers the
-  target time: the guidance time ``t_hg`` (``hg_time``: the time of the current
+* frees control points ``a = s+c+1 .. b`` (``s+5`` by default).  ``b`` is chosen so the
+  horizon covers the target time: the guidance time ``t_hg`` (``hg_time``: the time of the current
   trajectory's point nearest the guidance point, or its arrival time -- its distance from
   the vehicle along the path; the operator sets that distance to speed x t_pred) and the end of any
   collision of the current trajectory ahead, plus ``rejoin_spacings`` knot spacings;
@@ -719,7 +719,7 @@ def _window_matrices(n_w: int, n_free: int, first_free: int, samples: int, degre
     ``E`` (n_w, F) here, ``F`` per problem (:func:`_build_problem`).  Returned: the sample
     rows (3M, n_w) of position, velocity and acceleration at ``samples`` midpoints per
     segment, ``E``, the samples' basis ``rows @ E`` (3M, F), the smoothness form ``A``
-    (n_w, n_w) with ``E^T A E`` and ``A E``, and M."""
+    (n_w, n_w) with ``E^T A E`` and ``A E``, and the number of samples M."""
     n_seg = n_w - degree
     u = (np.arange(samples) + 0.5) / samples
     t_local = (np.arange(n_seg)[:, None] + u).ravel() * dt
@@ -828,8 +828,8 @@ def _guided_tail(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray,
     ``t_e`` (quintic smoothstep), stays whole until ``t_e + tail_hold_s``, then fades out
     over ``tail_fade_s``.  Control points only move, the ones before ``plan.a`` not at all
     (with a C4 start the curve stays equal to ``traj`` up to ``t_s``; with a lower
-    ``start_continuity`` the problem moves the dependent points back onto the start state).  The free points'
-    start and feasible box are centred on the shifted ones; the control points after the
+    ``start_continuity`` the problem moves the dependent points back onto the start
+    state).  The free points' start and feasible box are centred on the shifted ones; the control points after the
     horizon (where the span rejoins) are the shifted course.
 
     Why: the free span must rejoin the control points after the horizon.  Unshifted they
