@@ -211,8 +211,9 @@ class PlannerCore:
         self._n_opt = 0
         self._guidance: tuple[float, np.ndarray] | None = None  # (time given, point)
         self._last_auto_t = -math.inf
-        self._t_switch = -math.inf       # s: t_apply of the current trajectory (before it the vehicle
-        #                                  flies the one it had: no replan may start earlier)
+        # (trajectory, t_apply) of a replan that must take effect exactly at its start knot: while
+        # that trajectory is current, no replan may start earlier (the vehicle flies the one before)
+        self._switch: tuple[UniformBSpline, float] | None = None
         self.history: list[ReplanOutcome] = []
         self._brake: BrakeInfo | None = None           # set while braking (until the resume)
         self._resume_until = -math.inf                  # s: the resume ramp is up to speed then
@@ -269,7 +270,6 @@ class PlannerCore:
                              "(a re-timed one: adopt_retimed)")
         with self._data_lock:
             self._trajectory = trajectory
-            self._t_switch = -math.inf     # applied at once
             self._version += 1
 
     def shares_reference_grid(self, trajectory: UniformBSpline) -> bool:
@@ -290,7 +290,6 @@ class PlannerCore:
         with self._data_lock:
             self.reference = trajectory
             self._trajectory = trajectory
-            self._t_switch = -math.inf     # applied at once
             self._version += 1
 
     def refuses_requests(self) -> bool:
@@ -311,7 +310,9 @@ class PlannerCore:
         the current trajectory's switch time (``ReplanOutcome.t_apply``) either, since up to it
         the vehicle flies a curve the current trajectory no longer holds."""
         t_now = self._state.t if self._state is not None else self.reference.t0
-        earliest = max(t_now + self.expected_latency_s(), self._t_switch)
+        switch = self._switch
+        t_switch = switch[1] if switch is not None and switch[0] is self._trajectory else -math.inf
+        earliest = max(t_now + self.expected_latency_s(), t_switch)
         return earliest if t_request is None else max(float(t_request), earliest)
 
     # ------------------------------------------------------------------ re-timing
@@ -357,7 +358,6 @@ class PlannerCore:
             with self._data_lock:
                 self.reference = traj
                 self._trajectory = traj
-                self._t_switch = -math.inf     # applied at once
                 self._version += 1
             self._last_auto_t = -math.inf
         return True
@@ -476,7 +476,6 @@ class PlannerCore:
                 spline, info, segment = brake
                 with self._data_lock:
                     self._trajectory = spline
-                    self._t_switch = -math.inf     # applied at once
                     self._version += 1
                     self._brake = info
                     self._braked_from = left
@@ -497,7 +496,7 @@ class PlannerCore:
             with self._data_lock:
                 self._trajectory = result.trajectory
                 self._version += 1
-                self._t_switch = -math.inf if result.t_apply is None else result.t_apply
+                self._switch = None if result.t_apply is None else (result.trajectory, result.t_apply)
         out = ReplanOutcome(status, result.trajectory if applies else None, result.segment,
                             result.iterations, result.evaluations, result.opt_ms, dict(result.costs),
                             result.t_start, self._version, mode, trigger, result_message, result,
@@ -603,7 +602,6 @@ class PlannerCore:
                 saved = (self.reference, self._trajectory, self._version, len(self.history))
                 self.reference = shifted
                 self._trajectory = ramp
-                self._t_switch = -math.inf     # applied at once
                 self._version += 1
             retime_ms = (time.perf_counter() - w0) * 1e3
             if not (_has_map(self._edf) and self.check_obstacle(t_now)):
@@ -626,7 +624,6 @@ class PlannerCore:
                 traj = ramp      # a best effort that leaves the world box is worse than the course
                 with self._data_lock:
                     self._trajectory = ramp
-                    self._t_switch = -math.inf     # applied at once
             out = ReplanOutcome(inner.status, traj, inner.segment, inner.iterations, inner.evaluations,
                                 (time.perf_counter() - w0) * 1e3, inner.costs, inner.t_start, self._version,
                                 inner.mode, "resume", f"resumed after the brake (ramp scale {scale:.2f}); "
