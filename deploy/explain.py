@@ -180,8 +180,12 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
                     c.seen_depth_t, c.seen_received_t = float(msg.t), sim_time(m.log_time_ns)
         elif isinstance(msg, msgs.TrajectoryMsg):
             t_rx = sim_time(m.log_time_ns)
-            # in force from its receipt, or from its switch time (a start that keeps only pos .. acc)
-            flown.append((t_rx if msg.t_apply is None else max(t_rx, float(msg.t_apply)), msg))
+            # in force from its receipt, or from its switch time (a start that keeps only pos .. acc);
+            # like the vehicle (SimCore.set_trajectory), it drops the ones still pending from then on
+            t_force = t_rx if msg.t_apply is None else max(t_rx, float(msg.t_apply))
+            while flown and flown[-1][0] >= t_force:
+                flown.pop()
+            flown.append((t_force, msg))
             for c in out:
                 if c.t - window_s <= t_rx <= c.t:
                     c.trajectories.append(_look(msg, t_rx, c, world, edf))

@@ -114,11 +114,9 @@ def test_a_trajectory_that_cleared_the_surface_makes_it_a_tracking_error(tmp_pat
     assert "trailed the reference's by up to 4.0 m/s^2" in c.verdict
 
 
-def test_a_trajectory_is_in_force_from_its_switch_time_not_from_its_receipt(tmp_path):
-    """A trajectory received at t = 0.1 s with t_apply = 1.4 s: the collision (t ~ 1.1 s)
-    happened on the first one, 0.30 m off the second's line but on the first's."""
-    path = tmp_path / "switch.mcap"
-    first, later = _line(Y_GRAZE), _line(Y_GRAZE + 0.3)
+def _write_on_course(path, first: UniformBSpline, sent: dict) -> float:
+    """A session whose vehicle flies ``first`` exactly; ``sent`` {state index: TrajectoryMsg}
+    goes out beside those states.  Returns the collision time (x = 17 m)."""
     ts = np.arange(0.0, 1.5, 0.01)
     tc = float(np.interp(17.0, first(ts)[:, 0], ts))
     with SessionWriter(path, {"scenario": "short_course_changed"}) as w:
@@ -128,12 +126,32 @@ def test_a_trajectory_is_in_force_from_its_switch_time_not_from_its_receipt(tmp_
         for k, t in enumerate(ts):
             put(m.State(t=t, p=first(t), v=first(t, 1), a=np.zeros(3), q=np.array([1.0, 0, 0, 0]), w=np.zeros(3),
                         seq=k), t)
-            if k == 10:
-                put(m.TrajectoryMsg(t=t, seq=1, trajectory=later, t_apply=1.4), t)
+            if k in sent:
+                put(sent[k], t)
             if abs(t - tc) < 0.005:
                 put(m.Event(t=tc, kind=m.EventKind.COLLISION, detail="hit obstacle0:cylinder"), t)
+    return tc
+
+
+def test_a_trajectory_is_in_force_from_its_switch_time_not_from_its_receipt(tmp_path):
+    """A trajectory received at t = 0.1 s with t_apply = 1.4 s: the collision (t ~ 1.1 s)
+    happened on the first one, 0.30 m off the second's line but on the first's."""
+    path = tmp_path / "switch.mcap"
+    tc = _write_on_course(path, _line(Y_GRAZE), {10: m.TrajectoryMsg(t=0.1, seq=1, trajectory=_line(Y_GRAZE + 0.3),
+                                                                       t_apply=1.4)})
     [c] = explain.explain_session(path)
-    assert c.tracked_seq == 0 and c.tracking_error == pytest.approx(0.0, abs=1e-3)
+    assert tc < 1.4 and c.tracked_seq == 0 and c.tracking_error == pytest.approx(0.0, abs=1e-3)
+
+
+def test_a_pending_switch_superseded_before_its_time_never_takes_effect(tmp_path):
+    """Trajectory 1 (t_apply 1.0 s) is followed at 0.2 s by trajectory 2 (at once): the vehicle
+    drops 1 and flies 2, as SimCore does; the collision is judged on 2."""
+    path = tmp_path / "superseded.mcap"
+    tc = _write_on_course(path, _line(Y_GRAZE), {
+        10: m.TrajectoryMsg(t=0.1, seq=1, trajectory=_line(Y_GRAZE + 0.6), t_apply=1.0),
+        20: m.TrajectoryMsg(t=0.2, seq=2, trajectory=_line(Y_GRAZE + 0.3))})
+    [c] = explain.explain_session(path)
+    assert tc > 1.0 and c.tracked_seq == 2 and c.tracking_error == pytest.approx(0.3, abs=1e-3)
 
 
 @pytest.mark.parametrize("tile_t", [None, (1.3, 1.35)])
