@@ -147,11 +147,15 @@ def test_a_pending_switch_superseded_before_its_time_never_takes_effect(tmp_path
     """Trajectory 1 (t_apply 1.0 s) is followed at 0.2 s by trajectory 2 (at once): the vehicle
     drops 1 and flies 2, as SimCore does; the collision is judged on 2."""
     path = tmp_path / "superseded.mcap"
+    bent = _line(Y_GRAZE + 0.6)
+    bent = bent.replace_ctrl(0, bent.ctrl + np.outer(np.arange(bent.n_ctrl) ** 2 * 0.05, [0.0, 1.0, 0.0]))
     tc = _write_on_course(path, _line(Y_GRAZE), {
-        10: m.TrajectoryMsg(t=0.1, seq=1, trajectory=_line(Y_GRAZE + 0.6), t_apply=1.0),
+        10: m.TrajectoryMsg(t=0.1, seq=1, trajectory=bent, t_apply=1.0),
         20: m.TrajectoryMsg(t=0.2, seq=2, trajectory=_line(Y_GRAZE + 0.3))})
     [c] = explain.explain_session(path)
     assert tc > 1.0 and c.tracked_seq == 2 and c.tracking_error == pytest.approx(0.3, abs=1e-3)
+    # the reference in force was straight all along (the bent one never took over): no lag
+    assert np.linalg.norm(bent(1.05, 2)) > 1.0 and c.accel_lag == pytest.approx(0.0, abs=1e-9)
 
 
 @pytest.mark.parametrize("tile_t", [None, (1.3, 1.35)])
