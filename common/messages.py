@@ -686,7 +686,10 @@ class Guidance(Message):
 class ReplanRequest(Message):
     """Payload of a get on ``htp/<ns>/planner/replan``.  ``guidance`` (3,) m or None; ``t`` the
     sim time the new trajectory starts from (None = as soon as possible).  ``click_seq`` and
-    ``click_stamp_ns`` (optional extensions) tie the request to the click that caused it."""
+    ``click_stamp_ns`` (optional extensions) tie the request to the click that caused it;
+    ``guidance_origin`` (optional extension, (3,) m, only with ``guidance``) is the camera
+    position the click's ray was cast from: the guidance point lies on that ray, and the
+    planner follows the ray beyond it (services/planner/optimizer.py, ``_tail_offsets``)."""
 
     KEY: ClassVar[str] = "planner/replan"
     seq: int
@@ -696,6 +699,7 @@ class ReplanRequest(Message):
     click_seq: int | None = None
     click_stamp_ns: int | None = None
     stamp_ns: int = 0
+    guidance_origin: np.ndarray | None = None
 
     def to_wire(self) -> dict:
         d = {"seq": int(self.seq), "stamp_ns": int(self.stamp_ns), "mode": ReplanMode(self.mode).value,
@@ -705,6 +709,8 @@ class ReplanRequest(Message):
             d["click_seq"] = int(self.click_seq)
         if self.click_stamp_ns is not None:
             d["click_stamp_ns"] = int(self.click_stamp_ns)
+        if self.guidance_origin is not None:
+            d["guidance_origin"] = _vlist(self.guidance_origin)
         return d
 
     @classmethod
@@ -716,7 +722,13 @@ class ReplanRequest(Message):
             _in_world(g, f"{w}.guidance", limits)
         t = d.get("t")
         cs, cst = d.get("click_seq"), d.get("click_stamp_ns")
-        return cls(seq=_seq(d, w), stamp_ns=_stamp(d, w),
+        origin = d.get("guidance_origin")
+        if origin is not None:
+            if g is None:
+                raise _err(ErrorCode.MISSING_KEY, f"{w}.guidance", "guidance_origin given without a guidance point")
+            origin = _vec(origin, f"{w}.guidance_origin", 3)
+            _in_world(origin, f"{w}.guidance_origin", limits)
+        return cls(seq=_seq(d, w), stamp_ns=_stamp(d, w), guidance_origin=origin,
                    mode=ReplanMode(_as_str(_get(d, "mode", w), f"{w}.mode", {m.value for m in ReplanMode})),
                    guidance=g, t=None if t is None else _as_float(t, f"{w}.t", lo=0.0, hi=limits.max_time_s),
                    click_seq=None if cs is None else _as_int(cs, f"{w}.click_seq"),

@@ -198,11 +198,14 @@ class _PlannerPort:
         else:
             self.core.on_tile(update)
 
-    def request(self, t: float, guidance, t_request):
+    def request(self, t: float, guidance, t_request, guidance_origin=None):
+        """A click's replan; ``guidance_origin`` (the ray's camera) goes to a native core only
+        (the node-side interface has no such argument)."""
         if guidance is not None:
             self._guidance = (t, np.asarray(guidance, dtype=float))
         if self.native:
-            return self.core.handle_replan(self.mode, guidance, t_request, trigger="request")
+            return self.core.handle_replan(self.mode, guidance, t_request, trigger="request",
+                                           guidance_origin=guidance_origin)
         return self.core.replan(mode=self.mode, guidance=guidance, t=t_request)
 
     def auto(self, t: float):
@@ -460,7 +463,8 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
                 if queued is not None:
                     job, queued = queued, None
                     g = None if job.request.guidance is None else np.asarray(job.request.guidance, dtype=float)
-                    record(t, "guidance", planner.request(t, g, job.request.t), g, job.request, job.t_click)
+                    record(t, "guidance", planner.request(t, g, job.request.t, job.request.guidance_origin), g,
+                           job.request, job.t_click)
                 elif t >= next_check:
                     next_check = t + config.check_period_s
                     outcome, used = planner.auto(t)

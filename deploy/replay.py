@@ -168,7 +168,8 @@ def offline_comparisons(path: Path, core_factory) -> list[Comparison]:
                     core.adopt_retimed(traj)
             # the recorded start time makes the re-run independent of this machine's timing
             t_request = recorded.t_start if recorded.t_start is not None else msg.t
-            result = core.handle_replan(msg.mode.value, msg.guidance, t_request)
+            result = core.handle_replan(msg.mode.value, msg.guidance, t_request,
+                                        guidance_origin=msg.guidance_origin)
             status = str(getattr(result.status, "value", result.status))
             dev = None
             if status == "ok" and recorded.trajectory is not None and result.trajectory is not None:

@@ -181,9 +181,10 @@ class OperatorCore:
         guidance = Guidance(t=msg.t, seq=self._guidance_seq, p=point, click_seq=msg.seq, stamp_ns=stamp_ns)
         self._guidance_seq += 1
         mode = ReplanMode(self.config.mode)
-        request = ReplanRequest(seq=self._request_seq, mode=mode,
-                                guidance=point if mode is ReplanMode.HTP else None, t=None,
-                                click_seq=msg.seq, click_stamp_ns=stamp_ns, stamp_ns=stamp_ns)
+        htp = mode is ReplanMode.HTP
+        request = ReplanRequest(seq=self._request_seq, mode=mode, guidance=point if htp else None, t=None,
+                                click_seq=msg.seq, click_stamp_ns=stamp_ns, stamp_ns=stamp_ns,
+                                guidance_origin=np.array(meta.p, dtype=float) if htp else None)
         self._request_seq += 1
         self._pending[request.seq] = (request, msg)
         self.clicks.append(msg)

@@ -209,7 +209,8 @@ class PlannerCore:
         self._data_lock = threading.Lock()      # trajectory / state / field swaps
         self._mean_opt_s = 0.0
         self._n_opt = 0
-        self._guidance: tuple[float, np.ndarray] | None = None  # (time given, point)
+        # (time given, point, the click ray's origin or None) of the last guidance
+        self._guidance: tuple[float, np.ndarray, np.ndarray | None] | None = None
         self._last_auto_t = -math.inf
         # (trajectory, t_apply) of a replan that must take effect exactly at its start knot: while
         # that trajectory is current, no replan may start earlier (the vehicle flies the one before)
@@ -407,10 +408,11 @@ class PlannerCore:
 
     # ------------------------------------------------------------------ replanning
     def handle_replan(self, mode: str | Mode, guidance=None, t_request: float | None = None,
-                      trigger: str = "request", interrupt=None) -> ReplanOutcome:
+                      trigger: str = "request", interrupt=None, guidance_origin=None) -> ReplanOutcome:
         """Replan for a request: ``mode`` "htp" | "non_hg", ``guidance`` (3,) m or None,
-        ``t_request`` s or None (as soon as possible).  Raises ValueError for a bad mode,
-        a non-finite guidance point or a time outside the trajectory; every other outcome is
+        ``t_request`` s or None (as soon as possible), ``guidance_origin`` (3,) m or None: the
+        camera the click's ray was cast from (optimizer.replan).  Raises ValueError for a bad
+        mode, a non-finite guidance point or origin or a time outside the trajectory; every other outcome is
         a status (see the module docstring).  ``interrupt``: see :func:`replan`; an
         interrupted obstacle replan does not brake (the request that interrupted it replans
         next, and the obstacle check after it may)."""
@@ -419,6 +421,11 @@ class PlannerCore:
             guidance = np.asarray(guidance, dtype=float)
             if guidance.shape != (3,) or not np.all(np.isfinite(guidance)):
                 raise ValueError(f"handle_replan: guidance must be a finite point (3,) m, got {guidance!r}")
+        if guidance_origin is not None:
+            guidance_origin = np.asarray(guidance_origin, dtype=float)
+            if guidance is None or guidance_origin.shape != (3,) or not np.all(np.isfinite(guidance_origin)):
+                raise ValueError(f"handle_replan: guidance_origin must be a finite point (3,) m given with a "
+                                 f"guidance point, got {guidance_origin!r}")
         if t_request is not None and not (math.isfinite(t_request)
                                           and self.reference.t0 <= t_request <= self.reference.t_end):
             raise ValueError(f"handle_replan: time {t_request!r} s outside the trajectory's domain "
@@ -434,12 +441,13 @@ class PlannerCore:
             return ReplanOutcome(ReplanStatus.BUSY, mode=mode, trigger=trigger, message="a replan is running")
         try:
             if guidance is not None:
-                self._guidance = (self._state.t, guidance)
-            return self._replan_locked(mode, guidance, t_request, trigger, interrupt)
+                self._guidance = (self._state.t, guidance, guidance_origin)
+            return self._replan_locked(mode, guidance, t_request, trigger, interrupt, guidance_origin)
         finally:
             self._lock.release()
 
-    def _replan_locked(self, mode: Mode, guidance, t_request, trigger: str, interrupt=None) -> ReplanOutcome:
+    def _replan_locked(self, mode: Mode, guidance, t_request, trigger: str, interrupt=None,
+                       guidance_origin=None) -> ReplanOutcome:
         w_entry = time.perf_counter()
         t_entry = self._state.t if self._state is not None else self.reference.t0
         with self._data_lock:
@@ -452,7 +460,7 @@ class PlannerCore:
             self.history.append(out)
             return out
         config = self._request_replan if trigger == "request" else self.config.replan
-        result = replan(traj, self.reference, edf, t_start, mode, guidance, config, interrupt)
+        result = replan(traj, self.reference, edf, t_start, mode, guidance, config, interrupt, guidance_origin)
         if result.interrupted:
             self._last_auto_t = -math.inf     # not an attempt: the next check may replan at once
         else:
@@ -682,12 +690,13 @@ class PlannerCore:
         if not self.check_obstacle(t_now):
             return None
         self._last_auto_t = t_now
-        guidance = None
+        guidance = origin = None
         if self.config.mode is Mode.HTP and self._guidance is not None and self._state is not None:
-            t_given, point = self._guidance
+            t_given, point, ray_origin = self._guidance
             if t_now - t_given <= self.config.guidance_ttl_s and (point - self._state.p) @ self._state.v > 0:
-                guidance = point
-        return self.handle_replan(self.config.mode, guidance, None, trigger="obstacle", interrupt=interrupt)
+                guidance, origin = point, ray_origin
+        return self.handle_replan(self.config.mode, guidance, None, trigger="obstacle", interrupt=interrupt,
+                                  guidance_origin=origin)
 
     # ------------------------------------------------------------------ node / lockstep interface
     # The planner node (services/planner/node.py) and the lockstep runner drive the core
@@ -715,12 +724,12 @@ class PlannerCore:
         self._last_auto_t = t
         return True
 
-    def replan(self, mode, guidance=None, t: float | None = None) -> ReplanOutcome:
-        """handle_replan(mode, guidance, t); a time outside the trajectory is clamped to its
-        domain (the node validates requests before this)."""
+    def replan(self, mode, guidance=None, t: float | None = None, guidance_origin=None) -> ReplanOutcome:
+        """handle_replan(mode, guidance, t, guidance_origin=...); a time outside the trajectory
+        is clamped to its domain (the node validates requests before this)."""
         if t is not None:
             t = min(max(float(t), self.reference.t0), self.reference.t_end)
-        return self.handle_replan(mode, guidance, t)
+        return self.handle_replan(mode, guidance, t, guidance_origin=guidance_origin)
 
     def warm_up(self) -> float:
         """One throwaway replan on a small synthetic field so numba's kernels are loaded

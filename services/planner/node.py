@@ -392,7 +392,8 @@ class PlannerNode:
                      waited_ms, job.behind, self._trail(job.received_ns, t_serve_ns))
         cpu0_ns = time.thread_time_ns()
         try:
-            outcome = self.core.handle_replan(req.mode.value, req.guidance, req.t, trigger="request")
+            outcome = self.core.handle_replan(req.mode.value, req.guidance, req.t, trigger="request",
+                                              guidance_origin=req.guidance_origin)
         except ValueError as exc:   # a request the core refuses (time outside the trajectory, ...)
             self.metrics.count("requests_refused")
             job.query.reply_err(msgs.encode_map({"error": msgs.ErrorCode.OUT_OF_RANGE.value, "message": str(exc)}))

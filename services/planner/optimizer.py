@@ -24,7 +24,10 @@ may take effect from time ``t_now`` (the caller adds the expected optimization l
   on across the path by the point's offset (at most ``tail_max_shift``), fading back to
   the old course after the horizon (``_guided_tail``, both modes): the span rejoins a
   course that keeps the correction past the point instead of bending back before it (an
-  attempt with the shift that fails the check below is followed by ones without it);
+  attempt with the shift that fails the check below is followed by ones without it).
+  Given the camera the click's ray came from (``guidance_origin``), the shift past the
+  point follows the ray back towards the course where the ray returns to it: a click on a
+  gate the course already runs through does not move the course off it (``_tail_offsets``);
 * minimises ``L_hg + L_col + L_ref + L_smooth + L_fea`` (common.costs) over the free
   points, each bounded to a box of half-width ``box`` m around its initial value (the
   *feasible domain* of paper VI-E);  ``L_hg`` acts at ``t_hg``, ``L_ref`` at the horizon's
@@ -174,6 +177,10 @@ class ReplanConfig:
     #                                  lookahead_s: a click beside an obstacle on the course says
     #                                  "around it", not "move the course" (a gate often stands right
     #                                  behind it: gate 3 of soccer_field_changed)
+    tail_follows_ray: bool = True    # with the click's ray origin (guidance_origin), the shift after the
+    #                                  guidance time follows the ray instead of keeping the point's
+    #                                  offset (_tail_offsets): a click on a gate the course already
+    #                                  passes through no longer moves the course off its centre
     tail_hold_s: float = 0.25        # s after the horizon's end the shift stays whole (the gate a
     #                                  click aims at lies up to ~t_pred beyond the point: near t_e)
     tail_fade_s: float = 1.5         # s over which it then fades out (smoothstep) to the old course
@@ -818,13 +825,72 @@ def _smoothstep(u: np.ndarray) -> np.ndarray:
     return u ** 3 * (10.0 - 15.0 * u + 6.0 * u ** 2)
 
 
+def _across(offset: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+    """``offset`` (..., 3) m without its component along ``velocity`` (..., 3) m/s (kept
+    whole where the speed is below 1 mm/s)."""
+    speed = np.linalg.norm(velocity, axis=-1, keepdims=True)
+    n = np.divide(velocity, speed, out=np.zeros_like(velocity), where=speed > 1e-3)
+    return offset - np.sum(offset * n, axis=-1, keepdims=True) * n
+
+
+def _capped(offset: np.ndarray, size: float) -> np.ndarray:
+    """``offset`` (..., 3) m scaled down to at most ``size`` m long."""
+    norm = np.linalg.norm(offset, axis=-1, keepdims=True)
+    return offset * np.minimum(1.0, size / np.maximum(norm, 1e-12))
+
+
+def _tail_offsets(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, origin: np.ndarray | None,
+                  times: np.ndarray, config: ReplanConfig) -> np.ndarray:
+    """The guided tail's shift (len(times), 3) m, across the path, of the course at ``times`` s.
+
+    The guidance point's offset from ``traj(t_hg)`` -- unless the click's ray comes back
+    towards the course beyond the point.  With the click's ``origin`` (3,) m (the camera the
+    ray was cast from), after ``t_hg`` the shift is the offset of the ray's point abreast of
+    ``traj(t)`` (in the plane across the path there, and no longer than the point's) up to the
+    ray's closest approach to the course, and what it is there from then on.  The ray says where the
+    person looks, the point only how far ahead the drone should be (speed x t_pred): a click
+    on a gate the course already runs through, made from the curve before it, puts the point
+    inside the curve, and its ray meets the course again at the gate -- carrying the point's
+    offset on moved the crossing of a rotated gate 0.7-1.3 m off its centre while the ray
+    crossed 0.1 m off (soccer_field_changed, gates 6 and 7).  A ray that leaves the course
+    (a moved gate; or a point past the gate, where the course turns and the ray flies on)
+    keeps the point's offset: it never adds to the shift.  Each shift is at most
+    ``tail_max_shift`` m long."""
+    t_hg = plan.t_hg
+    off_g = _across(guidance - traj(t_hg), traj(t_hg, 1))
+    out = np.repeat(off_g[None, :], len(times), axis=0)
+    ray = None if origin is None else guidance - origin
+    if ray is not None and float(np.linalg.norm(ray)) > 1e-6:
+        d = ray / np.linalg.norm(ray)
+        t_last = min(plan.t_e + config.tail_hold_s + config.tail_fade_s, traj.t_end)   # the shifted tail
+        n = max(2, int(math.ceil((t_last - t_hg) / (0.1 * traj.dt))) + 1)
+        grid = np.linspace(t_hg, t_last, n)
+        course, velocity = traj(grid), traj(grid, 1)
+        tangent = velocity / np.maximum(np.linalg.norm(velocity, axis=1, keepdims=True), 1e-9)
+        # the ray's point abreast of the course point; the nearest one where the ray runs
+        # nearly across the path (no abreast point worth the name)
+        cos = tangent @ d
+        level = np.sum((course - guidance) * tangent, axis=1)
+        along = np.where(np.abs(cos) > 0.3, level / np.where(np.abs(cos) > 0.3, cos, 1.0), (course - guidance) @ d)
+        offs = _across(guidance + np.maximum(along, 0.0)[:, None] * d - course, velocity)
+        offs = _capped(offs, float(np.linalg.norm(off_g)))       # never more than the point's
+        offs[0] = off_g
+        size = np.linalg.norm(offs, axis=1)
+        i_min = int(np.argmin(size))                              # the ray's closest approach
+        if size[i_min] < size[0] - 1e-3:
+            after = times > t_hg
+            tq = np.minimum(times[after], grid[i_min])
+            out[after] = np.stack([np.interp(tq, grid[:i_min + 1], offs[:i_min + 1, j]) for j in range(3)], axis=1)
+    return _capped(out, config.tail_max_shift)
+
+
 def _guided_tail(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray,
-                 config: ReplanConfig, bias: float = 0.0) -> tuple[UniformBSpline, np.ndarray]:
-    """``traj`` with its control points from the first free one (``plan.a``) on shifted by
-    the guidance point's offset from ``traj(t_hg)`` across the path (the component along the
-    velocity there is dropped: it would re-time the course, not move it; at most
-    ``tail_max_shift`` m long).  The shift of a
-    control point follows its Greville time t: it rises from 0 at ``t_s`` to whole at
+                 config: ReplanConfig, bias: float = 0.0,
+                 origin: np.ndarray | None = None) -> tuple[UniformBSpline, np.ndarray]:
+    """``traj`` with its control points from the first free one (``plan.a``) on shifted
+    across the path towards the guidance (``_tail_offsets``: the guidance point's offset from
+    ``traj(t_hg)``, following the click's ray beyond it when its ``origin`` is known).  The
+    shift of a control point follows its Greville time t: it rises from 0 at ``t_s`` to whole at
     ``t_e`` (quintic smoothstep), stays whole until ``t_e + tail_hold_s``, then fades out
     over ``tail_fade_s``.  Control points only move, the ones before ``plan.a`` not at all
     (with a C4 start the curve stays equal to ``traj`` up to ``t_s``; with a lower
@@ -836,29 +902,22 @@ def _guided_tail(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray,
     are the old course -- for a moved gate the one through its old place -- and the span
     bent back to it 0.3-0.9 s after the guidance point, before the gate the click aimed at
     (gate 9 of soccer_field_changed was crossed 1.3-2.5 m off while the clicks landed on
-    its axis).  Shifted, the span rejoins a course through the human's correction, parallel
-    to the old one, and the old course itself only after the fade.
-    Returns the shifted trajectory and the offset (3,) m (the L_ref target at ``t_e`` moves
-    with it)."""
+    its axis).  Shifted, the span rejoins a course through the human's correction, and the
+    old course itself only after the fade.
+    Returns the shifted trajectory and the shift (3,) m at ``t_e`` (the L_ref target there
+    moves with it)."""
     k = traj.degree
     if plan.t_hg is None or plan.a >= traj.n_ctrl:
         return traj, np.zeros(3)
-    v = traj(plan.t_hg, 1)
-    speed = float(np.linalg.norm(v))
-    offset = guidance - traj(plan.t_hg)
-    if speed > 1e-6:
-        n = v / speed
-        offset = offset - (offset @ n) * n
-    size = float(np.linalg.norm(offset))
-    if size > config.tail_max_shift:
-        offset *= config.tail_max_shift / size
     idx = np.arange(plan.a, traj.n_ctrl)
     greville = traj.t0 + (idx - (k - 1) / 2.0) * traj.dt
+    offsets = _tail_offsets(traj, plan, guidance, origin, np.append(greville, plan.t_e), config)
+    offset, offsets = offsets[-1], offsets[:-1]
     rise = _smoothstep((greville - plan.t_s) / max(plan.t_e - plan.t_s, 1e-9))
     fade = 1.0 - _smoothstep((greville - (plan.t_e + config.tail_hold_s)) / config.tail_fade_s)
     weight = np.minimum(rise, fade)
     old = traj.ctrl[plan.a:]
-    shifted = old + weight[:, None] * offset[None, :]
+    shifted = old + weight[:, None] * offsets
     world = config.inner_world(bias)
     if world is not None:     # no shift out of the world (less the margin) beyond where a point was
         shifted = np.clip(shifted, np.minimum(world[0], old), np.maximum(world[1], old))
@@ -1244,14 +1303,18 @@ def _min_clearance(traj: UniformBSpline, field, plan: "_Plan", spacing: float, t
 
 
 def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, mode: str | Mode,
-           guidance: np.ndarray | None, config: ReplanConfig = ReplanConfig(), interrupt=None) -> ReplanResult:
+           guidance: np.ndarray | None, config: ReplanConfig = ReplanConfig(), interrupt=None,
+           guidance_origin: np.ndarray | None = None) -> ReplanResult:
     """Replan the part of ``traj`` after ``t_now`` (see the module docstring).
 
     ``traj``: current trajectory; ``reference``: the reference (same knot grid); ``edf``:
     distance field with ``.query(points (N,3)) -> (dist (N,) m, grad (N,3))``; ``t_now`` s:
     earliest time the change may act; ``mode``: "htp" or "non_hg"; ``guidance``: (3,) m world
-    point or None.  Raises ValueError on bad input (NaN guidance, missing field, t outside
-    the trajectory, trajectory and reference on different knots).
+    point or None; ``guidance_origin``: (3,) m, the camera the click's ray was cast from
+    (the guidance point lies on that ray), or None -- the guided tail follows the ray beyond
+    the point when it is given (``_tail_offsets``).  Raises ValueError on bad input (NaN
+    guidance or origin, missing field, t outside the trajectory, trajectory and reference on
+    different knots).
 
     ``interrupt``: a callable polled before every objective evaluation; when it returns
     True the running attempt stops at its best point, is checked as usual, and no further
@@ -1260,6 +1323,10 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     request is waiting" for its own obstacle replans: a click does not wait behind them."""
     t_wall = time.perf_counter()
     mode, guidance = _check_inputs(traj, reference, edf, t_now, mode, guidance)
+    if guidance_origin is not None:
+        guidance_origin = np.asarray(guidance_origin, dtype=float)
+        if guidance_origin.shape != (3,) or not np.all(np.isfinite(guidance_origin)):
+            raise ValueError(f"replan: guidance_origin must be a finite point (3,) m, got {guidance_origin!r}")
     edf = _FieldQuery(edf, config.use_compiled, config.voxel_bias)
     weights = config.weights
     box = config.box
@@ -1275,7 +1342,9 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     given = traj
     ref_shift = None
     if guidance is not None and config.guided_tail and not config.hg_at_end and not plan.collides:
-        traj, ref_shift = _guided_tail(traj, plan, guidance, config, edf.bias)   # both modes: the same problem
+        # both modes: the same problem
+        traj, ref_shift = _guided_tail(traj, plan, guidance, config, edf.bias,
+                                       guidance_origin if config.tail_follows_ray else None)
     problem = _build_problem(traj, reference, plan, mode, guidance, config, weights, ref_shift, given)
     hint = guidance if (mode is Mode.HTP and guidance is not None) else None
     best = None   # (clearance, trajectory, costs) of the clearest failed attempt

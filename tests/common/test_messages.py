@@ -42,7 +42,7 @@ def examples(seed=0) -> list[m.Message]:
         m.Click(t=4.0, seq=1, u=0.25, v=0.75, source=m.ClickSource.SYNTHETIC, frame_seq=4, stamp_ns=15),
         m.Guidance(t=4.0, seq=1, p=np.array([3.0, 2.0, 1.5]), click_seq=1, stamp_ns=17),
         m.ReplanRequest(seq=5, mode=m.ReplanMode.HTP, guidance=np.array([3.0, 2.0, 1.5]), t=4.1, click_seq=1,
-                        click_stamp_ns=15, stamp_ns=19),
+                        click_stamp_ns=15, stamp_ns=19, guidance_origin=np.array([0.5, 1.0, 1.4])),
         m.ReplanReply(seq=5, status=m.ReplanStatus.OK, trajectory=_spline(), segment=(3, 8), iterations=22,
                       evaluations=40, opt_ms=12.5, costs={k: 1.0 for k in m.COST_KEYS}, request_stamp_ns=19, t=4.1,
                       t_start=4.3, stamp_ns=21),
@@ -185,11 +185,22 @@ def test_replan_request_optional_fields_may_be_absent():
     ("t", -1.0, ErrorCode.OUT_OF_RANGE),
     ("t", math.nan, ErrorCode.NOT_FINITE),
     ("t", "now", ErrorCode.WRONG_TYPE),
+    ("guidance_origin", [1.0, 2.0], ErrorCode.WRONG_TYPE),
+    ("guidance_origin", [1.0, math.nan, 2.0], ErrorCode.NOT_FINITE),
+    ("guidance_origin", [-50.0, 2.0, 1.0], ErrorCode.OUT_OF_RANGE),
 ])
 def test_replan_request_rejections(key, value, code):
     wire = {"seq": 1, "stamp_ns": 2, "mode": "htp", "guidance": [5.0, 5.0, 1.0], "t": 1.0}
     wire[key] = value
     _reject(m.ReplanRequest, wire, code, m.Limits.for_world([20.0, 10.0, 5.0]))
+
+
+def test_a_guidance_origin_needs_a_guidance_point():
+    wire = {"seq": 1, "stamp_ns": 2, "mode": "htp", "guidance": None, "guidance_origin": [1.0, 1.0, 1.0]}
+    err = _reject(m.ReplanRequest, wire, ErrorCode.MISSING_KEY, m.Limits.for_world([20.0, 10.0, 5.0]))
+    assert "guidance_origin" in str(err)
+    plain = m.decode(m.ReplanRequest, m.encode_map({"seq": 1, "stamp_ns": 2, "mode": "htp", "guidance": [1, 1, 1]}))
+    assert plain.guidance_origin is None and "guidance_origin" not in plain.to_wire()
 
 
 def test_guidance_inside_the_world_margin_is_accepted():

@@ -50,6 +50,11 @@ def test_click_uses_the_pose_of_its_own_frame_and_the_latest_speed():
     np.testing.assert_allclose(out.guidance.p, expected)
     np.testing.assert_allclose(out.request.guidance, expected)
     assert out.request.click_seq == 0 and out.guidance.click_seq == 0
+    # the request names the ray's camera (frame 0's), and the point lies on the clicked ray from it
+    origin = cam_pose(0.0, 0.0).p
+    np.testing.assert_allclose(out.request.guidance_origin, origin)
+    ray = cam_pose(0.0, 0.0).rotation @ CAM.click_ray(0.3, 0.6)
+    np.testing.assert_allclose(np.cross(expected - origin, ray / np.linalg.norm(ray)), 0.0, atol=1e-9)
     # frame_seq None = the latest frame
     latest = core.click(Click(t=0.6, u=0.3, v=0.6, frame_seq=None, seq=1))
     np.testing.assert_allclose(latest.guidance.p, click_to_guidance(0.3, 0.6, CAM, cam_pose(0.5, 0.3), 5.0,
@@ -78,6 +83,7 @@ def test_non_hg_requests_carry_no_guidance():
     core.on_fpv(Frame(0.0, 0, CAM, cam_pose(0.0, 0.0)))
     out = core.click(Click(t=0.3, u=0.5, v=0.5, frame_seq=0, seq=0))
     assert out.status is ClickStatus.OK and out.request.guidance is None and out.guidance is not None
+    assert out.request.guidance_origin is None
 
 
 def test_replies_are_logged_with_click_latency():

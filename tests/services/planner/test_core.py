@@ -122,6 +122,36 @@ def test_auto_replan_resolves_the_obstacle(scenario, pole_edf, time_nearest):
     assert core.auto_replan(t_now + 0.5) is None  # nothing left to avoid
 
 
+def test_an_obstacle_replan_keeps_the_last_clicks_point_and_ray(scenario, pole_edf, time_nearest, monkeypatch):
+    """In HTP mode an obstacle replan soon after a click steers by that click: its point and
+    the camera its ray came from (optimizer.replan's guidance_origin)."""
+    import services.planner.core as core_module
+
+    seen = []
+    real = core_module.replan
+
+    def spy(*args, **kwargs):
+        seen.append((args[5], args[8] if len(args) > 8 else kwargs.get("guidance_origin")))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(core_module, "replan", spy)
+    core = PlannerCore(scenario, PlannerConfig(sensing_range=8.0))
+    core.set_edf(TiledEdf.from_dense(np.ones((8, 8, 8), np.float32), origin=(-100, -100, -100), d_max=1.0))
+    t_pole = time_nearest(core.reference, scenario.obstacles[0].center)
+    t_now = t_pole - 7.0 / np.linalg.norm(core.reference(t_pole, 1))
+    put_vehicle_at(core, t_now - 0.2)
+    p = core.reference(t_now - 0.2)
+    point, origin = p + 4.0 * core.reference(t_now, 1) / np.linalg.norm(core.reference(t_now, 1)), p - [0.5, 0, 0]
+    assert core.handle_replan("htp", point, guidance_origin=origin).ok    # a click before the pole is mapped
+    core.set_edf(pole_edf)
+    put_vehicle_at(core, t_now)
+    out = core.auto_replan(t_now)
+    assert out is not None and out.trigger == "obstacle"
+    assert len(seen) == 2
+    np.testing.assert_allclose(seen[1][0], point)
+    np.testing.assert_allclose(seen[1][1], origin)
+
+
 def test_infeasible_keeps_the_trajectory(scenario, time_nearest):
     core = PlannerCore(scenario, PlannerConfig(replan=PlannerConfig().replan.__class__(max_retries=0, maxeval=30)))
     t_pole = time_nearest(core.reference, scenario.obstacles[0].center)
@@ -154,6 +184,10 @@ def test_bad_requests_raise(scenario, pole_edf):
         core.handle_replan("htp", None, t_request=core.reference.t_end + 10.0)
     with pytest.raises(ValueError):
         core.handle_replan("autopilot", None)
+    with pytest.raises(ValueError, match="guidance_origin"):
+        core.handle_replan("htp", [5.0, 3.0, 1.5], guidance_origin=[np.inf, 0.0, 0.0])
+    with pytest.raises(ValueError, match="guidance_origin"):
+        core.handle_replan("htp", None, guidance_origin=[1.0, 3.0, 1.5])
     with pytest.raises(ValueError, match="set_state"):
         core.set_state(float("nan"), [0, 0, 0], [0, 0, 0])
     with pytest.raises(ValueError, match="knot_refinement"):

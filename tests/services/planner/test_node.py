@@ -37,6 +37,7 @@ class ScriptedCore:
         self.edf = None
         self.obstacle = False
         self.replans = []
+        self.origins = []
         self.started = threading.Event()
         self.obstacle_s = 0.0      # s an obstacle replan takes unless interrupted
         self.auto_calls = []       # monotonic times of the obstacle replans begun
@@ -66,8 +67,9 @@ class ScriptedCore:
             time.sleep(0.005)
         return self.handle_replan("htp", None, None, trigger="obstacle")
 
-    def handle_replan(self, mode, guidance=None, t_request=None, trigger="request"):
+    def handle_replan(self, mode, guidance=None, t_request=None, trigger="request", guidance_origin=None):
         self.threads.add(threading.current_thread().name)
+        self.origins.append(None if guidance_origin is None else np.asarray(guidance_origin).tolist())
         self.started.set()
         time.sleep(self.delay)
         self.replans.append((mode, None if guidance is None else np.asarray(guidance).tolist(), t_request))
@@ -149,8 +151,9 @@ def _ask_until(client, seq, done, timeout=10.0):
         time.sleep(0.05)
 
 
-def _req(seq, guidance=(10.0, 3.0, 1.5), mode="htp"):
-    return m.encode(m.ReplanRequest(seq=seq, mode=mode, guidance=None if guidance is None else np.array(guidance)))
+def _req(seq, guidance=(10.0, 3.0, 1.5), mode="htp", origin=None):
+    return m.encode(m.ReplanRequest(seq=seq, mode=mode, guidance=None if guidance is None else np.array(guidance),
+                                    guidance_origin=None if origin is None else np.array(origin)))
 
 
 MALFORMED = [
@@ -226,12 +229,13 @@ def test_publishes_initial_trajectory_then_replans_and_logs(planner):
         time.sleep(0.05)
     assert trajs and trajs[0].reason is m.TrajectoryReason.INITIAL
     _feed(client, core)
-    _ask(client, _req(4))
+    _ask(client, _req(4, origin=(6.0, 3.0, 1.5)))
     core.obstacle = True
     deadline = time.monotonic() + 5
     while len(logs) < 2 and time.monotonic() < deadline:
         time.sleep(0.05)
     assert [(lg.reason, lg.status, lg.request_seq) for lg in logs] == [("guidance", "ok", 4), ("obstacle", "ok", None)]
+    assert core.origins[0] == [6.0, 3.0, 1.5]         # the click ray's camera reaches the core
     guided = [t for t in trajs if t.reason is m.TrajectoryReason.GUIDANCE]
     assert len(guided) == 1 and guided[0].replan_seq == 4 and guided[0].trigger_stamp_ns > 0
     assert logs[0].trajectory_seq == guided[0].seq

@@ -7,8 +7,9 @@ import pytest
 from common.edf import TiledEdf
 from common.reference import build_reference
 from common.scenario import load_scenario
+from common.bspline import UniformBSpline
 from services.planner.optimizer import (Algorithm, Fallback, Mode, ReplanConfig, ReplanStatus, _build_problem, _FieldQuery,
-                                        _Objective, _plan_horizon, replan)
+                                        _Objective, _Plan, _plan_horizon, _tail_offsets, replan)
 
 EPS = 0.25
 
@@ -458,6 +459,65 @@ def test_guided_replans_towards_a_moved_gate_go_through_its_opening(moved_gate, 
     t_back = tail.t_end + cfg.tail_hold_s + cfg.tail_fade_s + 3 * ref.dt
     later = np.linspace(t_back, min(t_back + 3.0, ref.t_end), 50)
     np.testing.assert_allclose(tail.trajectory(later), ref(later), atol=1e-9)
+
+
+def _straight_course():
+    """4 m/s along +x at height 1.5 m from x = 0 (t = 0), 0.2 s knots; and a plan with the
+    guidance time at 1 s (x = 4 m) and the horizon's end at 1.4 s."""
+    x = 4.0 * 0.2 * (np.arange(40) - 2.0)
+    traj = UniformBSpline(0.0, 0.2, np.column_stack([x, np.zeros(40), np.full(40, 1.5)]))
+    return traj, _Plan(s=0, a=5, b=10, t_s=0.0, t_hg=1.0, t_e=1.4, span=(0.0, 2.2))
+
+
+@pytest.mark.parametrize("origin_y, expect", [
+    (2.0, lambda t: np.clip(2.0 - t, 0.0, None)),   # the ray comes back to the course at x = 8 m (t = 2 s)
+    (1.2, lambda t: 1.2 - 0.2 * t),                 # towards it, closest at the tail's end (x = 15.6 m)
+    (-1.0, lambda t: np.ones_like(t)),              # it leaves the course: never more than the point's
+])
+def test_the_guided_tail_follows_the_clicks_ray_back_to_the_course(origin_y, expect):
+    """The guidance point 1 m beside the course at x = 4 m (t_hg = 1 s), cast from a camera at
+    x = 0: after t_hg the tail's shift is the ray's offset from the course abreast of it, up to
+    the ray's closest approach (at most t_e + tail_hold_s + tail_fade_s = 3.9 s) and frozen
+    there; a ray that leaves the course keeps the point's offset.  Without the origin it is the
+    point's 1 m throughout, at most tail_max_shift."""
+    traj, plan = _straight_course()
+    g = np.array([4.0, 1.0, 1.5])
+    cfg = ReplanConfig(tail_hold_s=1.0)
+    times = np.array([0.5, 1.0, 1.25, 1.5, 1.75, 2.0, 2.5, 3.0, 3.9, 4.5])
+    off = _tail_offsets(traj, plan, g, np.array([0.0, origin_y, 1.5]), times, cfg)
+    np.testing.assert_allclose(off[:, [0, 2]], 0.0, atol=1e-9)        # across the path, level here
+    want = np.where(times <= 1.0, 1.0, expect(np.minimum(times, 3.9)))
+    np.testing.assert_allclose(off[:, 1], want, atol=0.01)
+    plain = _tail_offsets(traj, plan, g, None, times, cfg)
+    np.testing.assert_allclose(plain[:, 1], 1.0, atol=1e-9)
+    capped = _tail_offsets(traj, plan, g, None, times, ReplanConfig(tail_max_shift=0.5))
+    np.testing.assert_allclose(capped[:, 1], 0.5, atol=1e-9)
+
+
+def test_a_click_on_a_rotated_gate_keeps_the_course_through_its_centre(empty_field):
+    """Gate 7 of the changed soccer field is rotated in place: the prior course still runs
+    through its centre.  Clicks on that centre from the curve before it put the guidance
+    point beside the course; carrying the point's offset past it moved the course's crossing
+    of the gate 0.7-1.3 m off the centre (half the opening less the radius: 0.6 m).  The
+    tail that follows the click's ray (its origin: the camera) keeps it near the centre."""
+    prior, changed = load_scenario("soccer_field"), load_scenario("soccer_field_changed")
+    ref = build_reference(prior, total_time_s=35.0).refine(4)
+    gate = changed.gates[6]
+    t = np.linspace(ref.t0, ref.t_end, 40001)
+    t_cross = float(t[np.argmin(np.linalg.norm(ref(t) - gate.center, axis=1))])
+    results = {}
+    for follow in (False, True):
+        traj = ref
+        t_now = t_cross - 2.0
+        p = traj(t_now)
+        g = p + float(np.linalg.norm(traj(t_now, 1))) * (gate.center - p) / np.linalg.norm(gate.center - p)
+        res = replan(traj, ref, empty_field, t_now, "htp", g, ReplanConfig(tail_follows_ray=follow),
+                     guidance_origin=p)
+        assert res.ok, res.message
+        results[follow] = _gate_crossing(res.trajectory, gate, t_now, t_now + 4.0)
+    half = 0.5 * gate.inner[0] - 0.2
+    assert np.max(np.abs(results[False])) > half, results
+    assert np.max(np.abs(results[True])) < 0.5 * half, results
 
 
 def test_a_shifted_course_that_does_not_clear_is_replanned_unshifted(course, pole_field):
