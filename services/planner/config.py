@@ -32,7 +32,11 @@ class PlannerConfig:
     contact, at 4-6 m/s with the 2.5 m sensing range."""
 
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
-    replan: ReplanConfig = field(default_factory=lambda: ReplanConfig(max_free=14))
+    # max_tilt_rate: the sim's default vehicle's roll / pitch rate limit (VehicleParams.max_body_rate,
+    # 6 rad/s); for_scenario takes a scenario's own.  Without it the replans asked for up to 124 m/s^3
+    # where the vehicle can turn its thrust at 6 rad/s x ~12 m/s^2, and it left the path by 0.3 m at
+    # rotated gates' frames (BENCHMARKS.md, "Tilt rate")
+    replan: ReplanConfig = field(default_factory=lambda: ReplanConfig(max_free=14, max_tilt_rate=6.0))
     knot_refinement: int = 4          # working grid = reference grid / this
     mode: Mode = Mode.HTP             # default mode for automatic (obstacle-triggered) replans
     sensing_range: float = 2.5        # m of upcoming path checked for obstacles (paper VI-A)
@@ -120,8 +124,11 @@ class PlannerConfig:
         return replace(self, request_budget_ms=0.0, replan=replace(self.replan, time_budget_ms=0.0))
 
     def for_scenario(self, scenario) -> "PlannerConfig":
-        """This config with the scenario's vehicle limits (``[vehicle] max_speed / max_accel``)
-        and its world box (floor, ceiling, walls: ``ReplanConfig.world_box``)."""
+        """This config with the scenario's vehicle limits (``[vehicle] max_speed / max_accel``, and
+        ``max_body_rate`` as ``max_tilt_rate`` unless that term is off) and its world box (floor,
+        ceiling, walls: ``ReplanConfig.world_box``)."""
         limits = {k: float(scenario.vehicle[k]) for k in ("max_speed", "max_accel") if k in scenario.vehicle}
+        if self.replan.max_tilt_rate > 0 and "max_body_rate" in scenario.vehicle:
+            limits["max_tilt_rate"] = float(scenario.vehicle["max_body_rate"])
         world = ((0.0, 0.0, 0.0), tuple(float(x) for x in scenario.world_size))
         return replace(self, replan=replace(self.replan, world_box=world, **limits))

@@ -145,6 +145,10 @@ class ReplanConfig:
     max_speed: float = 10.0          # m/s, vehicle limit
     max_accel: float = 10.0          # m/s^2, vehicle limit
     feasibility_fraction: float = 0.9  # L_fea acts beyond this fraction of the limits (paper V-C-4)
+    max_tilt_rate: float = 0.0       # rad/s, the vehicle's roll / pitch rate limit: L_fea also acts where
+    #                                  |jerk| > fraction x rate x |a + g| (the thrust would have to turn
+    #                                  faster, _tilt_excess); 0 = off (the paper's L_fea: speed and
+    #                                  acceleration only)
     algorithm: Algorithm = Algorithm.MMA
     samples_per_segment: int = 10    # collision / feasibility samples per knot interval (eq. 12)
     start_continuity: int = 4        # derivatives of the vehicle's state kept at the replan's start
@@ -255,6 +259,9 @@ class ReplanConfig:
                 and math.isfinite(self.tail_max_shift) and self.tail_max_shift >= 0):
             raise ValueError(f"ReplanConfig: tail_hold_s >= 0 s, tail_fade_s > 0 s and tail_max_shift >= 0 m "
                              f"required, got {self.tail_hold_s!r}, {self.tail_fade_s!r}, {self.tail_max_shift!r}")
+        if not (isinstance(self.max_tilt_rate, (int, float)) and math.isfinite(self.max_tilt_rate)
+                and self.max_tilt_rate >= 0):
+            raise ValueError(f"ReplanConfig.max_tilt_rate must be a number >= 0 rad/s, got {self.max_tilt_rate!r}")
         if not (math.isfinite(self.retry_min_gain) and self.retry_min_gain >= 0):
             raise ValueError(f"ReplanConfig.retry_min_gain must be a number >= 0 m, got {self.retry_min_gain!r}")
         if self.hg_time not in ("closest", "arrival"):
@@ -456,11 +463,27 @@ def _query_py(points, pool, slot_map, slot_lo, slot_default, origin, inv_res, ti
 _query_kernel = _njit(_query_py)
 
 
+_GRAVITY = 9.81   # m/s^2, as the sim's vehicle (services/sim/vehicle.py)
+
+
+def _tilt_excess(acc: np.ndarray, jrk: np.ndarray, rate2: float) -> tuple[np.ndarray, np.ndarray]:
+    """The tilt-rate hinge's argument per sample, m^2/s^4: ``|j|^2 / rate2 - |a + g e_z|^2``
+    for accelerations ``acc`` and jerks ``jrk`` (M, 3) (world, m/s^2 and m/s^3) and the squared
+    rate limit ``rate2`` (rad/s)^2; and the thrust accelerations ``a + g e_z`` (M, 3).
+
+    The thrust direction turns at |j_perp| / |a + g e_z| rad/s (differential flatness): a
+    jerk beyond rate x |a + g e_z| asks the vehicle to tilt faster than it can (|j| bounds
+    j_perp from above, so the hinge is conservative where the jerk runs along the thrust)."""
+    thrust = acc + np.array([0.0, 0.0, _GRAVITY])
+    return np.einsum("ij,ij->i", jrk, jrk) / rate2 - np.einsum("ij,ij->i", thrust, thrust), thrust
+
+
 def _objective_py(x, h, b, c, basis, offset, m, pool, slot_map, slot_lo, slot_default, origin, inv_res, tile,
-                  scale, eps, w_col, v_lim2, a_lim2, w_fea, grad, parts):
+                  scale, eps, w_col, v_lim2, a_lim2, w_fea, rate2, grad, parts):
     """Whole objective at free control points x (F, 3): merged quadratic + collision and
-    feasibility over the m samples; writes the gradient (F, 3) into ``grad`` and the
-    collision and feasibility values into ``parts`` (2,)."""
+    feasibility over the m samples (``rate2`` > 0: with the tilt-rate hinge, see
+    ``_Objective``); writes the gradient (F, 3) into ``grad`` and the collision and
+    feasibility values into ``parts`` (2,)."""
     nf = x.shape[0]
     f = c
     for i in range(nf):
@@ -476,9 +499,11 @@ def _objective_py(x, h, b, c, basis, offset, m, pool, slot_map, slot_lo, slot_de
     pos = np.empty(3)
     vel = np.empty(3)
     acc = np.empty(3)
+    jrk = np.zeros(3)
     gp = np.empty(3)
     gv = np.empty(3)
     ga = np.empty(3)
+    gj = np.zeros(3)
     for k in range(m):
         for e in range(3):
             sp = offset[k, e]
@@ -491,6 +516,11 @@ def _objective_py(x, h, b, c, basis, offset, m, pool, slot_map, slot_lo, slot_de
             pos[e] = sp
             vel[e] = sv
             acc[e] = sa
+            if rate2 > 0.0:
+                sj = offset[3 * m + k, e]
+                for j in range(nf):
+                    sj += basis[3 * m + k, j] * x[j, e]
+                jrk[e] = sj
         v2 = vel[0] * vel[0] + vel[1] * vel[1] + vel[2] * vel[2]
         a2 = acc[0] * acc[0] + acc[1] * acc[1] + acc[2] * acc[2]
         active = False
@@ -526,6 +556,22 @@ def _objective_py(x, h, b, c, basis, offset, m, pool, slot_map, slot_lo, slot_de
             fea += w_fea * ea * ea * ea
             for e in range(3):
                 ga[e] = 6.0 * w_fea * ea * ea * acc[e]
+        tilt = False
+        if rate2 > 0.0:
+            fz = acc[2] + _GRAVITY
+            er = (jrk[0] * jrk[0] + jrk[1] * jrk[1] + jrk[2] * jrk[2]) / rate2 \
+                - (acc[0] * acc[0] + acc[1] * acc[1] + fz * fz)
+            if er > 0.0:
+                active = True
+                tilt = True
+                f += w_fea * er * er * er
+                fea += w_fea * er * er * er
+                kr = 6.0 * w_fea * er * er
+                for e in range(3):
+                    gj[e] = kr * jrk[e] / rate2
+                ga[0] -= kr * acc[0]
+                ga[1] -= kr * acc[1]
+                ga[2] -= kr * fz
         if active:
             for j in range(nf):
                 bp = basis[k, j]
@@ -534,6 +580,10 @@ def _objective_py(x, h, b, c, basis, offset, m, pool, slot_map, slot_lo, slot_de
                 if bp != 0.0 or bv != 0.0 or ba != 0.0:
                     for e in range(3):
                         grad[j, e] += bp * gp[e] + bv * gv[e] + ba * ga[e]
+                if tilt:
+                    bj = basis[3 * m + k, j]
+                    for e in range(3):
+                        grad[j, e] += bj * gj[e]
     parts[0] = col
     parts[1] = fea
     return f
@@ -724,13 +774,13 @@ def _window_matrices(n_w: int, n_free: int, first_free: int, samples: int, degre
 
     The window's control points are ``C = E @ X + F`` for the free points X (F, 3):
     ``E`` (n_w, F) here, ``F`` per problem (:func:`_build_problem`).  Returned: the sample
-    rows (3M, n_w) of position, velocity and acceleration at ``samples`` midpoints per
-    segment, ``E``, the samples' basis ``rows @ E`` (3M, F), the smoothness form ``A``
+    rows (4M, n_w) of position, velocity, acceleration and jerk at ``samples`` midpoints per
+    segment, ``E``, the samples' basis ``rows @ E`` (4M, F), the smoothness form ``A``
     (n_w, n_w) with ``E^T A E`` and ``A E``, and the number of samples M."""
     n_seg = n_w - degree
     u = (np.arange(samples) + 0.5) / samples
     t_local = (np.arange(n_seg)[:, None] + u).ravel() * dt
-    rows = np.vstack([collocation_matrix(t_local, 0.0, dt, n_w, degree, nu) for nu in (0, 1, 2)])
+    rows = np.vstack([collocation_matrix(t_local, 0.0, dt, n_w, degree, nu) for nu in (0, 1, 2, 3)])
     e = np.zeros((n_w, n_free))
     e[first_free + np.arange(n_free), np.arange(n_free)] = 1.0
     n_dep = min(first_free, degree)
@@ -1020,6 +1070,7 @@ class _Objective:
         self.eps = config.epsilon + config.epsilon_margin + field.bias
         self.v_lim2 = (config.feasibility_fraction * config.max_speed) ** 2
         self.a_lim2 = (config.feasibility_fraction * config.max_accel) ** 2
+        self.rate2 = (config.feasibility_fraction * config.max_tilt_rate) ** 2
         self.evaluations = 0
         self.iterations = 0
         self.queries = 0
@@ -1034,7 +1085,7 @@ class _Objective:
         self.m = m
         self.w_col = weights.col * problem.dt_sample
         self.w_fea = weights.fea * problem.dt_sample
-        self.g_s = np.zeros((3 * m, 3))
+        self.g_s = np.zeros((4 * m, 3))
         self.compiled = field.compiled
         if self.compiled:
             self.h = np.ascontiguousarray(self.h)
@@ -1043,7 +1094,7 @@ class _Objective:
             self.offset = np.ascontiguousarray(self.offset)
             self.grad_buf = np.zeros((problem.x0.shape[0], 3))
             self.parts = np.zeros(2)
-            self.kernel_tail = field.arrays + (self.eps, self.w_col, self.v_lim2, self.a_lim2, self.w_fea,
+            self.kernel_tail = field.arrays + (self.eps, self.w_col, self.v_lim2, self.a_lim2, self.w_fea, self.rate2,
                                                self.grad_buf, self.parts)
         else:
             pos0 = (problem.basis[:m] @ problem.x0 + problem.offset[:m])
@@ -1074,7 +1125,7 @@ class _Objective:
         g = 2.0 * (hx + self.b)
         s = self.basis @ xm + self.offset
         m = self.m
-        pos, vel, acc = s[:m], s[m:2 * m], s[2 * m:]
+        pos, vel, acc, jrk = s[:m], s[m:2 * m], s[2 * m:3 * m], s[3 * m:]
         g_s = None
         # collision (eq. 12-13) on the samples that may be near an obstacle
         delta = pos - self.q_pos
@@ -1110,7 +1161,18 @@ class _Objective:
             ea = np.maximum(ea, 0.0)
             f += self.w_fea * float(np.sum(ev ** 3) + np.sum(ea ** 3))
             g_s[m:2 * m] += (6.0 * self.w_fea * ev * ev)[:, None] * vel
-            g_s[2 * m:] += (6.0 * self.w_fea * ea * ea)[:, None] * acc
+            g_s[2 * m:3 * m] += (6.0 * self.w_fea * ea * ea)[:, None] * acc
+        if self.rate2 > 0.0:
+            er, thrust = _tilt_excess(acc, jrk, self.rate2)
+            if er.max() > 0.0:
+                if g_s is None:
+                    g_s = self.g_s
+                    g_s.fill(0.0)
+                er = np.maximum(er, 0.0)
+                kr = (6.0 * self.w_fea * er * er)[:, None]
+                f += self.w_fea * float(np.sum(er ** 3))
+                g_s[2 * m:3 * m] -= kr * thrust
+                g_s[3 * m:] += kr * jrk / self.rate2
         if g_s is not None:
             g += self.basis_t @ g_s
         self.evaluations += 1
@@ -1133,10 +1195,12 @@ class _Objective:
         else:
             s = p.basis @ xm + p.offset
             m = p.n_samples
-            pos, vel, acc = s[:m], s[m:2 * m], s[2 * m:]
+            pos, vel, acc, jrk = s[:m], s[m:2 * m], s[2 * m:3 * m], s[3 * m:]
             f_col = collision_samples(pos, vel, self.edf, self.eps, w.col, p.dt_sample, query=self.field(pos))[0]
             f_fea = feasibility_samples(vel, acc, math.sqrt(self.v_lim2), math.sqrt(self.a_lim2), w.fea,
                                         p.dt_sample)[0]
+            if self.rate2 > 0.0:
+                f_fea += self.w_fea * float(np.sum(np.maximum(_tilt_excess(acc, jrk, self.rate2)[0], 0.0) ** 3))
         f_smooth = float(np.sum(xm * (p.quad_a @ xm)) + 2.0 * np.sum(xm * p.quad_b) + p.quad_c)
         e = p.ref_rows @ xm + p.ref_off - p.ref_target
         f_ref = float(w.ref_p * (e[0] @ e[0]) + w.ref_v * (e[1] @ e[1]))

@@ -186,11 +186,14 @@ def test_every_algorithm_avoids_the_pole(course, algorithm):
 
 
 @pytest.mark.parametrize("mode", [Mode.HTP, Mode.NON_HG])
-@pytest.mark.parametrize("start_continuity", [4, 2])
-def test_fused_objective_gradient_matches_finite_differences(course, mode, start_continuity):
+@pytest.mark.parametrize("start_continuity, tilt_rate", [(4, 0.0), (2, 0.0), (4, 0.5)])
+def test_fused_objective_gradient_matches_finite_differences(course, mode, start_continuity, tilt_rate):
+    """Both paths (compiled kernel, numpy) against central differences and each other; with a
+    tilt-rate limit low enough (0.5 rad/s) that its hinge acts on the perturbed samples."""
     sc, ref, edf, pole, t_pole = course
-    cfg = ReplanConfig(start_continuity=start_continuity)
+    cfg = ReplanConfig(start_continuity=start_continuity, max_tilt_rate=tilt_rate)
     guidance = guidance_beside(ref, pole, t_pole)
+    values = []
     for compiled in (True, False):
         field = _FieldQuery(edf, compiled)
         assert field.compiled is compiled
@@ -201,10 +204,28 @@ def test_fused_objective_gradient_matches_finite_differences(course, mode, start
         x = problem.x0.ravel() + rng.normal(scale=0.2, size=problem.x0.size)
         g = np.zeros_like(x)
         f0 = obj(x, g)
+        values.append((f0, obj.terms(x)["fea"]))
         assert f0 == pytest.approx(obj.terms(x)["total"], rel=1e-9)
         h = 1e-6
         fd = np.array([(obj(x + h * e, np.empty(0)) - obj(x - h * e, np.empty(0))) / (2 * h) for e in np.eye(x.size)])
         np.testing.assert_allclose(g, fd, rtol=2e-4, atol=2e-4 * max(1.0, np.abs(fd).max()))
+    assert values[0] == pytest.approx(values[1], rel=1e-9)
+    if tilt_rate:
+        plain = ReplanConfig(start_continuity=start_continuity)
+        obj = _Objective(_build_problem(ref, ref, plan, mode, guidance, plain, plain.weights), field, plain, plain.weights)
+        assert values[1][1] > obj.terms(x)["fea"]          # the hinge is acting
+
+
+def test_tilt_excess_is_the_jerk_beyond_what_the_thrust_can_turn_at_the_rate():
+    from services.planner.optimizer import _tilt_excess
+
+    acc = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.19]])       # hover; a turn, |a + g| = sqrt(9 + 100)
+    jrk = np.array([[0.0, 30.0, 0.0], [0.0, 0.0, 0.0]])
+    er, thrust = _tilt_excess(acc, jrk, 4.0)                   # 2 rad/s
+    np.testing.assert_allclose(thrust, [[0, 0, 9.81], [3.0, 0, 10.0]])
+    np.testing.assert_allclose(er, [900 / 4 - 9.81 ** 2, -109.0])
+    with pytest.raises(ValueError, match="max_tilt_rate"):
+        ReplanConfig(max_tilt_rate=-1.0)
 
 
 def test_compiled_field_query_matches_tiled_edf(course):
