@@ -32,11 +32,11 @@ class PlannerConfig:
     contact, at 4-6 m/s with the 2.5 m sensing range."""
 
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
-    # max_tilt_rate: the sim's default vehicle's roll / pitch rate limit (VehicleParams.max_body_rate,
-    # 6 rad/s); for_scenario takes a scenario's own.  Without it the replans asked for up to 124 m/s^3
-    # where the vehicle can turn its thrust at 6 rad/s x ~12 m/s^2, and it left the path by 0.3 m at
-    # rotated gates' frames (BENCHMARKS.md, "Tilt rate")
-    replan: ReplanConfig = field(default_factory=lambda: ReplanConfig(max_free=14, max_tilt_rate=6.0))
+    # replan.max_tilt_rate stays off (the paper's L_fea): with the vehicle's 6 rad/s it took the rotated
+    # gates' touches at 4.3 m/s from 7 to 0 in 30 lockstep runs, but made the optimizer ~1.5x slower
+    # and the process flights were no cleaner (BENCHMARKS.md, "Tilt rate"); --planner-set
+    # replan.max_tilt_rate=6 flies it (for_scenario then takes a scenario's max_body_rate)
+    replan: ReplanConfig = field(default_factory=lambda: ReplanConfig(max_free=14))
     knot_refinement: int = 4          # working grid = reference grid / this
     mode: Mode = Mode.HTP             # default mode for automatic (obstacle-triggered) replans
     sensing_range: float = 2.5        # m of upcoming path checked for obstacles (paper VI-A)

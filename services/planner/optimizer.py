@@ -28,7 +28,9 @@ may take effect from time ``t_now`` (the caller adds the expected optimization l
   Given the camera the click's ray came from (``guidance_origin``), the shift past the
   point follows the ray back towards the course where the ray returns to it: a click on a
   gate the course already runs through does not move the course off it (``_tail_offsets``);
-* minimises ``L_hg + L_col + L_ref + L_smooth + L_fea`` (common.costs) over the free
+* minimises ``L_hg + L_col + L_ref + L_smooth + L_fea`` (common.costs; with
+  ``max_tilt_rate`` L_fea also bounds the jerk by what the vehicle's tilt rate can follow,
+  ``_tilt_excess``) over the free
   points, each bounded to a box of half-width ``box`` m around its initial value (the
   *feasible domain* of paper VI-E);  ``L_hg`` acts at ``t_hg``, ``L_ref`` at the horizon's
   end ``t_e`` (the Greville time of control point ``b``);

@@ -35,17 +35,16 @@ def test_starts_on_the_reference_through_the_prior_gates(scenario):
     assert core.config.replan.max_speed == scenario.vehicle["max_speed"]
 
 
-def test_the_tilt_rate_limit_is_the_scenarios_vehicles_unless_it_is_off(scenario):
+def test_the_tilt_rate_limit_is_the_scenarios_vehicles_when_it_is_on(scenario):
     from dataclasses import replace
 
     from services.planner.optimizer import ReplanConfig
-    from services.sim.vehicle import VehicleParams
 
-    assert PlannerCore(scenario).config.replan.max_tilt_rate == VehicleParams().max_body_rate
     agile = replace(scenario, vehicle={**scenario.vehicle, "max_body_rate": 9.0})
-    assert PlannerCore(agile).config.replan.max_tilt_rate == 9.0
-    off = PlannerConfig(replan=ReplanConfig(max_free=14, max_tilt_rate=0.0))
-    assert PlannerCore(agile, off).config.replan.max_tilt_rate == 0.0
+    assert PlannerCore(agile).config.replan.max_tilt_rate == 0.0          # off by default (the paper's L_fea)
+    on = PlannerConfig(replan=ReplanConfig(max_free=14, max_tilt_rate=6.0))
+    assert PlannerCore(scenario, on).config.replan.max_tilt_rate == 6.0
+    assert PlannerCore(agile, on).config.replan.max_tilt_rate == 9.0
 
 
 def test_status_no_state_then_no_map(scenario, pole_edf):
