@@ -16,9 +16,11 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
-    "quat_normalize", "quat_conj", "quat_mul", "quat_rotate", "quat_to_rot", "rot_to_quat",
+    "GRAVITY", "quat_normalize", "quat_conj", "quat_mul", "quat_rotate", "quat_to_rot", "rot_to_quat",
     "yaw_to_quat", "quat_to_yaw", "quat_from_rotvec", "quat_to_rotvec", "Pose",
 ]
+
+GRAVITY = 9.81  # m/s^2, along -z of the world frame (the sim's vehicle, the planner's tilt bound)
 
 
 def _as_quat(q) -> np.ndarray:

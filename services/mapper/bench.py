@@ -56,9 +56,9 @@ class _Frame:
 def flat_attitude(acc: np.ndarray, yaw: float, pitch: float = 0.0) -> np.ndarray:
     """Quadrotor attitude (w, x, y, z) flying acceleration ``acc`` (3,) m/s^2 with heading
     ``yaw``: thrust axis along acc + g (differential flatness), then ``pitch`` rad nose-down."""
-    from common.geometry import quat_from_rotvec, quat_mul, rot_to_quat
+    from common.geometry import GRAVITY, quat_from_rotvec, quat_mul, rot_to_quat
 
-    z_b = acc + np.array([0.0, 0.0, 9.81])
+    z_b = acc + np.array([0.0, 0.0, GRAVITY])
     z_b /= np.linalg.norm(z_b)
     y_b = np.cross(z_b, [math.cos(yaw), math.sin(yaw), 0.0])
     y_b /= np.linalg.norm(y_b)

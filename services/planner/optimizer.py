@@ -82,6 +82,7 @@ import nlopt
 import numpy as np
 
 from common.bspline import UniformBSpline, collocation_matrix, segment_weights, smoothness_matrix
+from common.geometry import GRAVITY
 from common.costs import (CostWeights, collision_samples, feasibility_samples, split_quadratic)
 
 try:  # compiled kernels: optional, the numpy path gives the same numbers (tested)
@@ -465,9 +466,6 @@ def _query_py(points, pool, slot_map, slot_lo, slot_default, origin, inv_res, ti
 _query_kernel = _njit(_query_py)
 
 
-_GRAVITY = 9.81   # m/s^2, as the sim's vehicle (services/sim/vehicle.py)
-
-
 def _tilt_excess(acc: np.ndarray, jrk: np.ndarray, rate2: float) -> tuple[np.ndarray, np.ndarray]:
     """The tilt-rate hinge's argument per sample, m^2/s^4: ``|j|^2 / rate2 - |a + g e_z|^2``
     for accelerations ``acc`` and jerks ``jrk`` (M, 3) (world, m/s^2 and m/s^3) and the squared
@@ -476,7 +474,7 @@ def _tilt_excess(acc: np.ndarray, jrk: np.ndarray, rate2: float) -> tuple[np.nda
     The thrust direction turns at |j_perp| / |a + g e_z| rad/s (differential flatness): a
     jerk beyond rate x |a + g e_z| asks the vehicle to tilt faster than it can (|j| bounds
     j_perp from above, so the hinge is conservative where the jerk runs along the thrust)."""
-    thrust = acc + np.array([0.0, 0.0, _GRAVITY])
+    thrust = acc + np.array([0.0, 0.0, GRAVITY])
     return np.einsum("ij,ij->i", jrk, jrk) / rate2 - np.einsum("ij,ij->i", thrust, thrust), thrust
 
 
@@ -560,7 +558,7 @@ def _objective_py(x, h, b, c, basis, offset, m, pool, slot_map, slot_lo, slot_de
                 ga[e] = 6.0 * w_fea * ea * ea * acc[e]
         tilt = False
         if rate2 > 0.0:
-            fz = acc[2] + _GRAVITY
+            fz = acc[2] + GRAVITY
             er = (jrk[0] * jrk[0] + jrk[1] * jrk[1] + jrk[2] * jrk[2]) / rate2 \
                 - (acc[0] * acc[0] + acc[1] * acc[1] + fz * fz)
             if er > 0.0:

@@ -18,11 +18,9 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-from common.geometry import Pose, yaw_to_quat
+from common.geometry import GRAVITY, Pose, yaw_to_quat
 
 __all__ = ["GRAVITY", "VehicleParams", "VehicleState", "VehicleCommand", "Quadrotor"]
-
-GRAVITY = 9.81  # m/s^2
 
 
 @dataclass(frozen=True)
