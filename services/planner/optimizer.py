@@ -1079,13 +1079,14 @@ class _Objective:
         self.interrupted = False     # set when _solve's interrupt stopped the attempt
         self.h, self.b, self.c = _quadratic(problem, weights)
         m = problem.n_samples
-        self.basis = problem.basis
-        self.basis_t = np.ascontiguousarray(problem.basis.T)
-        self.offset = problem.offset
+        rows = (4 if self.rate2 > 0 else 3) * m   # the jerk samples only where the tilt-rate hinge reads them
+        self.basis = problem.basis[:rows]
+        self.basis_t = np.ascontiguousarray(self.basis.T)
+        self.offset = problem.offset[:rows]
         self.m = m
         self.w_col = weights.col * problem.dt_sample
         self.w_fea = weights.fea * problem.dt_sample
-        self.g_s = np.zeros((4 * m, 3))
+        self.g_s = np.zeros((rows, 3))
         self.compiled = field.compiled
         if self.compiled:
             self.h = np.ascontiguousarray(self.h)
