@@ -188,6 +188,13 @@ class ReplanConfig:
     #                                  guidance time follows the ray instead of keeping the point's
     #                                  offset (_tail_offsets): a click on a gate the course already
     #                                  passes through no longer moves the course off its centre
+    ray_weight: float = 0.0          # x w_hg per sample: with the click's ray origin (guidance_origin),
+    #                                  the approach to the guidance point is pulled onto the ray too
+    #                                  (_ray_targets): ray_samples points between t_s and t_hg, from
+    #                                  ray_from of the way on, each towards the ray's point at that
+    #                                  share of the way; 0 = off (the paper's L_hg: the point alone)
+    ray_samples: int = 4             # approach samples on the ray
+    ray_from: float = 0.5            # share of the way t_s -> t_hg where they start
     tail_hold_s: float = 0.25        # s after the horizon's end the shift stays whole (the gate a
     #                                  click aims at lies up to ~t_pred beyond the point: near t_e)
     tail_fade_s: float = 1.5         # s over which it then fades out (smoothstep) to the old course
@@ -265,6 +272,10 @@ class ReplanConfig:
         if not (isinstance(self.max_tilt_rate, (int, float)) and math.isfinite(self.max_tilt_rate)
                 and self.max_tilt_rate >= 0):
             raise ValueError(f"ReplanConfig.max_tilt_rate must be a number >= 0 rad/s, got {self.max_tilt_rate!r}")
+        if not (isinstance(self.ray_weight, (int, float)) and math.isfinite(self.ray_weight) and self.ray_weight >= 0
+                and isinstance(self.ray_samples, int) and self.ray_samples >= 1 and 0 <= self.ray_from < 1):
+            raise ValueError(f"ReplanConfig: ray_weight >= 0, ray_samples >= 1 and 0 <= ray_from < 1 required, got "
+                             f"{self.ray_weight!r}, {self.ray_samples!r}, {self.ray_from!r}")
         if not (math.isfinite(self.retry_min_gain) and self.retry_min_gain >= 0):
             raise ValueError(f"ReplanConfig.retry_min_gain must be a number >= 0 m, got {self.retry_min_gain!r}")
         if self.hg_time not in ("closest", "arrival"):
@@ -643,6 +654,10 @@ class _Problem:
     hg_row: np.ndarray | None  # (F,) position row at t_hg
     hg_off: np.ndarray | None  # (3,)
     p_hg: np.ndarray | None
+    ray_rows: np.ndarray | None  # (R, F) position rows of the approach samples on the click's ray
+    ray_off: np.ndarray | None   # (R, 3)
+    ray_target: np.ndarray | None  # (R, 3): the ray's points they are pulled to
+    ray_w: np.ndarray | None     # (R,) their weights, in units of w_hg
     ref_rows: np.ndarray      # (2, F): position and velocity rows at t_e
     ref_off: np.ndarray       # (2, 3)
     ref_target: np.ndarray    # (2, 3): reference position and velocity at t_e
@@ -974,13 +989,43 @@ def _guided_tail(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray,
     return traj.replace_ctrl(plan.a, shifted), offset
 
 
+def _ray_targets(start: np.ndarray, guidance: np.ndarray, origin: np.ndarray, n: int,
+                 share_from: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where the approach to a guidance point should be on the click's ray.
+
+    ``start`` (3,) m: the trajectory at the replan's start t_s; ``guidance`` (3,) m: the
+    point, on the ray from ``origin`` (3,) m (the camera the click was made from).  Returns
+    the shares u (n,) of the way t_s -> t_hg, evenly from ``share_from`` (< 1, t_hg itself
+    excluded: L_hg holds it), and the ray's points (n, 3) m at those shares of the way from
+    the start's foot on the ray to the guidance point -- empty when the start is already level
+    with or past the point.
+
+    Why: L_hg pulls one point; the curve from the vehicle's state to it bows towards the
+    old course in between, and a gate the click aimed through lies on the ray *before* the
+    point when it is nearer than speed x t_pred: a rotated gate 7 was crossed 0.8 m off its
+    centre (and its frame hit) by a replan whose ray crossed 0.05 m off it."""
+    ray = guidance - origin
+    length = float(np.linalg.norm(ray))
+    if length < 1e-6:
+        return np.empty(0), np.empty((0, 3))
+    d = ray / length
+    s0 = float((start - origin) @ d)
+    if s0 >= length - 1e-6:
+        return np.empty(0), np.empty((0, 3))
+    u = share_from + (1.0 - share_from) * np.arange(n) / n
+    return u, origin + (s0 + u * (length - s0))[:, None] * d
+
+
 def _build_problem(traj: UniformBSpline, reference: UniformBSpline, plan: _Plan, mode: Mode,
                    guidance: np.ndarray | None, config: ReplanConfig, weights: CostWeights,
-                   ref_shift: np.ndarray | None = None, given: UniformBSpline | None = None) -> _Problem:
+                   ref_shift: np.ndarray | None = None, given: UniformBSpline | None = None,
+                   origin: np.ndarray | None = None) -> _Problem:
     """Precompute the constant parts of the objective for ``plan``; ``ref_shift`` (3,) m
     moves the L_ref position target at ``t_e`` (the guided tail's offset, _guided_tail).
     ``given``: the trajectory whose state at ``t_s`` the new one keeps (default ``traj``;
-    ``traj`` may be its guided-tail shift, which moves points the start state depends on)."""
+    ``traj`` may be its guided-tail shift, which moves points the start state depends on).
+    ``origin`` (3,) m: the click's ray origin; with ``config.ray_weight`` > 0 the approach to
+    the guidance point is pulled onto that ray (``_ray_targets``)."""
     k = traj.degree
     given = traj if given is None else given
     seg_b = min(plan.b, traj.n_segments - 1)
@@ -1014,6 +1059,15 @@ def _build_problem(traj: UniformBSpline, reference: UniformBSpline, plan: _Plan,
         p_hg = guidance
     else:
         hg_row = hg_off = p_hg = None
+    ray_rows = ray_off = ray_target = ray_w = None
+    if hg_row is not None and origin is not None and config.ray_weight > 0 and plan.t_hg > plan.t_s:
+        u, ray_target = _ray_targets(given(plan.t_s), guidance, origin, config.ray_samples, config.ray_from)
+        if len(u):
+            pairs = [row(plan.t_s + ui * (plan.t_hg - plan.t_s), 0) for ui in u]
+            ray_rows, ray_off = np.array([r for r, _ in pairs]), np.array([o for _, o in pairs])
+            ray_w = np.full(len(u), config.ray_weight)
+        else:
+            ray_target = None
     rp, op = row(plan.t_e, 0)
     rv, ov = row(plan.t_e, 1)
     ref_target = np.stack([reference(plan.t_e), reference(plan.t_e, 1)])
@@ -1021,7 +1075,8 @@ def _build_problem(traj: UniformBSpline, reference: UniformBSpline, plan: _Plan,
         ref_target[0] += ref_shift
     return _Problem(x0=x0, basis=basis, offset=offset, n_samples=m,
                     dt_sample=traj.dt / config.samples_per_segment, quad_a=quad_a, quad_b=quad_b, quad_c=quad_c,
-                    hg_row=hg_row, hg_off=hg_off, p_hg=p_hg, ref_rows=np.stack([rp, rv]),
+                    hg_row=hg_row, hg_off=hg_off, p_hg=p_hg, ray_rows=ray_rows, ray_off=ray_off,
+                    ray_target=ray_target, ray_w=ray_w, ref_rows=np.stack([rp, rv]),
                     ref_off=np.stack([op, ov]), ref_target=ref_target, window_map=e, window_off=f, window_first=w0)
 
 
@@ -1040,6 +1095,11 @@ def _quadratic(problem: _Problem, weights: CostWeights) -> tuple[np.ndarray, np.
         offs.append(problem.hg_off)
         targets.append(problem.p_hg)
         wts.append(weights.hg)
+    if problem.ray_rows is not None:
+        rows.extend(problem.ray_rows)
+        offs.extend(problem.ray_off)
+        targets.extend(problem.ray_target)
+        wts.extend(weights.hg * problem.ray_w)
     r = np.array(rows)                        # (E, F)
     e0 = np.array(offs) - np.array(targets)   # (E, 3)
     wv = np.array(wts)[:, None]
@@ -1209,6 +1269,9 @@ class _Objective:
         if p.hg_row is not None:
             r = p.hg_row @ xm + p.hg_off - p.p_hg
             f_hg = float(w.hg * (r @ r))
+        if p.ray_rows is not None:     # the approach on the click's ray: part of the guidance term
+            r = p.ray_rows @ xm + p.ray_off - p.ray_target
+            f_hg += float(w.hg * np.sum(p.ray_w * np.sum(r * r, axis=1)))
         costs = {"hg": f_hg, "col": f_col, "ref": f_ref, "smooth": f_smooth, "fea": f_fea}
         costs["total"] = f_hg + f_col + f_ref + f_smooth + f_fea
         return costs
@@ -1410,7 +1473,8 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
         # both modes: the same problem
         traj, ref_shift = _guided_tail(traj, plan, guidance, config, edf.bias,
                                        guidance_origin if config.tail_follows_ray else None)
-    problem = _build_problem(traj, reference, plan, mode, guidance, config, weights, ref_shift, given)
+    problem = _build_problem(traj, reference, plan, mode, guidance, config, weights, ref_shift, given,
+                             guidance_origin)
     hint = guidance if (mode is Mode.HTP and guidance is not None) else None
     best = None   # (clearance, trajectory, costs) of the clearest failed attempt
     threshold = config.epsilon + config.check_margin + edf.bias   # m, the hard check
@@ -1446,7 +1510,8 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
             # the shifted course does not clear (an obstacle the scan ahead did not reach, a
             # gate's frame): the next attempts replan the course as it was, weights unchanged
             traj = given
-            problem = _build_problem(traj, reference, plan, mode, guidance, config, weights)
+            problem = _build_problem(traj, reference, plan, mode, guidance, config, weights,
+                                     origin=guidance_origin)
             continue
         # only the collision weight changes between attempts: the problem's matrices stay
         weights = CostWeights(**{**weights.__dict__, "col": weights.col * config.retry_col_factor})

@@ -9,7 +9,7 @@ from common.reference import build_reference
 from common.scenario import load_scenario
 from common.bspline import UniformBSpline
 from services.planner.optimizer import (Algorithm, Fallback, Mode, ReplanConfig, ReplanStatus, _build_problem, _FieldQuery,
-                                        _Objective, _Plan, _plan_horizon, _tail_offsets, replan)
+                                        _Objective, _Plan, _plan_horizon, _ray_targets, _tail_offsets, replan)
 
 EPS = 0.25
 
@@ -186,19 +186,23 @@ def test_every_algorithm_avoids_the_pole(course, algorithm):
 
 
 @pytest.mark.parametrize("mode", [Mode.HTP, Mode.NON_HG])
-@pytest.mark.parametrize("start_continuity, tilt_rate", [(4, 0.0), (2, 0.0), (4, 0.5)])
-def test_fused_objective_gradient_matches_finite_differences(course, mode, start_continuity, tilt_rate):
+@pytest.mark.parametrize("start_continuity, tilt_rate, ray", [(4, 0.0, False), (2, 0.0, False), (4, 0.5, False),
+                                                              (4, 0.0, True)])
+def test_fused_objective_gradient_matches_finite_differences(course, mode, start_continuity, tilt_rate, ray):
     """Both paths (compiled kernel, numpy) against central differences and each other; with a
-    tilt-rate limit low enough (0.5 rad/s) that its hinge acts on the perturbed samples."""
+    tilt-rate limit low enough (0.5 rad/s) that its hinge acts on the perturbed samples; with
+    the approach on the click's ray (HTP only)."""
     sc, ref, edf, pole, t_pole = course
-    cfg = ReplanConfig(start_continuity=start_continuity, max_tilt_rate=tilt_rate)
+    cfg = ReplanConfig(start_continuity=start_continuity, max_tilt_rate=tilt_rate, ray_weight=0.3 if ray else 0.0)
     guidance = guidance_beside(ref, pole, t_pole)
+    origin = ref(t_pole - 2.5) if ray else None
     values = []
     for compiled in (True, False):
         field = _FieldQuery(edf, compiled)
         assert field.compiled is compiled
         plan = _plan_horizon(ref, field, t_pole - 2.0, guidance, cfg)
-        problem = _build_problem(ref, ref, plan, mode, guidance, cfg, cfg.weights)
+        problem = _build_problem(ref, ref, plan, mode, guidance, cfg, cfg.weights, origin=origin)
+        assert (problem.ray_rows is not None) == (ray and mode is Mode.HTP)
         obj = _Objective(problem, field, cfg, cfg.weights)
         rng = np.random.default_rng(1)
         x = problem.x0.ravel() + rng.normal(scale=0.2, size=problem.x0.size)
@@ -294,6 +298,10 @@ def test_config_validation():
     for bad in (5, -1, True, 2.5):
         with pytest.raises(ValueError, match="start_continuity"):
             ReplanConfig(start_continuity=bad)
+    for bad in ({"ray_weight": -0.1}, {"ray_weight": math.inf}, {"ray_samples": 0}, {"ray_samples": 2.0},
+                {"ray_from": 1.0}, {"ray_from": -0.1}):
+        with pytest.raises(ValueError, match="ray_"):
+            ReplanConfig(**bad)
 
 
 # --------------------------------------------------------------- infeasible: fallback
@@ -539,6 +547,50 @@ def test_a_click_on_a_rotated_gate_keeps_the_course_through_its_centre(empty_fie
     half = 0.5 * gate.inner[0] - 0.2
     assert np.max(np.abs(results[False])) > half, results
     assert np.max(np.abs(results[True])) < 0.5 * half, results
+
+
+def test_ray_targets_lie_on_the_ray_at_their_share_of_the_way_from_the_start():
+    origin, g = np.array([0.0, 0.0, 1.0]), np.array([8.0, 6.0, 1.0])       # a 10 m ray
+    start = np.array([3.2, 2.4, 1.0]) + np.array([-0.6, 0.8, 0.0])        # 4 m along it, 1 m beside
+    u, pts = _ray_targets(start, g, origin, 4, 0.5)
+    np.testing.assert_allclose(u, [0.5, 0.625, 0.75, 0.875])
+    along = (pts - origin) @ np.array([0.8, 0.6, 0.0])
+    np.testing.assert_allclose(along, 4.0 + u * 6.0)
+    np.testing.assert_allclose(pts, origin + along[:, None] * np.array([0.8, 0.6, 0.0]), atol=1e-12)
+    for past in (g, g + np.array([0.8, 0.6, 0.0])):      # level with the point, or beyond it
+        u, pts = _ray_targets(past, g, origin, 4, 0.5)
+        assert u.shape == (0,) and pts.shape == (0, 3)
+    assert _ray_targets(start, origin, origin, 4, 0.5)[0].shape == (0,)   # no ray
+
+
+def test_the_ray_approach_crosses_a_gate_before_the_guidance_point_on_the_ray(empty_field):
+    """The vehicle flies +x at 4 m/s; a gate 1 m to its left 4 m ahead is clicked from right
+    here, and the point (cut further out on the ray) lies 3 m beyond the gate.  L_hg
+    alone bends the course late: it crosses x = 3 m well short of the ray, towards the old
+    course.  The ray approach puts the crossing on the ray; the guidance point itself is
+    reached as before, and without the origin nothing changes."""
+    traj, _ = _straight_course()
+    t_now = 0.05
+    origin = traj(t_now)
+    gate = origin + np.array([4.0, 1.0, 0.0])
+    g = gate + 3.0 * (gate - origin) / np.linalg.norm(gate - origin)
+
+    def crossing(res):
+        t = np.linspace(t_now, t_now + 2.0, 20001)
+        p = res.trajectory(t)
+        return p[np.argmin(np.abs(p[:, 0] - gate[0]))]
+
+    plain = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(), guidance_origin=origin)
+    ray = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(ray_weight=0.3), guidance_origin=origin)
+    no_origin = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(ray_weight=0.3))
+    assert plain.ok and ray.ok and no_origin.ok
+    miss_plain, miss_ray = (abs(crossing(r)[1] - gate[1]) for r in (plain, ray))
+    assert miss_plain > 0.25, miss_plain
+    assert miss_ray < min(0.15, 0.4 * miss_plain), (miss_ray, miss_plain)
+    for res in (plain, ray):
+        assert np.linalg.norm(res.trajectory(res.t_guidance) - g) < 0.3
+    np.testing.assert_allclose(no_origin.trajectory.ctrl, plain.trajectory.ctrl)
+    assert ray.costs["hg"] > 0.0
 
 
 def test_a_shifted_course_that_does_not_clear_is_replanned_unshifted(course, pole_field):
