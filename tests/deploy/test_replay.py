@@ -33,6 +33,11 @@ def test_sessions_hold_what_replay_needs(path):
                 for r in read_session(path)}
     assert {"operator/click", "operator/request", "operator/reply", "sim/state", "map/edf",
             "planner/trajectory", "sim/event"} <= suffixes
+    # every guided request carries its click's ray origin, so an offline re-run flies the
+    # ray-following tail as the live planner did
+    guided = [r.decode() for r in read_session(path, ("operator/request",))]
+    guided = [q for q in guided if q.guidance is not None]
+    assert guided and all(q.guidance_origin is not None for q in guided)
 
 
 def test_offline_rerun_is_deterministic_and_reproduces_the_recording():
