@@ -83,6 +83,11 @@ log = logging.getLogger("htp.planner")
 # test's nominal stop late; 0.3 does neither.
 BRAKE_FREE_PHASE = 0.3
 
+# m: from inside the hard check's margin, the obstacle check fires only when the trajectory
+# ahead comes this much closer than the vehicle is (a replan cannot clear a start it is given;
+# the slack keeps a course that runs level with an obstacle from replanning at every check)
+INSIDE_MARGIN_SLACK = 0.01
+
 EMPTY_COSTS = {"hg": 0.0, "col": 0.0, "ref": 0.0, "smooth": 0.0, "fea": 0.0, "total": 0.0}
 
 
@@ -656,7 +661,9 @@ class PlannerCore:
     def check_obstacle(self, t_now: float | None = None) -> bool:
         """Whether the upcoming trajectory within ``sensing_range`` m of path from ``t_now``
         (default: the latest state's time) comes closer than epsilon + check_margin (the
-        optimizer's hard check) to an obstacle."""
+        optimizer's hard check) to an obstacle -- or, where it is already inside that margin
+        at ``t_now``, more than ``INSIDE_MARGIN_SLACK`` m closer than it is there (the hard check
+        then asks a replan to come no closer than its start: see optimizer.replan)."""
         edf = self._edf
         if not _has_map(edf):
             return False
@@ -672,7 +679,10 @@ class PlannerCore:
         n = int(math.ceil(self.config.sensing_range / self.config.check_spacing)) + 1
         d, _ = edf.query(traj(np.linspace(t_now, t_far, n)))
         bias = field_bias(edf) if self.config.replan.voxel_bias else 0.0   # m, as the hard check
-        return bool(np.min(d) < self.config.replan.epsilon + self.config.replan.check_margin + bias)
+        limit = self.config.replan.epsilon + self.config.replan.check_margin + bias
+        if d[0] < limit:
+            limit = float(d[0]) - INSIDE_MARGIN_SLACK
+        return bool(np.min(d) < limit)
 
     def auto_replan(self, t_now: float | None = None, interrupt=None) -> ReplanOutcome | None:
         """Replan if :meth:`check_obstacle` fires (at most every ``auto_replan_interval_s``).

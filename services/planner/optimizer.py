@@ -1478,6 +1478,14 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     hint = guidance if (mode is Mode.HTP and guidance is not None) else None
     best = None   # (clearance, trajectory, costs) of the clearest failed attempt
     threshold = config.epsilon + config.check_margin + edf.bias   # m, the hard check
+    # A replan starts where the vehicle will be at t_s, which it cannot change: from inside the
+    # margin (stopped beside a pole after a brake, passing a frame close) no span can clear it,
+    # and every replan failed until the vehicle drifted out (a 2.7 s stop on short_course_changed).
+    # There the check asks that the span come no closer than its start.
+    start_clearance = float(edf(given(plan.t_s)[None, :])[0][0])
+    inside = start_clearance < threshold
+    if inside:
+        threshold = start_clearance
     world = config.inner_world(edf.bias)
     deadline = t_wall + config.time_budget_ms / 1e3 if config.time_budget_ms > 0 else math.inf
     out_of_time = interrupted = False
@@ -1527,8 +1535,10 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
         clearance, out, costs = best
         spent = (f", time budget {config.time_budget_ms:g} ms spent" if out_of_time else
                  ", interrupted" if interrupted else "")
-        message = (f"no collision-free span after {attempts} attempts{spent} (clearance {clearance:.3f} m < epsilon "
-                   f"{config.epsilon} m + margin {config.check_margin} m; current trajectory {prior:.3f} m)")
+        limit = (f"its start's {threshold:.3f} m, inside epsilon {config.epsilon} m + margin {config.check_margin} m"
+                 if inside else f"epsilon {config.epsilon} m + margin {config.check_margin} m")
+        message = (f"no collision-free span after {attempts} attempts{spent} (clearance {clearance:.3f} m < "
+                   f"{limit}; current trajectory {prior:.3f} m)")
         if config.fallback and clearance >= prior + config.fallback_gain:
             fallback = Fallback.BEST_EFFORT
             message += ": fallback best_effort, the clearest attempt replaces it"

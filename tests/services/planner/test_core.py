@@ -121,6 +121,28 @@ def test_check_obstacle_sees_only_the_sensing_range(scenario, pole_edf, time_nea
     assert not core.check_obstacle(t_pole + 2.0 / speed)   # passed
 
 
+def test_from_inside_the_margin_the_obstacle_check_fires_only_when_the_course_comes_closer(scenario, pole_field):
+    """Stopped or flying beside an obstacle closer than the hard check's margin, the check no
+    longer fires on a course that keeps (or opens) that distance -- no replan could clear the
+    margin from there -- but does on one that comes nearer."""
+    from types import SimpleNamespace
+
+    core = PlannerCore(scenario)
+    t = 2.0
+    p, v = core.trajectory(t), core.trajectory(t, 1)
+    side = np.array([-v[1], v[0], 0.0]) / np.linalg.norm(v[:2])
+    beside = SimpleNamespace(center=core.trajectory(t - 0.02) + 0.62 * side, radius=0.3)   # ~0.32 m off
+    field = pole_field(beside)
+    assert float(field.query(p[None])[0][0]) < 0.25 + 0.1 + 0.025          # inside the margin
+    core.set_edf(field)
+    assert not core.check_obstacle(t)          # the course goes on and away from it
+    ahead = SimpleNamespace(center=core.trajectory(t + 0.05) + 0.55 * side, radius=0.3)
+    field = pole_field(ahead)
+    assert float(field.query(p[None])[0][0]) < 0.25 + 0.1 + 0.025          # inside, and nearer ahead
+    core.set_edf(field)
+    assert core.check_obstacle(t)
+
+
 def test_auto_replan_resolves_the_obstacle(scenario, pole_edf, time_nearest):
     core = PlannerCore(scenario, PlannerConfig(sensing_range=8.0))
     core.set_edf(pole_edf)

@@ -593,6 +593,28 @@ def test_the_ray_approach_crosses_a_gate_before_the_guidance_point_on_the_ray(em
     assert ray.costs["hg"] > 0.0
 
 
+def test_a_replan_that_starts_inside_the_margin_must_come_no_closer_than_its_start(pole_field):
+    """The vehicle at t_s is 0.30 m from a pole (inside epsilon + margin + bias, 0.375 m) and
+    flies past it on a course that keeps that distance or opens it: no replan can clear the
+    full margin from that start (it is given), so the check asks for no closer than the
+    start -- and still fails a course that runs nearer the pole than that."""
+    from types import SimpleNamespace
+
+    traj, _ = _straight_course()                   # +x at 4 m/s, y = 0; t_s = 0.2 s at x = 0.8 m
+    t_now = 0.15
+    level = SimpleNamespace(center=np.array([0.8, 0.6, 1.5]), radius=0.3)     # abreast of t_s
+    res = replan(traj, traj, pole_field(level), t_now, "non_hg", None, ReplanConfig(max_retries=0))
+    assert res.ok, res.message
+    assert res.min_clearance >= 0.3 - 0.01
+    ahead = SimpleNamespace(center=np.array([1.1, 0.5, 1.5]), radius=0.3)     # the course runs 0.2 m off it
+    field = pole_field(ahead)
+    start = float(field.query(traj(0.2)[None])[0][0])
+    assert 0.25 < start < 0.375
+    res = replan(traj, traj, field, t_now, "non_hg", None, ReplanConfig(max_retries=0, fallback=False,
+                                                                        detour_start=False, maxeval=1))
+    assert res.status is ReplanStatus.INFEASIBLE and f"its start's {start:.3f} m" in res.message
+
+
 def test_a_shifted_course_that_does_not_clear_is_replanned_unshifted(course, pole_field):
     """A pole 1 m beside the reference (which clears it) and a click 1 m to that side
     before it: the course shifted by the click runs into the pole.  The only attempt of a
