@@ -208,12 +208,16 @@ def _in_world(p: np.ndarray, where: str, limits: Limits) -> None:
     bad = np.any((p < lo) | (p > hi), axis=-1)
     if np.any(bad):
         first = np.asarray(p).reshape(-1, 3)[np.flatnonzero(np.ravel(bad))[0]]
+        # formatted, not np.round: rounding a 1e308 overflows (a bit-flipped payload)
         raise _err(ErrorCode.OUT_OF_RANGE, where, f"{int(np.sum(bad))} point(s) outside the world box "
-                   f"{lo.tolist()}..{hi.tolist()}, e.g. {np.round(first, 3).tolist()}")
+                   f"{lo.tolist()}..{hi.tolist()}, e.g. [{', '.join(f'{v:.6g}' for v in first)}]")
 
 
 def _unit_quat(x, where: str) -> np.ndarray:
     q = _vec(x, where, 4)
+    if float(np.max(np.abs(q))) > 2.0:     # no unit quaternion; and its norm could overflow
+        raise _err(ErrorCode.OUT_OF_RANGE, where, f"quaternion (w, x, y, z) must be unit, got components up to "
+                   f"{float(np.max(np.abs(q))):.6g}")
     norm = float(np.linalg.norm(q))
     if abs(norm - 1.0) > 1e-3:
         raise _err(ErrorCode.OUT_OF_RANGE, where, f"quaternion (w, x, y, z) must be unit, norm is {norm:.6g}")

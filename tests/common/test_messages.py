@@ -391,6 +391,7 @@ def test_mutated_fields_only_raise_decode_error(msg):
         _decode_or_decode_error(type(msg), msgpack.packb(wire, use_bin_type=True))
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")     # no overflow on the way to the error either
 @pytest.mark.parametrize("msg", examples(), ids=lambda x: type(x).__name__)
 def test_truncated_and_bit_flipped_payloads_only_raise_decode_error(msg):
     rnd = random.Random(3)

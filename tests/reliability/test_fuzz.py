@@ -16,6 +16,7 @@ from deploy import fuzz
 pytestmark = pytest.mark.timeout(120)
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")     # rejected cleanly: no overflow on the way
 def test_drawn_payloads_are_rejected_and_cover_every_kind():
     factory = fuzz.PayloadFactory(seed=3)
     kinds: Counter = Counter()
