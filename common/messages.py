@@ -215,9 +215,10 @@ def _in_world(p: np.ndarray, where: str, limits: Limits) -> None:
 
 def _unit_quat(x, where: str) -> np.ndarray:
     q = _vec(x, where, 4)
-    if float(np.max(np.abs(q))) > 2.0:     # no unit quaternion; and its norm could overflow
+    largest = float(np.max(np.abs(q)))
+    if largest > 2.0:                      # no unit quaternion; and its norm could overflow
         raise _err(ErrorCode.OUT_OF_RANGE, where, f"quaternion (w, x, y, z) must be unit, got components up to "
-                   f"{float(np.max(np.abs(q))):.6g}")
+                   f"{largest:.6g}")
     norm = float(np.linalg.norm(q))
     if abs(norm - 1.0) > 1e-3:
         raise _err(ErrorCode.OUT_OF_RANGE, where, f"quaternion (w, x, y, z) must be unit, norm is {norm:.6g}")

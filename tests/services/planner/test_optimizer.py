@@ -566,9 +566,9 @@ def test_ray_targets_lie_on_the_ray_at_their_share_of_the_way_from_the_start():
 def test_the_ray_approach_crosses_a_gate_before_the_guidance_point_on_the_ray(empty_field):
     """The vehicle flies +x at 4 m/s; a gate 1 m to its left 4 m ahead is clicked from right
     here, and the point (cut further out on the ray) lies 3 m beyond the gate.  L_hg
-    alone bends the course late: it crosses x = 3 m well short of the ray, towards the old
+    alone bends the course late: it crosses x = 4 m well short of the ray, towards the old
     course.  The ray approach puts the crossing on the ray; the guidance point itself is
-    reached as before, and without the origin nothing changes."""
+    reached as before, and without the origin the weight changes nothing."""
     traj, _ = _straight_course()
     t_now = 0.05
     origin = traj(t_now)
@@ -589,7 +589,8 @@ def test_the_ray_approach_crosses_a_gate_before_the_guidance_point_on_the_ray(em
     assert miss_ray < min(0.15, 0.4 * miss_plain), (miss_ray, miss_plain)
     for res in (plain, ray):
         assert np.linalg.norm(res.trajectory(res.t_guidance) - g) < 0.3
-    np.testing.assert_allclose(no_origin.trajectory.ctrl, plain.trajectory.ctrl)
+    neither = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig())
+    np.testing.assert_allclose(no_origin.trajectory.ctrl, neither.trajectory.ctrl)
     assert ray.costs["hg"] > 0.0
 
 
