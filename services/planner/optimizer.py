@@ -657,7 +657,7 @@ class _Problem:
     ray_rows: np.ndarray | None  # (R, F) position rows of the approach samples on the click's ray
     ray_off: np.ndarray | None   # (R, 3)
     ray_target: np.ndarray | None  # (R, 3): the ray's points they are pulled to
-    ray_w: np.ndarray | None     # (R,) their weights, in units of w_hg
+    ray_weight: float            # each row's weight, in units of w_hg (ReplanConfig.ray_weight)
     ref_rows: np.ndarray      # (2, F): position and velocity rows at t_e
     ref_off: np.ndarray       # (2, 3)
     ref_target: np.ndarray    # (2, 3): reference position and velocity at t_e
@@ -1059,13 +1059,12 @@ def _build_problem(traj: UniformBSpline, reference: UniformBSpline, plan: _Plan,
         p_hg = guidance
     else:
         hg_row = hg_off = p_hg = None
-    ray_rows = ray_off = ray_target = ray_w = None
+    ray_rows = ray_off = ray_target = None
     if hg_row is not None and origin is not None and config.ray_weight > 0 and plan.t_hg > plan.t_s:
         u, ray_target = _ray_targets(given(plan.t_s), guidance, origin, config.ray_samples, config.ray_from)
         if len(u):
             pairs = [row(plan.t_s + ui * (plan.t_hg - plan.t_s), 0) for ui in u]
             ray_rows, ray_off = np.array([r for r, _ in pairs]), np.array([o for _, o in pairs])
-            ray_w = np.full(len(u), config.ray_weight)
         else:
             ray_target = None
     rp, op = row(plan.t_e, 0)
@@ -1076,7 +1075,7 @@ def _build_problem(traj: UniformBSpline, reference: UniformBSpline, plan: _Plan,
     return _Problem(x0=x0, basis=basis, offset=offset, n_samples=m,
                     dt_sample=traj.dt / config.samples_per_segment, quad_a=quad_a, quad_b=quad_b, quad_c=quad_c,
                     hg_row=hg_row, hg_off=hg_off, p_hg=p_hg, ray_rows=ray_rows, ray_off=ray_off,
-                    ray_target=ray_target, ray_w=ray_w, ref_rows=np.stack([rp, rv]),
+                    ray_target=ray_target, ray_weight=config.ray_weight, ref_rows=np.stack([rp, rv]),
                     ref_off=np.stack([op, ov]), ref_target=ref_target, window_map=e, window_off=f, window_first=w0)
 
 
@@ -1099,7 +1098,7 @@ def _quadratic(problem: _Problem, weights: CostWeights) -> tuple[np.ndarray, np.
         rows.extend(problem.ray_rows)
         offs.extend(problem.ray_off)
         targets.extend(problem.ray_target)
-        wts.extend(weights.hg * problem.ray_w)
+        wts.extend([weights.hg * problem.ray_weight] * len(problem.ray_rows))
     r = np.array(rows)                        # (E, F)
     e0 = np.array(offs) - np.array(targets)   # (E, 3)
     wv = np.array(wts)[:, None]
@@ -1271,7 +1270,7 @@ class _Objective:
             f_hg = float(w.hg * (r @ r))
         if p.ray_rows is not None:     # the approach on the click's ray: part of the guidance term
             r = p.ray_rows @ xm + p.ray_off - p.ray_target
-            f_hg += float(w.hg * np.sum(p.ray_w * np.sum(r * r, axis=1)))
+            f_hg += float(w.hg * p.ray_weight * np.sum(r * r))
         costs = {"hg": f_hg, "col": f_col, "ref": f_ref, "smooth": f_smooth, "fea": f_fea}
         costs["total"] = f_hg + f_col + f_ref + f_smooth + f_fea
         return costs
