@@ -198,6 +198,9 @@ class PlannerCore:
                  total_time_s: float | None = None):
         self.scenario = scenario
         self.config = config.for_scenario(scenario)
+        # the prior map's gates (the reference runs through them; where they are now, the planner
+        # learns from its sensing only)
+        self._gate_centres = np.array([g.center for g in scenario.prior().gates], dtype=float).reshape(-1, 3)
         budget = self.config.request_budget_ms
         # the replan settings of a request (a person waits for it): the request budget, unless a
         # budget for every replan is set already
@@ -465,7 +468,8 @@ class PlannerCore:
             self.history.append(out)
             return out
         config = self._request_replan if trigger == "request" else self.config.replan
-        result = replan(traj, self.reference, edf, t_start, mode, guidance, config, interrupt, guidance_origin)
+        result = replan(traj, self.reference, edf, t_start, mode, guidance, config, interrupt, guidance_origin,
+                        self._gate_centres)
         if result.interrupted:
             self._last_auto_t = -math.inf     # not an attempt: the next check may replan at once
         else:

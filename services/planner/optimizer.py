@@ -188,6 +188,15 @@ class ReplanConfig:
     #                                  guidance time follows the ray instead of keeping the point's
     #                                  offset (_tail_offsets): a click on a gate the course already
     #                                  passes through no longer moves the course off its centre
+    on_gate: float = 0.0             # m, 0 = off: a click whose ray passes a gate of the prior map
+    #                                  this close, on a course that runs through that gate, says "that
+    #                                  gate", not "this point": a click on a gate's centre from the
+    #                                  curve before it puts the point (speed x t_pred) inside the curve,
+    #                                  and the course followed the straight line to the gate -- a
+    #                                  rotated gate then came 65-80 deg off its normal (gate 6 of
+    #                                  soccer_field_changed); one from close by puts it past the gate,
+    #                                  towards the far bar.  The guidance becomes the course at t_hg
+    #                                  moved by the ray's miss at the gate (_on_gate_guidance)
     ray_weight: float = 0.0          # x w_hg per sample: with the click's ray origin (guidance_origin),
     #                                  the approach to the guidance point is pulled onto the ray too
     #                                  (_ray_targets): ray_samples points between t_s and t_hg, from
@@ -276,6 +285,8 @@ class ReplanConfig:
                 and isinstance(self.ray_samples, int) and self.ray_samples >= 1 and 0 <= self.ray_from < 1):
             raise ValueError(f"ReplanConfig: ray_weight >= 0, ray_samples >= 1 and 0 <= ray_from < 1 required, got "
                              f"{self.ray_weight!r}, {self.ray_samples!r}, {self.ray_from!r}")
+        if not (isinstance(self.on_gate, (int, float)) and math.isfinite(self.on_gate) and self.on_gate >= 0):
+            raise ValueError(f"ReplanConfig.on_gate must be a number >= 0 m, got {self.on_gate!r}")
         if not (math.isfinite(self.retry_min_gain) and self.retry_min_gain >= 0):
             raise ValueError(f"ReplanConfig.retry_min_gain must be a number >= 0 m, got {self.retry_min_gain!r}")
         if self.hg_time not in ("closest", "arrival"):
@@ -335,6 +346,8 @@ class ReplanResult:
     prior_clearance: float = math.nan
     improving_steps: int = 0    # evaluations that improved the best objective (see module doc)
     interrupted: bool = False   # ``interrupt`` stopped it before a collision-free attempt (see replan)
+    guidance: np.ndarray | None = None   # (3,) m, the point L_hg pulled towards: the given one, or the
+    #                                      course at t_hg moved by the ray's miss (ReplanConfig.on_gate)
     t_apply: float | None = None   # s: the vehicle must switch to ``trajectory`` exactly then (t_start),
     #                                not before -- its curve before t_start differs from the input's
     #                                (ReplanConfig.start_continuity < 4); None: any time before t_start
@@ -904,6 +917,40 @@ def _capped(offset: np.ndarray, size: float) -> np.ndarray:
     return offset * np.minimum(1.0, size / np.maximum(norm, 1e-12))
 
 
+def _on_gate_guidance(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, origin: np.ndarray,
+                      gates: np.ndarray, config: ReplanConfig) -> np.ndarray | None:
+    """The guidance (3,) m for a click aimed at a gate the course runs through, else None.
+
+    ``origin`` (3,) m: the camera the ray through ``guidance`` was cast from; ``gates`` (N, 3) m:
+    the prior map's gate centres.  A gate counts when the ray passes within ``config.on_gate`` m
+    of its centre ahead of the camera (before the point or beyond it) and the course from
+    ``t_s`` to ``t_s + lookahead_s`` passes within ``config.on_gate`` of the ray's point there.
+    The guidance is then ``traj(t_hg)`` plus the ray's miss of the course at that gate (across
+    the path): what the click says about the course -- a little off at the gate -- without the
+    straight line its point, cut at speed x t_pred, draws: inside the curve before a gate
+    clicked from afar, past the gate and on to its far bar when clicked from close by.  A ray
+    aimed at a moved gate passes the prior one too far off to count."""
+    ray = guidance - origin
+    depth = float(np.linalg.norm(ray))
+    t_last = min(plan.t_s + config.lookahead_s, traj.t_end)
+    if plan.t_hg is None or depth < 1e-6 or t_last <= plan.t_s or not len(gates):
+        return None
+    d = ray / depth
+    foot = (gates - origin) @ d
+    aim = origin + foot[:, None] * d
+    on_ray = (foot > 0.0) & (np.linalg.norm(aim - gates, axis=1) < config.on_gate)
+    if not on_ray.any():
+        return None
+    grid = np.linspace(plan.t_s, t_last, max(2, int(math.ceil((t_last - plan.t_s) / (0.1 * traj.dt))) + 1))
+    course = traj(grid)
+    for i in np.flatnonzero(on_ray)[np.argsort(foot[on_ray])]:       # the nearest such gate
+        gap = np.linalg.norm(course - aim[i], axis=1)
+        k = int(np.argmin(gap))
+        if gap[k] < config.on_gate:
+            return traj(plan.t_hg) + _across(aim[i] - course[k], traj(grid[k], 1))
+    return None
+
+
 def _tail_offsets(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, origin: np.ndarray | None,
                   times: np.ndarray, config: ReplanConfig) -> np.ndarray:
     """The guided tail's shift (len(times), 3) m, across the path, of the course at ``times`` s.
@@ -1431,7 +1478,7 @@ def _min_clearance(traj: UniformBSpline, field, plan: "_Plan", spacing: float, t
 
 def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, mode: str | Mode,
            guidance: np.ndarray | None, config: ReplanConfig = ReplanConfig(), interrupt=None,
-           guidance_origin: np.ndarray | None = None) -> ReplanResult:
+           guidance_origin: np.ndarray | None = None, gates: np.ndarray | None = None) -> ReplanResult:
     """Replan the part of ``traj`` after ``t_now`` (see the module docstring).
 
     ``traj``: current trajectory; ``reference``: the reference (same knot grid); ``edf``:
@@ -1439,7 +1486,8 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     earliest time the change may act; ``mode``: "htp" or "non_hg"; ``guidance``: (3,) m world
     point or None; ``guidance_origin``: (3,) m, the camera the click's ray was cast from
     (the guidance point lies on that ray), or None -- the guided tail follows the ray beyond
-    the point when it is given (``_tail_offsets``).  Raises ValueError on bad input (NaN
+    the point when it is given (``_tail_offsets``); ``gates``: (N, 3) m, the prior map's
+    gate centres, for ``config.on_gate`` (``_on_gate_guidance``).  Raises ValueError on bad input (NaN
     guidance or origin, missing field, t outside the trajectory, trajectory and reference on
     different knots).
 
@@ -1465,6 +1513,12 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     candidate = traj
     status = ReplanStatus.INFEASIBLE
     plan = _plan_horizon(traj, edf, t_now, guidance, config)
+    if guidance is not None and guidance_origin is not None and gates is not None and config.on_gate > 0:
+        on_gate = _on_gate_guidance(traj, plan, guidance, guidance_origin,
+                                    np.asarray(gates, dtype=float).reshape(-1, 3), config)
+        if on_gate is not None:
+            guidance, guidance_origin = on_gate, None
+            plan = _plan_horizon(traj, edf, t_now, guidance, config)
     segment = (plan.a, plan.b)
     given = traj
     ref_shift = None
@@ -1549,4 +1603,4 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
                         solve_ms=solve_s * 1e3, costs=costs, attempts=attempts, min_clearance=clearance,
                         t_start=t_s, t_guidance=t_hg, t_end=t_e, message=message, fallback=fallback,
                         prior_clearance=prior, improving_steps=improving, interrupted=interrupted,
-                        t_apply=t_s if config.start_continuity < traj.degree - 1 else None)
+                        guidance=guidance, t_apply=t_s if config.start_continuity < traj.degree - 1 else None)

@@ -186,6 +186,30 @@ def test_an_obstacle_replan_keeps_the_last_clicks_point_and_ray(scenario, pole_e
     np.testing.assert_allclose(seen[1][1], origin)
 
 
+def test_replans_know_the_prior_maps_gates_not_the_changed_ones(monkeypatch):
+    """The planner learns where gates are now from its sensing only: what optimizer.replan
+    gets for ReplanConfig.on_gate is the prior map's gate centres (gate 9 of the changed
+    soccer field moved 2.5 m)."""
+    import services.planner.core as core_module
+
+    seen = []
+    real = core_module.replan
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("gates", args[9] if len(args) > 9 else None))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(core_module, "replan", spy)
+    changed = load_scenario("soccer_field_changed")
+    core = PlannerCore(changed)
+    core.set_edf(TiledEdf.from_dense(np.ones((8, 8, 8), np.float32), origin=(-100, -100, -100), d_max=1.0))
+    put_vehicle_at(core, 5.0)
+    assert core.handle_replan("htp", core.reference(6.0) + [0.0, 0.5, 0.0], guidance_origin=core.reference(5.0)).ok
+    prior = np.array([g.center for g in changed.prior().gates])
+    np.testing.assert_allclose(seen[0], prior)
+    assert np.linalg.norm(prior[8] - changed.gates[8].center) > 2.0
+
+
 def test_infeasible_keeps_the_trajectory(scenario, time_nearest):
     core = PlannerCore(scenario, PlannerConfig(replan=PlannerConfig().replan.__class__(max_retries=0, maxeval=30)))
     t_pole = time_nearest(core.reference, scenario.obstacles[0].center)

@@ -9,7 +9,8 @@ from common.reference import build_reference
 from common.scenario import load_scenario
 from common.bspline import UniformBSpline
 from services.planner.optimizer import (Algorithm, Fallback, Mode, ReplanConfig, ReplanStatus, _build_problem, _FieldQuery,
-                                        _Objective, _Plan, _plan_horizon, _ray_targets, _tail_offsets, replan)
+                                        _Objective, _Plan, _on_gate_guidance, _plan_horizon, _ray_targets,
+                                        _tail_offsets, replan)
 
 EPS = 0.25
 
@@ -302,6 +303,9 @@ def test_config_validation():
                 {"ray_from": 1.0}, {"ray_from": -0.1}):
         with pytest.raises(ValueError, match="ray_"):
             ReplanConfig(**bad)
+    for bad in (-0.1, math.nan, "0.4"):
+        with pytest.raises(ValueError, match="on_gate"):
+            ReplanConfig(on_gate=bad)
 
 
 # --------------------------------------------------------------- infeasible: fallback
@@ -547,6 +551,66 @@ def test_a_click_on_a_rotated_gate_keeps_the_course_through_its_centre(empty_fie
     half = 0.5 * gate.inner[0] - 0.2
     assert np.max(np.abs(results[False])) > half, results
     assert np.max(np.abs(results[True])) < 0.5 * half, results
+
+
+@pytest.mark.parametrize("origin, aim, gate, expect", [
+    # clicked from 2 m beside the course at x = 0 on the gate at x = 8 m the course runs through:
+    # the point (4 m along the ray) lies 1 m beside the course; the guidance is the course at t_hg
+    ((0, 2), (8, 0), (8, 0), (4, 0)),
+    ((0, 2), (8, 0.2), (8, 0.2), (4, 0.2)),    # the gate 0.2 m beside the course: that much moved
+    ((0, 1), (2, 0), (2, 0), (4, 0)),          # a gate 2.2 m ahead, the point cut 4 m out, past it
+    ((0, 2), (8, 1.5), (8, 0), None),          # a moved gate: the ray passes the prior one 1.5 m off
+    ((0, 2), (8, -1), (8, -1), None),          # the course 1 m from the gate: a course of its own
+    ((2, 1), (4, 2), (0, 0), None),            # the gate on the ray's line, behind the camera
+])
+def test_a_click_on_a_gate_the_course_runs_through_guides_the_course_not_the_straight_line(
+        origin, aim, gate, expect):
+    """``_on_gate_guidance``: a click whose ray passes a prior map's gate ahead of the camera, on
+    a course that runs through it, becomes the course at t_hg moved by the ray's miss there."""
+    traj, plan = _straight_course()
+    o, a = np.array([*origin, 1.5]), np.array([*aim, 1.5])
+    g = o + 4.0 * (a - o) / np.linalg.norm(a - o)
+    got = _on_gate_guidance(traj, plan, g, o, np.array([[*gate, 1.5]]), ReplanConfig(on_gate=0.4))
+    if expect is None:
+        assert got is None
+    else:
+        np.testing.assert_allclose(got, [*expect, 1.5], atol=0.02)
+    assert _on_gate_guidance(traj, plan, g, o, np.zeros((0, 3)), ReplanConfig(on_gate=0.4)) is None
+
+
+def test_a_click_on_a_rotated_gate_from_the_curve_before_it_keeps_the_courses_approach(empty_field):
+    """Gate 6 of the changed soccer field is rotated in place, 40 deg against the course's
+    crossing.  A click on its centre 2 s before it, from the curve after gate 5, puts the point
+    (speed x 1 s on the ray) inside the curve: pulled there, the course comes at the gate along
+    the straight line from the curve, steeper than the reference's approach; with the prior
+    map's gates the click guides the course through the gate instead, and the approach stays
+    the reference's."""
+    prior, changed = load_scenario("soccer_field"), load_scenario("soccer_field_changed")
+    ref = build_reference(prior, total_time_s=35.0).refine(4)
+    gate = changed.gates[5]
+    gates = np.array([g.center for g in prior.gates])
+    t = np.linspace(ref.t0, ref.t_end, 40001)
+    t_cross = float(t[np.argmin(np.linalg.norm(ref(t) - gate.center, axis=1))])
+    t_now = t_cross - 2.0
+    p = ref(t_now)
+    g = p + float(np.linalg.norm(ref(t_now, 1))) * (gate.center - p) / np.linalg.norm(gate.center - p)
+
+    def approach(traj):
+        """Angle (deg) between the course and the gate's normal 0.5 s before it crosses."""
+        tt = np.linspace(t_now, t_now + 3.0, 30001)
+        k = int(np.argmin(np.linalg.norm(traj(tt) - gate.center, axis=1)))
+        v = traj(tt[k] - 0.5, 1)
+        return float(np.degrees(np.arccos(abs(v @ gate.normal) / np.linalg.norm(v))))
+
+    straight = replan(ref, ref, empty_field, t_now, "htp", g, ReplanConfig(), guidance_origin=p)
+    on_gate = replan(ref, ref, empty_field, t_now, "htp", g, ReplanConfig(on_gate=0.4), guidance_origin=p,
+                     gates=gates)
+    assert straight.ok and on_gate.ok
+    assert approach(on_gate.trajectory) < approach(ref) + 3.0
+    assert approach(straight.trajectory) > approach(on_gate.trajectory) + 5.0, (
+        approach(straight.trajectory), approach(on_gate.trajectory))
+    gap = np.linalg.norm(on_gate.trajectory(on_gate.t_guidance) - ref(on_gate.t_guidance))
+    assert gap < 0.15 < np.linalg.norm(g - ref(straight.t_guidance))
 
 
 def test_ray_targets_lie_on_the_ray_at_their_share_of_the_way_from_the_start():
