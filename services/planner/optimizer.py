@@ -1502,6 +1502,10 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
         guidance_origin = np.asarray(guidance_origin, dtype=float)
         if guidance_origin.shape != (3,) or not np.all(np.isfinite(guidance_origin)):
             raise ValueError(f"replan: guidance_origin must be a finite point (3,) m, got {guidance_origin!r}")
+    if gates is not None:
+        gates = np.asarray(gates, dtype=float)
+        if gates.ndim != 2 or gates.shape[1] != 3 or not np.all(np.isfinite(gates)):
+            raise ValueError(f"replan: gates must be finite gate centres (N, 3) m, got shape {gates.shape}")
     edf = _FieldQuery(edf, config.use_compiled, config.voxel_bias)
     weights = config.weights
     box = config.box
@@ -1514,8 +1518,7 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     status = ReplanStatus.INFEASIBLE
     plan = _plan_horizon(traj, edf, t_now, guidance, config)
     if guidance is not None and guidance_origin is not None and gates is not None and config.on_gate > 0:
-        on_gate = _on_gate_guidance(traj, plan, guidance, guidance_origin,
-                                    np.asarray(gates, dtype=float).reshape(-1, 3), config)
+        on_gate = _on_gate_guidance(traj, plan, guidance, guidance_origin, gates, config)
         if on_gate is not None:
             guidance, guidance_origin = on_gate, None
             plan = _plan_horizon(traj, edf, t_now, guidance, config)

@@ -611,6 +611,11 @@ def test_a_click_on_a_rotated_gate_from_the_curve_before_it_keeps_the_courses_ap
         approach(straight.trajectory), approach(on_gate.trajectory))
     gap = np.linalg.norm(on_gate.trajectory(on_gate.t_guidance) - ref(on_gate.t_guidance))
     assert gap < 0.15 < np.linalg.norm(g - ref(straight.t_guidance))
+    np.testing.assert_allclose(straight.guidance, g)                 # the point L_hg pulled to
+    assert np.linalg.norm(on_gate.guidance - ref(on_gate.t_guidance)) < 0.4
+    for bad in (np.array([[0.0, 0.0]]), np.array([[np.nan, 0.0, 0.0]])):
+        with pytest.raises(ValueError, match="gates"):
+            replan(ref, ref, empty_field, t_now, "htp", g, ReplanConfig(on_gate=0.4), guidance_origin=p, gates=bad)
 
 
 def test_ray_targets_lie_on_the_ray_at_their_share_of_the_way_from_the_start():
