@@ -941,13 +941,12 @@ def _on_gate_guidance(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, o
     on_ray = (foot > 0.0) & (np.linalg.norm(aim - gates, axis=1) < config.on_gate)
     if not on_ray.any():
         return None
-    grid = np.linspace(plan.t_s, t_last, max(2, int(math.ceil((t_last - plan.t_s) / (0.1 * traj.dt))) + 1))
-    course = traj(grid)
+    _, (course, velocity) = _knot_grid_samples(traj, plan.t_s, t_last, 10, (0, 1))
     for i in np.flatnonzero(on_ray)[np.argsort(foot[on_ray])]:       # the nearest such gate
         gap = np.linalg.norm(course - aim[i], axis=1)
         k = int(np.argmin(gap))
         if gap[k] < config.on_gate:
-            return traj(plan.t_hg) + _across(aim[i] - course[k], traj(grid[k], 1))
+            return traj(plan.t_hg) + _across(aim[i] - course[k], velocity[k])
     return None
 
 
