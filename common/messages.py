@@ -946,6 +946,8 @@ class PlannerLog(Message):
     guidance: np.ndarray | None = None
     message: str = ""              # what the planner said of it (why infeasible, why no brake), <= 1024 chars
     stamp_ns: int = 0
+    hg_point: np.ndarray | None = None   # (extension) the point L_hg pulled to when it is not ``guidance``
+    #                                      (a click on a gate re-cut there: ReplanConfig.on_gate)
 
     def to_wire(self) -> dict:
         return {"t": float(self.t), "stamp_ns": int(self.stamp_ns), "seq": int(self.seq), "reason": str(self.reason),
@@ -956,12 +958,14 @@ class PlannerLog(Message):
                 "evaluations": int(self.evaluations),
                 "segment": None if self.segment is None else [int(self.segment[0]), int(self.segment[1])],
                 "costs": {k: float(v) for k, v in self.costs.items() if math.isfinite(float(v))},
-                "guidance": None if self.guidance is None else _vlist(self.guidance)}
+                "guidance": None if self.guidance is None else _vlist(self.guidance),
+                "hg_point": None if self.hg_point is None else _vlist(self.hg_point)}
 
     @classmethod
     def from_wire(cls, d: dict, limits: Limits) -> "PlannerLog":
         w = "planner_log"
         rs, ts, seg, g = d.get("request_seq"), d.get("trajectory_seq"), d.get("segment"), d.get("guidance")
+        hg = d.get("hg_point")
         if seg is not None and (not isinstance(seg, list) or len(seg) != 2):
             raise _err(ErrorCode.WRONG_TYPE, f"{w}.segment", "expected [first_ctrl, last_ctrl]")
         return cls(t=_time(d, w, limits), seq=_seq(d, w), reason=_as_str(_get(d, "reason", w), f"{w}.reason", max_len=64),
@@ -975,7 +979,7 @@ class PlannerLog(Message):
                    costs=_float_map(d.get("costs"), f"{w}.costs"),
                    guidance=None if g is None else _vec(g, f"{w}.guidance", 3),
                    message=_as_str(d.get("message") or "", f"{w}.message", max_len=MAX_LOG_MESSAGE),
-                   stamp_ns=_stamp(d, w))
+                   stamp_ns=_stamp(d, w), hg_point=None if hg is None else _vec(hg, f"{w}.hg_point", 3))
 
 
 class CommandName(str, Enum):

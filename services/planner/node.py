@@ -445,13 +445,16 @@ class PlannerNode:
         return None
 
     def _publish_log_of(self, result, log_reason: str, request_seq, traj_seq, guidance) -> None:
+        used = getattr(getattr(result, "result", None), "guidance", None)     # the optimizer's L_hg point
+        if used is not None and guidance is not None and np.allclose(used, guidance):
+            used = None
         self._publish_log(reason=log_reason, status=_status(result), request_seq=request_seq,
                           trajectory_seq=traj_seq, opt_ms=result.opt_ms, iterations=result.iterations,
                           evaluations=result.evaluations, segment=result.segment, costs=result.costs,
-                          guidance=guidance, message=str(getattr(result, "message", "") or ""))
+                          guidance=guidance, message=str(getattr(result, "message", "") or ""), hg_point=used)
 
     def _publish_log(self, *, reason, status, request_seq, trajectory_seq, opt_ms, iterations, evaluations,
-                     segment, costs, guidance, message) -> None:
+                     segment, costs, guidance, message, hg_point=None) -> None:
         """One ``planner/log`` entry (from the worker, or the zenoh thread for a busy reply)."""
         self.metrics.count(f"replans_{reason}_{status}")
         with self.log_lock:
@@ -462,7 +465,7 @@ class PlannerNode:
                 iterations=int(iterations), evaluations=int(evaluations),
                 segment=None if segment is None else tuple(int(i) for i in segment),
                 costs=_finite(costs), guidance=None if guidance is None else np.asarray(guidance, dtype=float),
-                message=message))
+                message=message, hg_point=None if hg_point is None else np.asarray(hg_point, dtype=float)))
 
 
 def _finite_or_none(x) -> float | None:

@@ -52,7 +52,7 @@ def examples(seed=0) -> list[m.Message]:
                   applied=((2, 4.2),), stamp_ns=25),
         m.PlannerLog(t=4.1, seq=2, reason="guidance", status="ok", request_seq=5, trajectory_seq=2, opt_ms=12.5,
                      iterations=22, evaluations=40, segment=(3, 8), costs={"total": 2.0}, guidance=np.array([1.0, 2, 3]),
-                     message="no collision-free span; no brake: hopeless", stamp_ns=27),
+                     message="no collision-free span; no brake: hopeless", stamp_ns=27, hg_point=np.array([1.0, 2.2, 3])),
         m.Command(t=0.0, seq=3, name=m.CommandName.PAUSE, stamp_ns=29),
     ]
 

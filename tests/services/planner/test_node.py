@@ -74,8 +74,11 @@ class ScriptedCore:
         time.sleep(self.delay)
         self.replans.append((mode, None if guidance is None else np.asarray(guidance).tolist(), t_request))
         self.trajectory = UniformBSpline(self.trajectory.t0, self.trajectory.dt, self.trajectory.ctrl + 0.01)
+        # a guidance point comes back moved, as ReplanConfig.on_gate re-cuts one
+        used = None if guidance is None else np.asarray(guidance, dtype=float) + [0.0, 0.5, 0.0]
         return SimpleNamespace(status="ok", trajectory=self.trajectory, segment=(3, 8), iterations=5, evaluations=9,
-                               opt_ms=1.5, costs={"total": 1.0, "hg": float("nan")})
+                               opt_ms=1.5, costs={"total": 1.0, "hg": float("nan")},
+                               result=SimpleNamespace(interrupted=False, guidance=used))
 
 
 def _args(ep, ns, queue=2, check_period=0.02):
@@ -236,6 +239,8 @@ def test_publishes_initial_trajectory_then_replans_and_logs(planner):
         time.sleep(0.05)
     assert [(lg.reason, lg.status, lg.request_seq) for lg in logs] == [("guidance", "ok", 4), ("obstacle", "ok", None)]
     assert core.origins[0] == [6.0, 3.0, 1.5]         # the click ray's camera reaches the core
+    # the log keeps the request's point and, apart, the one the optimizer pulled to
+    assert np.allclose(logs[0].hg_point, logs[0].guidance + [0.0, 0.5, 0.0]) and logs[1].hg_point is None
     guided = [t for t in trajs if t.reason is m.TrajectoryReason.GUIDANCE]
     assert len(guided) == 1 and guided[0].replan_seq == 4 and guided[0].trigger_stamp_ns > 0
     assert logs[0].trajectory_seq == guided[0].seq
