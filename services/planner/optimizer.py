@@ -188,7 +188,7 @@ class ReplanConfig:
     #                                  guidance time follows the ray instead of keeping the point's
     #                                  offset (_tail_offsets): a click on a gate the course already
     #                                  passes through no longer moves the course off its centre
-    on_gate: float = 0.0             # m, 0 = off: a click whose ray passes a gate of the prior map
+    on_gate: float = 0.4             # m, 0 = off: a click whose ray passes a gate of the prior map
     #                                  this close, on a course that runs through that gate, says "that
     #                                  gate", not "this point": a click on a gate's centre from the
     #                                  curve before it puts the point (speed x t_pred) inside the curve,
@@ -196,7 +196,8 @@ class ReplanConfig:
     #                                  rotated gate then came 65-80 deg off its normal (gate 6 of
     #                                  soccer_field_changed); one from close by puts it past the gate,
     #                                  towards the far bar.  The guidance becomes the course at t_hg
-    #                                  moved by the ray's miss at the gate (_on_gate_guidance)
+    #                                  moved by the ray's miss at the gate (_on_gate_guidance).  Needs
+    #                                  the prior map's gates (replan(gates=); PlannerCore passes them)
     ray_weight: float = 0.0          # x w_hg per sample: with the click's ray origin (guidance_origin),
     #                                  the approach to the guidance point is pulled onto the ray too
     #                                  (_ray_targets): ray_samples points between t_s and t_hg, from
@@ -207,6 +208,22 @@ class ReplanConfig:
     tail_hold_s: float = 0.25        # s after the horizon's end the shift stays whole (the gate a
     #                                  click aims at lies up to ~t_pred beyond the point: near t_e)
     tail_fade_s: float = 1.5         # s over which it then fades out (smoothstep) to the old course
+    tail_ray_hold_s: float = 2.0     # s, 0 = off: for a click aimed off the prior map (its ray passes
+    #                                  no prior gate within unmapped_miss), the whole shift is held
+    #                                  longer, up to this much, while the ray still comes back towards
+    #                                  the course (until its closest approach): a moved gate clicked
+    #                                  from afar lies on the ray ~12 m out, 2.5 s ahead, and the shift
+    #                                  had faded out before it.  Not for a click on a gate the prior
+    #                                  map has there: held, the shift drew the straight line to a
+    #                                  rotated gate (gate 6 of soccer_field_changed hit 10x in 26).
+    #                                  Through the processes at 4.3 m/s, with on_gate: 29 / 32 flights
+    #                                  clean against 24 / 32 (BENCHMARKS.md, "Flights")
+    unmapped_miss: float = 1.0       # m: a ray passing no prior gate this close aims at something the
+    #                                  prior map does not have there -- beside every gate's frame (1.6 m
+    #                                  opening, 0.2 m bars: 1.0 m from the centre).  Measured on
+    #                                  soccer_field_changed: clicks on unmoved gates pass their centres
+    #                                  within 0.6 m, on gates moved 1.7-2.5 m 1.3-2.4 m off; a click
+    #                                  beside the pole before gate 3 passes it 1.3 m off
     tail_max_shift: float = 1.0      # m, largest shift per replan: a larger one (1.5 m) followed
     #                                  clicks made on rotated gates from the side (their point lies
     #                                  off the opening, short of it) past the gate and moved the course
@@ -275,9 +292,13 @@ class ReplanConfig:
             raise ValueError(f"ReplanConfig: need 1 <= min_free <= max_free, got {self.min_free}, {self.max_free}")
         if not (math.isfinite(self.tail_hold_s) and self.tail_hold_s >= 0
                 and math.isfinite(self.tail_fade_s) and self.tail_fade_s > 0
-                and math.isfinite(self.tail_max_shift) and self.tail_max_shift >= 0):
-            raise ValueError(f"ReplanConfig: tail_hold_s >= 0 s, tail_fade_s > 0 s and tail_max_shift >= 0 m "
-                             f"required, got {self.tail_hold_s!r}, {self.tail_fade_s!r}, {self.tail_max_shift!r}")
+                and math.isfinite(self.tail_max_shift) and self.tail_max_shift >= 0
+                and math.isfinite(self.tail_ray_hold_s) and self.tail_ray_hold_s >= 0
+                and math.isfinite(self.unmapped_miss) and self.unmapped_miss > 0):
+            raise ValueError(f"ReplanConfig: tail_hold_s >= 0 s, tail_fade_s > 0 s, tail_max_shift >= 0 m, "
+                             f"tail_ray_hold_s >= 0 s and unmapped_miss > 0 m required, got {self.tail_hold_s!r}, "
+                             f"{self.tail_fade_s!r}, {self.tail_max_shift!r}, {self.tail_ray_hold_s!r}, "
+                             f"{self.unmapped_miss!r}")
         if not (isinstance(self.max_tilt_rate, (int, float)) and math.isfinite(self.max_tilt_rate)
                 and self.max_tilt_rate >= 0):
             raise ValueError(f"ReplanConfig.max_tilt_rate must be a number >= 0 rad/s, got {self.max_tilt_rate!r}")
@@ -917,6 +938,31 @@ def _capped(offset: np.ndarray, size: float) -> np.ndarray:
     return offset * np.minimum(1.0, size / np.maximum(norm, 1e-12))
 
 
+def _ray_gate_misses(guidance: np.ndarray, origin: np.ndarray, gates: np.ndarray):
+    """Where the click's ray (from the camera ``origin`` (3,) m through ``guidance`` (3,) m)
+    passes the gate centres ``gates`` (N, 3) m: the distance along the ray to each one's foot
+    (N,) m (negative behind the camera), the feet (N, 3) m and the miss (N,) m; None for a ray
+    of no length."""
+    ray = guidance - origin
+    depth = float(np.linalg.norm(ray))
+    if depth < 1e-6:
+        return None
+    d = ray / depth
+    foot = (gates - origin) @ d
+    aim = origin + foot[:, None] * d
+    return foot, aim, np.linalg.norm(aim - gates, axis=1)
+
+
+def _aims_off_the_map(guidance: np.ndarray, origin: np.ndarray, gates: np.ndarray, miss: float) -> bool:
+    """Whether the click's ray passes no gate of the prior map (``gates`` (N, 3) m) ahead of
+    the camera within ``miss`` m: it aims at something the map does not have there."""
+    misses = _ray_gate_misses(guidance, origin, gates) if len(gates) else None
+    if misses is None:          # no map to tell, or no ray
+        return False
+    foot, _, off = misses
+    return not bool(np.any((foot > 0.0) & (off < miss)))
+
+
 def _on_gate_guidance(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, origin: np.ndarray,
                       gates: np.ndarray, config: ReplanConfig) -> np.ndarray | None:
     """The guidance (3,) m for a click aimed at a gate the course runs through, else None.
@@ -930,15 +976,12 @@ def _on_gate_guidance(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, o
     straight line its point, cut at speed x t_pred, draws: inside the curve before a gate
     clicked from afar, past the gate and on to its far bar when clicked from close by.  A ray
     aimed at a moved gate passes the prior one too far off to count."""
-    ray = guidance - origin
-    depth = float(np.linalg.norm(ray))
     t_last = min(plan.t_s + config.lookahead_s, traj.t_end)
-    if plan.t_hg is None or depth < 1e-6 or t_last <= plan.t_s or not len(gates):
+    misses = _ray_gate_misses(guidance, origin, gates) if len(gates) else None
+    if plan.t_hg is None or misses is None or t_last <= plan.t_s:
         return None
-    d = ray / depth
-    foot = (gates - origin) @ d
-    aim = origin + foot[:, None] * d
-    on_ray = (foot > 0.0) & (np.linalg.norm(aim - gates, axis=1) < config.on_gate)
+    foot, aim, off = misses
+    on_ray = (foot > 0.0) & (off < config.on_gate)
     if not on_ray.any():
         return None
     _, (course, velocity) = _knot_grid_samples(traj, plan.t_s, t_last, 10, (0, 1))
@@ -951,8 +994,10 @@ def _on_gate_guidance(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, o
 
 
 def _tail_offsets(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, origin: np.ndarray | None,
-                  times: np.ndarray, config: ReplanConfig) -> np.ndarray:
-    """The guided tail's shift (len(times), 3) m, across the path, of the course at ``times`` s.
+                  times: np.ndarray, config: ReplanConfig, ray_hold: float = 0.0) -> tuple[np.ndarray, float | None]:
+    """The guided tail's shift (len(times), 3) m, across the path, of the course at ``times`` s,
+    and the time s of the ray's closest approach to the course when it comes back towards it
+    (else None).
 
     The guidance point's offset from ``traj(t_hg)`` -- unless the click's ray comes back
     towards the course beyond the point.  With the click's ``origin`` (3,) m (the camera the
@@ -970,10 +1015,12 @@ def _tail_offsets(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, origi
     t_hg = plan.t_hg
     off_g = _across(guidance - traj(t_hg), traj(t_hg, 1))
     out = np.repeat(off_g[None, :], len(times), axis=0)
+    t_meet = None
     ray = None if origin is None else guidance - origin
     if ray is not None and float(np.linalg.norm(ray)) > 1e-6:
         d = ray / np.linalg.norm(ray)
-        t_last = min(plan.t_e + config.tail_hold_s + config.tail_fade_s, traj.t_end)   # the shifted tail
+        t_last = min(plan.t_e + config.tail_hold_s + ray_hold + config.tail_fade_s,
+                     traj.t_end)                                                   # the shifted tail
         n = max(2, int(math.ceil((t_last - t_hg) / (0.1 * traj.dt))) + 1)
         grid = np.linspace(t_hg, t_last, n)
         course, velocity = traj(grid), traj(grid, 1)
@@ -989,20 +1036,22 @@ def _tail_offsets(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, origi
         size = np.linalg.norm(offs, axis=1)
         i_min = int(np.argmin(size))                              # the ray's closest approach
         if size[i_min] < size[0] - 1e-3:
+            t_meet = float(grid[i_min])
             after = times > t_hg
             tq = np.minimum(times[after], grid[i_min])
             out[after] = np.stack([np.interp(tq, grid[:i_min + 1], offs[:i_min + 1, j]) for j in range(3)], axis=1)
-    return _capped(out, config.tail_max_shift)
+    return _capped(out, config.tail_max_shift), t_meet
 
 
 def _guided_tail(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray,
                  config: ReplanConfig, bias: float = 0.0,
-                 origin: np.ndarray | None = None) -> tuple[UniformBSpline, np.ndarray]:
+                 origin: np.ndarray | None = None, ray_hold: float = 0.0) -> tuple[UniformBSpline, np.ndarray]:
     """``traj`` with its control points from the first free one (``plan.a``) on shifted
     across the path towards the guidance (``_tail_offsets``: the guidance point's offset from
     ``traj(t_hg)``, following the click's ray beyond it when its ``origin`` is known).  The
     shift of a control point follows its Greville time t: it rises from 0 at ``t_s`` to whole at
-    ``t_e`` (quintic smoothstep), stays whole until ``t_e + tail_hold_s``, then fades out
+    ``t_e`` (quintic smoothstep), stays whole until ``t_e + tail_hold_s`` (or on, by up to
+    ``ray_hold`` s, to where the click's ray comes closest to the course), then fades out
     over ``tail_fade_s``.  Control points only move, the ones before ``plan.a`` not at all
     (with a C4 start the curve stays equal to ``traj`` up to ``t_s``; with a lower
     ``start_continuity`` the problem moves the dependent points back onto the start
@@ -1022,10 +1071,13 @@ def _guided_tail(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray,
         return traj, np.zeros(3)
     idx = np.arange(plan.a, traj.n_ctrl)
     greville = traj.t0 + (idx - (k - 1) / 2.0) * traj.dt
-    offsets = _tail_offsets(traj, plan, guidance, origin, np.append(greville, plan.t_e), config)
+    offsets, t_meet = _tail_offsets(traj, plan, guidance, origin, np.append(greville, plan.t_e), config, ray_hold)
     offset, offsets = offsets[-1], offsets[:-1]
     rise = _smoothstep((greville - plan.t_s) / max(plan.t_e - plan.t_s, 1e-9))
-    fade = 1.0 - _smoothstep((greville - (plan.t_e + config.tail_hold_s)) / config.tail_fade_s)
+    hold_end = plan.t_e + config.tail_hold_s
+    if t_meet is not None:
+        hold_end = max(hold_end, min(t_meet, hold_end + ray_hold))
+    fade = 1.0 - _smoothstep((greville - hold_end) / config.tail_fade_s)
     weight = np.minimum(rise, fade)
     old = traj.ctrl[plan.a:]
     shifted = old + weight[:, None] * offsets
@@ -1526,8 +1578,10 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     ref_shift = None
     if guidance is not None and config.guided_tail and not config.hg_at_end and not plan.collides:
         # both modes: the same problem
-        traj, ref_shift = _guided_tail(traj, plan, guidance, config, edf.bias,
-                                       guidance_origin if config.tail_follows_ray else None)
+        origin = guidance_origin if config.tail_follows_ray else None
+        hold = (config.tail_ray_hold_s if origin is not None and gates is not None and config.tail_ray_hold_s > 0
+                and _aims_off_the_map(guidance, origin, gates, config.unmapped_miss) else 0.0)
+        traj, ref_shift = _guided_tail(traj, plan, guidance, config, edf.bias, origin, hold)
     problem = _build_problem(traj, reference, plan, mode, guidance, config, weights, ref_shift, given,
                              guidance_origin)
     hint = guidance if (mode is Mode.HTP and guidance is not None) else None

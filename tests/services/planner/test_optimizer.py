@@ -517,14 +517,54 @@ def test_the_guided_tail_follows_the_clicks_ray_back_to_the_course(origin_y, exp
     g = np.array([4.0, 1.0, 1.5])
     cfg = ReplanConfig(tail_hold_s=1.0)
     times = np.array([0.5, 1.0, 1.25, 1.5, 1.75, 2.0, 2.5, 3.0, 3.9, 4.5])
-    off = _tail_offsets(traj, plan, g, np.array([0.0, origin_y, 1.5]), times, cfg)
+    off, _ = _tail_offsets(traj, plan, g, np.array([0.0, origin_y, 1.5]), times, cfg)
     np.testing.assert_allclose(off[:, [0, 2]], 0.0, atol=1e-9)        # across the path, level here
     want = np.where(times <= 1.0, 1.0, expect(np.minimum(times, 3.9)))
     np.testing.assert_allclose(off[:, 1], want, atol=0.01)
-    plain = _tail_offsets(traj, plan, g, None, times, cfg)
+    plain, _ = _tail_offsets(traj, plan, g, None, times, cfg)
     np.testing.assert_allclose(plain[:, 1], 1.0, atol=1e-9)
-    capped = _tail_offsets(traj, plan, g, None, times, ReplanConfig(tail_max_shift=0.5))
+    capped, _ = _tail_offsets(traj, plan, g, None, times, ReplanConfig(tail_max_shift=0.5))
     np.testing.assert_allclose(capped[:, 1], 0.5, atol=1e-9)
+
+
+@pytest.mark.parametrize("origin_y, held", [(1.2, True), (2.0, False), (-1.0, False)])
+def test_the_guided_tail_is_held_while_the_clicks_ray_still_comes_back_towards_the_course(origin_y, held):
+    """tail_ray_hold_s: on the straight course the ray from (0, 1.2) through the point (4, 1)
+    comes closest at the end of the longer tail (t = 5.15 s), so the shift stays whole up to
+    t_e + tail_hold_s + tail_ray_hold_s = 3.65 s instead of fading out from 1.65 s; a ray that
+    meets the course at x = 8 m (t = 2 s) leaves no shift there to hold, and one that leaves
+    the course changes nothing."""
+    from services.planner.optimizer import _guided_tail
+
+    traj, plan = _straight_course()
+    g, origin = np.array([4.0, 1.0, 1.5]), np.array([0.0, origin_y, 1.5])
+    base, _ = _guided_tail(traj, plan, g, ReplanConfig(), origin=origin)
+    longer, _ = _guided_tail(traj, plan, g, ReplanConfig(), origin=origin, ray_hold=2.0)
+    greville = traj.t0 + (np.arange(traj.n_ctrl) - 2.0) * traj.dt
+    late = (greville > 2.2) & (greville < 3.6)
+    if held:
+        want = 1.2 - 0.2 * greville[late]                 # the ray abreast of the course, whole
+        np.testing.assert_allclose(longer.ctrl[late, 1], want, atol=0.02)
+        assert np.all(base.ctrl[late, 1] < want - 0.1)    # faded without the hold
+    elif origin_y > 0:
+        np.testing.assert_allclose(longer.ctrl[late], traj.ctrl[late], atol=0.01)
+    else:
+        np.testing.assert_allclose(longer.ctrl, base.ctrl, atol=1e-12)
+    np.testing.assert_allclose(longer.ctrl[greville > 3.65 + 1.5], traj.ctrl[greville > 3.65 + 1.5], atol=1e-12)
+    with pytest.raises(ValueError, match="tail_ray_hold_s"):
+        ReplanConfig(tail_ray_hold_s=-1.0)
+
+
+def test_a_click_aims_off_the_map_when_its_ray_passes_no_prior_gate_ahead_closely():
+    from services.planner.optimizer import _aims_off_the_map
+
+    origin, point = np.zeros(3), np.array([4.0, 0.0, 0.0])           # the ray along +x
+    gates = np.array([[10.0, 0.5, 0.0], [-5.0, 0.0, 0.0]])         # 0.5 m beside it; one behind
+    assert not _aims_off_the_map(point, origin, gates, 1.0)
+    assert _aims_off_the_map(point, origin, gates + [0.0, 1.0, 0.0], 1.0)   # 1.5 m beside
+    assert _aims_off_the_map(point, origin, gates[1:], 1.0)          # only behind the camera
+    assert not _aims_off_the_map(point, origin, np.zeros((0, 3)), 1.0)      # no map, no telling
+    assert not _aims_off_the_map(origin, origin, gates + [0.0, 1.0, 0.0], 1.0)   # no ray
 
 
 def test_a_click_on_a_rotated_gate_keeps_the_course_through_its_centre(empty_field):
@@ -616,6 +656,44 @@ def test_a_click_on_a_rotated_gate_from_the_curve_before_it_keeps_the_courses_ap
     for bad in (np.array([[0.0, 0.0]]), np.array([[np.nan, 0.0, 0.0]])):
         with pytest.raises(ValueError, match="gates"):
             replan(ref, ref, empty_field, t_now, "htp", g, ReplanConfig(on_gate=0.4), guidance_origin=p, gates=bad)
+
+
+def test_a_moved_gate_clicked_from_afar_is_reached_further_with_the_ray_hold(empty_field):
+    """Gate 9 of the changed soccer field is moved 2.5 m.  Clicked on its new centre from 12 m,
+    2.6 s before the course crosses its plane, the point (speed x 1 s on the ray) lies beside
+    the course right ahead of the vehicle and the guided tail's shift had faded out before the
+    gate; held while the ray still comes back towards the course (``tail_ray_hold_s``) the
+    crossing moves towards the gate.  Only for a click aimed off the prior map: with a gate of
+    the map on the ray (the changed map's centres passed as if prior) nothing is held."""
+    prior, changed = load_scenario("soccer_field"), load_scenario("soccer_field_changed")
+    ref = build_reference(prior, total_time_s=35.0).refine(4)
+    gate = changed.gates[8]
+    t = np.linspace(ref.t0, ref.t_end, 40001)
+    side = (ref(t) - gate.center) @ gate.normal
+    near = np.linalg.norm(ref(t) - gate.center, axis=1) < 4.0
+    t_cross = float(t[np.flatnonzero(near[:-1] & (side[:-1] < 0) & (side[1:] >= 0))[0]])
+    t_now = t_cross - 2.6
+    p = ref(t_now)
+    g = p + float(np.linalg.norm(ref(t_now, 1))) * (gate.center - p) / np.linalg.norm(gate.center - p)
+
+    def miss(traj):
+        """How far beside the gate's centre (m, along its width) the course crosses its plane."""
+        tt = np.linspace(t_now, t_now + 4.0, 40001)
+        d = (traj(tt) - gate.center) @ gate.normal
+        k = np.flatnonzero((d[:-1] < 0) & (d[1:] >= 0) & (np.linalg.norm(traj(tt[:-1]) - gate.center, axis=1) < 4.0))[0]
+        return abs(float((traj(tt[k]) - gate.center) @ gate.lateral))
+
+    prior_gates = np.array([gt.center for gt in prior.gates])
+    run = dict(guidance_origin=p)
+    plain = replan(ref, ref, empty_field, t_now, "htp", g, ReplanConfig(tail_ray_hold_s=0.0), gates=prior_gates, **run)
+    held = replan(ref, ref, empty_field, t_now, "htp", g, ReplanConfig(tail_ray_hold_s=2.0), gates=prior_gates, **run)
+    mapped = replan(ref, ref, empty_field, t_now, "htp", g, ReplanConfig(tail_ray_hold_s=2.0),
+                    gates=np.array([gt.center for gt in changed.gates]), **run)
+    assert ReplanConfig().tail_ray_hold_s == 2.0 and ReplanConfig().on_gate == 0.4    # the defaults
+    assert plain.ok and held.ok and mapped.ok
+    assert miss(ref) > 2.0
+    assert miss(held.trajectory) < miss(plain.trajectory) - 0.5, (miss(plain.trajectory), miss(held.trajectory))
+    assert miss(mapped.trajectory) == pytest.approx(miss(plain.trajectory), abs=1e-6)
 
 
 def test_ray_targets_lie_on_the_ray_at_their_share_of_the_way_from_the_start():
