@@ -73,6 +73,9 @@ class RunSpec:
     processes: bool = False
     planner_settings: tuple = ()    # "FIELD=VALUE" PlannerConfig overrides (--planner-set)
     map_delay_s: float = 0.0        # lockstep: s from a depth frame to its tiles in the planner's map
+    opt_delay_s: float | None = None   # lockstep: a fixed delay before a new trajectory acts, s, instead
+    #                                    of the optimizer's measured time (None): runs that do not
+    #                                    depend on the machine's timing, for comparing planner variants
 
     @property
     def name(self) -> str:
@@ -104,6 +107,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map-delay", type=float, default=0.0, metavar="S",
                         help="lockstep: s (sim) from a depth frame to its tiles in the planner's map, to play "
                              "the process deployment's depth -> planner latency (default 0)")
+    parser.add_argument("--opt-delay", type=float, default=None, metavar="MS",
+                        help="lockstep: a fixed delay, ms, before each new trajectory acts instead of the "
+                             "optimizer's measured time: runs that repeat exactly whatever the machine's load, "
+                             "for comparing planner variants (default: measured, as in flight)")
     parser.add_argument("--from-reports", action="store_true",
                         help="fly nothing: rebuild bench.json, the table and the figures from OUT/reports")
 
@@ -127,7 +134,9 @@ def run_one(spec: RunSpec, scenario: str, report_dir: Path) -> dict:
 
     report = run_lockstep(scenario, spec.mode, pilot, total_time=spec.total_time_s, seed=spec.seed,
                           config=LockstepConfig(planner_settings=spec.planner_settings,
-                                                map_delay_s=spec.map_delay_s))
+                                                map_delay_s=spec.map_delay_s,
+                                                opt_delay="measured" if spec.opt_delay_s is None
+                                                else spec.opt_delay_s))
     write_report(report, path)
     return json.loads(path.read_text())
 
@@ -345,6 +354,9 @@ def markdown_table(rows: list[dict], simplified: dict | None, ratio: dict, meta:
              *([f"Planner variant: {', '.join(f'`{v}`' for v in variant)}", ""] if variant else []),
              *([f"Map delay (lockstep): {meta['map_delay_s']:g} s from a depth frame to its tiles in the planner's "
                 "map", ""] if meta.get("map_delay_s") else []),
+             *([f"Optimizer delay (lockstep): fixed {1e3 * meta['opt_delay_s']:g} ms, not the measured time; the "
+                "optimization times in the table are still measured", ""]
+               if meta.get("opt_delay_s") is not None else []),
              "| mode | T (s) | mean speed (m/s) | paper speed (m/s) | runs | collision-free | all gates | "
              "overlap m | opt ms mean | opt ms median | opt ms p95 | iterations mean | replans/run | paper |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -576,7 +588,8 @@ def load_reports(specs: list[RunSpec], report_dir: Path):
 def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MODES, out: Path = Path("out/bench_paper"),
           processes: bool = False, seed: int = 0, jobs: int = 1, figures: bool = True, simplified_reps: int = 30,
           command: str = "htp bench paper", progress: bool = True, from_reports: bool = False,
-          resume: bool = False, planner_settings=(), map_delay_s: float = 0.0) -> dict:
+          resume: bool = False, planner_settings=(), map_delay_s: float = 0.0,
+          opt_delay_s: float | None = None) -> dict:
     """Run the bench; write bench.json, bench.md, reports/ and the figures into ``out``.
     ``from_reports``: fly nothing, rebuild everything from ``out/reports``.
     ``planner_settings``: "FIELD=VALUE" PlannerConfig overrides for every run and for the
@@ -595,7 +608,13 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
         raise ValueError(f"map_delay_s must be >= 0 s, got {map_delay_s!r}")
     if map_delay_s and processes:
         raise ValueError("map_delay_s plays the deployment's map latency in lockstep; --processes has its own")
-    specs = [RunSpec(m, float(t), seed + k, processes, planner_settings, float(map_delay_s))
+    if opt_delay_s is not None:
+        if not (isinstance(opt_delay_s, (int, float)) and math.isfinite(opt_delay_s) and opt_delay_s >= 0):
+            raise ValueError(f"opt_delay_s must be >= 0 s, got {opt_delay_s!r}")
+        if processes:
+            raise ValueError("opt_delay_s fixes the optimizer's delay in lockstep; --processes has the real one")
+        opt_delay_s = float(opt_delay_s)
+    specs = [RunSpec(m, float(t), seed + k, processes, planner_settings, float(map_delay_s), opt_delay_s)
              for t in totals for m in modes for k in range(runs)]
     t_start = time.perf_counter()
     if from_reports:
@@ -610,7 +629,8 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
             "machine": f"{_cpu_model()}, {os.cpu_count()} CPUs, {platform.machine()}, Python {platform.python_version()}",
             "scenario": scenario, "deployment": "processes" if processes else "lockstep", "jobs": jobs,
             "wall_s": round(time.perf_counter() - t_start, 1), "from_reports": from_reports,
-            "planner_settings": list(planner_settings), "map_delay_s": float(map_delay_s)}
+            "planner_settings": list(planner_settings), "map_delay_s": float(map_delay_s),
+            "opt_delay_s": opt_delay_s}
     result = {"rows": rows, "ratios": ratio, "simplified": simplified, "meta": meta,
               "errors": [{"run": s.name, "error": e} for s, _, e in results if e],
               "runs": [{"run": s.name, "mode": s.mode, "total_time_s": s.total_time_s, "seed": s.seed,
@@ -644,7 +664,8 @@ def run(args) -> int:
     result = bench(args.scenario, totals, runs, tuple(args.modes), args.out, args.processes, args.seed, args.jobs,
                    not args.no_figures, 5 if args.quick and args.simplified_reps == 30 else args.simplified_reps,
                    command=f"htp {argv}", from_reports=args.from_reports, resume=args.resume,
-                   planner_settings=_checked_settings(args.planner_set), map_delay_s=args.map_delay)
+                   planner_settings=_checked_settings(args.planner_set), map_delay_s=args.map_delay,
+                   opt_delay_s=None if args.opt_delay is None else args.opt_delay / 1e3)
     print((args.out / "bench.md").read_text(), end="")
     print(f"written: {args.out / 'bench.json'}, {args.out / 'bench.md'}"
           + (f", figures {', '.join(result.get('figures', []))}" if result.get("figures") else ""))

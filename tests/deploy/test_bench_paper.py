@@ -1,5 +1,7 @@
 """htp bench paper: rows with the contract keys, a table and the figures."""
+import argparse
 import json
+import math
 
 import pytest
 
@@ -121,6 +123,33 @@ def test_the_planner_variant_reaches_every_run_and_the_record(tmp_path, run_spec
     bench_paper.bench("short_course_changed", totals=[10.0], runs=1, out=tmp_path / "b", simplified_reps=0,
                       figures=False, progress=False, planner_settings=["request_budget_ms=15"])
     assert [s.planner_settings for s in run_specs] == [("request_budget_ms=15",)] * 2
+
+
+def test_a_fixed_optimizer_delay_reaches_every_lockstep_run_and_the_record(tmp_path, run_specs):
+    data = bench_paper.bench("short_course_changed", totals=[10.0], runs=2, out=tmp_path, simplified_reps=0,
+                             figures=False, progress=False, opt_delay_s=0.004)
+    assert [s.opt_delay_s for s in run_specs] == [0.004] * 4 and data["meta"]["opt_delay_s"] == 0.004
+    assert "Optimizer delay (lockstep): fixed 4 ms" in (tmp_path / "bench.md").read_text()
+    run_specs.clear()
+    data = bench_paper.bench("short_course_changed", totals=[10.0], runs=1, out=tmp_path / "m", simplified_reps=0,
+                             figures=False, progress=False)
+    assert [s.opt_delay_s for s in run_specs] == [None] * 2 and data["meta"]["opt_delay_s"] is None
+    assert "Optimizer delay" not in (tmp_path / "m" / "bench.md").read_text()
+    for bad, kw in ((-0.001, {}), (math.nan, {}), (0.004, {"processes": True})):
+        with pytest.raises(ValueError, match="opt_delay_s"):
+            bench_paper.bench("short_course_changed", totals=[10.0], runs=1, out=tmp_path / "x", progress=False,
+                              opt_delay_s=bad, **kw)
+
+
+def test_the_opt_delay_option_is_in_ms(tmp_path, monkeypatch):
+    seen = {}
+    monkeypatch.setattr(bench_paper, "bench", lambda *a, **kw: seen.update(kw) or {"errors": []})
+    parser = argparse.ArgumentParser()
+    bench_paper.add_arguments(parser)
+    (tmp_path / "bench.md").write_text("table\n")
+    args = parser.parse_args(["--out", str(tmp_path), "--opt-delay", "4", "--no-figures"])
+    bench_paper.run(args)
+    assert seen["opt_delay_s"] == pytest.approx(0.004)
 
 
 def test_a_map_delay_reaches_every_lockstep_run_and_the_record(tmp_path, run_specs):
