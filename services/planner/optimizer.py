@@ -942,10 +942,10 @@ def _ray_gate_misses(guidance: np.ndarray, origin: np.ndarray, gates: np.ndarray
     """Where the click's ray (from the camera ``origin`` (3,) m through ``guidance`` (3,) m)
     passes the gate centres ``gates`` (N, 3) m: the distance along the ray to each one's foot
     (N,) m (negative behind the camera), the feet (N, 3) m and the miss (N,) m; None for a ray
-    of no length."""
+    of no length or no gates."""
     ray = guidance - origin
     depth = float(np.linalg.norm(ray))
-    if depth < 1e-6:
+    if depth < 1e-6 or not len(gates):
         return None
     d = ray / depth
     foot = (gates - origin) @ d
@@ -956,7 +956,7 @@ def _ray_gate_misses(guidance: np.ndarray, origin: np.ndarray, gates: np.ndarray
 def _aims_off_the_map(guidance: np.ndarray, origin: np.ndarray, gates: np.ndarray, miss: float) -> bool:
     """Whether the click's ray passes no gate of the prior map (``gates`` (N, 3) m) ahead of
     the camera within ``miss`` m: it aims at something the map does not have there."""
-    misses = _ray_gate_misses(guidance, origin, gates) if len(gates) else None
+    misses = _ray_gate_misses(guidance, origin, gates)
     if misses is None:          # no map to tell, or no ray
         return False
     foot, _, off = misses
@@ -977,7 +977,7 @@ def _on_gate_guidance(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, o
     clicked from afar, past the gate and on to its far bar when clicked from close by.  A ray
     aimed at a moved gate passes the prior one too far off to count."""
     t_last = min(plan.t_s + config.lookahead_s, traj.t_end)
-    misses = _ray_gate_misses(guidance, origin, gates) if len(gates) else None
+    misses = _ray_gate_misses(guidance, origin, gates)
     if plan.t_hg is None or misses is None or t_last <= plan.t_s:
         return None
     foot, aim, off = misses
