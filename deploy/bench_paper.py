@@ -660,6 +660,11 @@ def run(args) -> int:
     runs = 2 if args.quick else args.runs
     if runs < 1:
         raise SystemExit("--runs must be >= 1")
+    for flag, value in (("--map-delay", args.map_delay), ("--opt-delay", args.opt_delay)):
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise SystemExit(f"htp bench paper: {flag} must be a number >= 0, got {value:g}")
+        if value and args.processes:
+            raise SystemExit(f"htp bench paper: {flag} is for lockstep runs; --processes has the real delays")
     argv = " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("htp") else "bench paper"
     result = bench(args.scenario, totals, runs, tuple(args.modes), args.out, args.processes, args.seed, args.jobs,
                    not args.no_figures, 5 if args.quick and args.simplified_reps == 30 else args.simplified_reps,

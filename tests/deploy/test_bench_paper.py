@@ -150,6 +150,13 @@ def test_the_opt_delay_option_is_in_ms(tmp_path, monkeypatch):
     args = parser.parse_args(["--out", str(tmp_path), "--opt-delay", "4", "--no-figures"])
     bench_paper.run(args)
     assert seen["opt_delay_s"] == pytest.approx(0.004)
+    # a bad delay is a usage error, before anything flies
+    seen.clear()
+    for argv, match in ((["--opt-delay", "-1"], "--opt-delay must be"), (["--map-delay", "nan"], "--map-delay must be"),
+                        (["--opt-delay", "4", "--processes"], "--opt-delay is for lockstep")):
+        with pytest.raises(SystemExit, match=match):
+            bench_paper.run(parser.parse_args(["--out", str(tmp_path), *argv]))
+    assert seen == {}
 
 
 def test_a_map_delay_reaches_every_lockstep_run_and_the_record(tmp_path, run_specs):
