@@ -658,30 +658,22 @@ def test_a_click_on_a_rotated_gate_from_the_curve_before_it_keeps_the_courses_ap
             replan(ref, ref, empty_field, t_now, "htp", g, ReplanConfig(on_gate=0.4), guidance_origin=p, gates=bad)
 
 
-def test_a_moved_gate_clicked_from_afar_is_reached_further_with_the_ray_hold(empty_field):
+def test_a_moved_gate_clicked_from_afar_is_reached_further_with_the_ray_hold(moved_gate, empty_field):
     """Gate 9 of the changed soccer field is moved 2.5 m.  Clicked on its new centre from 12 m,
     2.6 s before the course crosses its plane, the point (speed x 1 s on the ray) lies beside
     the course right ahead of the vehicle and the guided tail's shift had faded out before the
     gate; held while the ray still comes back towards the course (``tail_ray_hold_s``) the
     crossing moves towards the gate.  Only for a click aimed off the prior map: with a gate of
     the map on the ray (the changed map's centres passed as if prior) nothing is held."""
+    ref, gate, t_cross = moved_gate
     prior, changed = load_scenario("soccer_field"), load_scenario("soccer_field_changed")
-    ref = build_reference(prior, total_time_s=35.0).refine(4)
-    gate = changed.gates[8]
-    t = np.linspace(ref.t0, ref.t_end, 40001)
-    side = (ref(t) - gate.center) @ gate.normal
-    near = np.linalg.norm(ref(t) - gate.center, axis=1) < 4.0
-    t_cross = float(t[np.flatnonzero(near[:-1] & (side[:-1] < 0) & (side[1:] >= 0))[0]])
     t_now = t_cross - 2.6
     p = ref(t_now)
     g = p + float(np.linalg.norm(ref(t_now, 1))) * (gate.center - p) / np.linalg.norm(gate.center - p)
 
     def miss(traj):
         """How far beside the gate's centre (m, along its width) the course crosses its plane."""
-        tt = np.linspace(t_now, t_now + 4.0, 40001)
-        d = (traj(tt) - gate.center) @ gate.normal
-        k = np.flatnonzero((d[:-1] < 0) & (d[1:] >= 0) & (np.linalg.norm(traj(tt[:-1]) - gate.center, axis=1) < 4.0))[0]
-        return abs(float((traj(tt[k]) - gate.center) @ gate.lateral))
+        return abs(float(_gate_crossing(traj, gate, t_now, t_now + 4.0)[0]))
 
     prior_gates = np.array([gt.center for gt in prior.gates])
     run = dict(guidance_origin=p)
