@@ -290,18 +290,21 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
         raise ValueError("LockstepConfig.planner_settings apply to the default planner, not to a planner_factory")
     if planner_factory is None:
         from services.planner.config import PlannerConfig
-        from services.planner.core import PlannerCore
+        from services.planner.core import PlannerCore, frozen_clock
 
         pcfg = apply_settings(PlannerConfig(mode=mode), config.planner_settings)
+        brake_clock = time.perf_counter
         if config.opt_delay != "measured":
             # Reproducible runs: the planner's start-time margin must not follow measured
-            # optimizer times either (PlannerConfig wants latency_safety > 0: a negligible one).
+            # optimizer times either (PlannerConfig wants latency_safety > 0: a negligible one),
+            # nor the brake's switch (charged with its own decision's wall time otherwise).
+            brake_clock = frozen_clock
             fixed = 0.0 if config.opt_delay == "none" else float(config.opt_delay)
             pcfg = replace(pcfg, latency_safety=1e-9, min_latency_s=max(pcfg.min_latency_s, fixed))
             pcfg = pcfg.without_time_budgets()
 
         def planner_factory(s):
-            return PlannerCore(s, pcfg)
+            return PlannerCore(s, pcfg, brake_clock=brake_clock)
     planner = _PlannerPort(planner_factory(sc), mapper, mode, config.guidance_ttl_s)
     operator = OperatorCore(OperatorConfig(mode=mode), sc.world_size)
     person, pilot_name = make_pilot(pilot if mode == "htp" else None, seed, len(sc.gates))

@@ -191,12 +191,21 @@ def _has_map(edf) -> bool:
     return n_tiles is None or n_tiles > 0
 
 
+def frozen_clock() -> float:
+    """A wall clock that never moves (s): for ``PlannerCore(brake_clock=...)`` where the
+    brake's switch must not depend on the machine's load (tests, reproducible lockstep)."""
+    return 0.0
+
+
 class PlannerCore:
-    """See the module docstring.  ``total_time_s`` overrides the scenario's mission time."""
+    """See the module docstring.  ``total_time_s`` overrides the scenario's mission time.
+    ``brake_clock`` (s, monotonic) times the brake decision that its switch must wait for
+    (``_plan_brake``): the wall clock in flight, ``frozen_clock`` to charge it nothing."""
 
     def __init__(self, scenario: Scenario, config: PlannerConfig = PlannerConfig(),
-                 total_time_s: float | None = None):
+                 total_time_s: float | None = None, brake_clock=time.perf_counter):
         self.scenario = scenario
+        self._brake_clock = brake_clock
         self.config = config.for_scenario(scenario)
         # the prior map's gates (the reference runs through them; where they are now, the planner
         # learns from its sensing only)
@@ -457,6 +466,7 @@ class PlannerCore:
     def _replan_locked(self, mode: Mode, guidance, t_request, trigger: str, interrupt=None,
                        guidance_origin=None) -> ReplanOutcome:
         w_entry = time.perf_counter()
+        c_entry = self._brake_clock()
         t_entry = self._state.t if self._state is not None else self.reference.t0
         with self._data_lock:
             traj, edf = self._trajectory, self._edf
@@ -485,7 +495,7 @@ class PlannerCore:
         if (trigger == "obstacle" and self.config.brake and self._brake is None
                 and status is ReplanStatus.INFEASIBLE and not result.interrupted):
             left = result.trajectory if applies else traj      # what the vehicle would fly on
-            brake = self._plan_brake(left, edf, t_entry, w_entry)
+            brake = self._plan_brake(left, edf, t_entry, c_entry)
             if isinstance(brake, tuple) and (bad := unflyable(brake[0], self.scenario)):
                 log.warning("brake at t=%.2f s discarded: %s", t_start, bad)
                 brake = f"the braking trajectory is unflyable ({bad})"
@@ -522,16 +532,17 @@ class PlannerCore:
         return out
 
     # ------------------------------------------------------------------ braking
-    def _plan_brake(self, traj: UniformBSpline, edf, t_entry: float, w_entry: float):
+    def _plan_brake(self, traj: UniformBSpline, edf, t_entry: float, c_entry: float):
         """The braking trajectory for ``traj`` (module docstring, "Braking"), as
         (spline, BrakeInfo, (first, last) changed control point), or a string saying why
-        there is none.  ``t_entry`` s / ``w_entry`` (perf_counter s): the state's time and
-        the wall clock when the replan began (the switch waits for this computation)."""
+        there is none.  ``t_entry`` s / ``c_entry`` (``brake_clock`` s): the state's time and
+        the clock when the replan began (the switch waits for this computation)."""
         cfg, lim = self.config, self.config.replan
         t_now = self._state.t if self._state is not None else t_entry
         # the vehicle flies the old trajectory until the new one arrives: after the replan's
         # wall time so far (a lockstep runner charges it), the minimum latency and ~10 ms for this
-        t_switch = max(t_now + cfg.min_latency_s, t_entry + (time.perf_counter() - w_entry) + cfg.min_latency_s + 0.01)
+        t_switch = max(t_now + cfg.min_latency_s,
+                       t_entry + (self._brake_clock() - c_entry) + cfg.min_latency_s + 0.01)
         if not traj.t0 <= t_switch < traj.t_end - traj.dt:
             return "too close to the end of the trajectory"
         v0 = float(np.linalg.norm(traj(t_switch, 1)))

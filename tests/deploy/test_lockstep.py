@@ -1,4 +1,6 @@
 """Lockstep flights: every core wired in one process (the integration test of the cores)."""
+import time
+
 import numpy as np
 import pytest
 
@@ -88,10 +90,13 @@ def test_planner_settings_configure_the_default_planner(monkeypatch):
 
     seen = []
 
+    clocks = []
+
     class Recording(core_module.PlannerCore):
-        def __init__(self, scenario, config=core_module.PlannerConfig()):
+        def __init__(self, scenario, config=core_module.PlannerConfig(), **kwargs):
             seen.append(config)
-            super().__init__(scenario, config)
+            clocks.append(kwargs.get("brake_clock"))
+            super().__init__(scenario, config, **kwargs)
 
     monkeypatch.setattr(core_module, "PlannerCore", Recording)
     cfg = LockstepConfig(max_time_s=1.0, planner_settings=("replan.hg_time=arrival", "brake=false"),
@@ -100,6 +105,11 @@ def test_planner_settings_configure_the_default_planner(monkeypatch):
     assert r["sim_time_s"] > 0
     assert seen and seen[0].replan.hg_time == "arrival" and seen[0].brake is False
     assert seen[0].mode.value == "htp"
+    # the brake's switch is charged with its decision's wall time, unless the delays are fixed
+    assert clocks[0] is time.perf_counter
+    run_lockstep("short_course_changed", "htp", "synthetic", seed=0,
+                 config=LockstepConfig(max_time_s=0.5, opt_delay=0.004))
+    assert clocks[1] is core_module.frozen_clock and seen[1].min_latency_s >= 0.004
     with pytest.raises(ValueError, match="no field 'nope'"):
         run_lockstep("short_course_changed", "htp", config=LockstepConfig(planner_settings=("nope=1",)))
     with pytest.raises(ValueError, match="planner_factory"):

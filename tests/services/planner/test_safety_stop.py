@@ -7,7 +7,7 @@ import pytest
 
 from common.scenario import load_scenario
 from services.planner.config import PlannerConfig
-from services.planner.core import PlannerCore, brake_trajectory, stop_warp
+from services.planner.core import PlannerCore, brake_trajectory, frozen_clock, stop_warp
 from services.planner.optimizer import ReplanStatus
 
 RADIUS = 0.2   # m, the vehicle's collision sphere (VehicleParams.radius)
@@ -51,11 +51,13 @@ def no_detour_config() -> PlannerConfig:
     return replace(base, replan=replace(base.replan, box=0.25, max_retries=0))
 
 
-def blocked_core(course, time_nearest):
+def blocked_core(course, time_nearest, brake_clock=frozen_clock):
     """A warmed-up planner on the course whose replans cannot get round the pole:
-    (core, pole, time the reference passes it s)."""
+    (core, pole, time the reference passes it s).  The brake decision is charged no wall
+    time (``frozen_clock``) unless ``brake_clock`` says otherwise, so a loaded machine
+    cannot make the stop late."""
     sc, pole, edf = course
-    core = PlannerCore(sc, no_detour_config())
+    core = PlannerCore(sc, no_detour_config(), brake_clock=brake_clock)
     core.warm_up()
     core.set_edf(edf)
     return core, pole, time_nearest(core.reference, pole.center)
@@ -121,6 +123,22 @@ def test_a_blocked_pole_brakes_to_a_stop_before_it(blocked_flight):
     assert np.linalg.norm(traj(info.t_stop + 0.3, 1)) < 0.05
     assert pole_clearance(pole, traj(x)).min() >= RADIUS
     assert pole_clearance(pole, info.p_stop[None]).min() >= RADIUS
+
+
+def test_the_brake_switch_waits_for_the_decision_s_wall_time(blocked_flight, course, time_nearest):
+    # In flight the vehicle flies on while the planner decides: a decision that takes 0.15 s
+    # (a clock that jumps 0.15 s between reads) switches 0.15 s later than a free one, and so
+    # must brake sooner (at the replan before: the free one judged the pole still clearable).
+    core, _, _, _, outcomes = blocked_flight
+    latency = core.config.min_latency_s + 0.01
+    t_free, free = next((t, o) for t, _, o in outcomes if o.trigger == "brake")
+    assert free.brake.t_switch == pytest.approx(t_free + latency, abs=1e-9)
+    ticks = iter(np.arange(0.0, 1000.0, 0.15))
+    core, _, t_pole = blocked_core(course, time_nearest, brake_clock=lambda: float(next(ticks)))
+    _, _, slow = fly(core, t_pole - 2.0, t_free + 0.01)
+    t_slow, brake = next((t, o) for t, _, o in slow if o.trigger == "brake")
+    assert brake.brake.t_switch == pytest.approx(t_slow + 0.15 + latency, abs=1e-9)
+    assert t_slow < t_free and not brake.brake.late and brake.brake.stop_m < brake.brake.contact_m
 
 
 @pytest.mark.parametrize("name", ["short_course_changed", "soccer_field_changed"])
