@@ -198,6 +198,19 @@ class ReplanConfig:
     #                                  towards the far bar.  The guidance becomes the course at t_hg
     #                                  moved by the ray's miss at the gate (_on_gate_guidance).  Needs
     #                                  the prior map's gates (replan(gates=); PlannerCore passes them)
+    on_gate_angle: float = 20.0      # deg: ... but a click whose point lies short of that gate, with its
+    #                                  ray meeting the course there within this angle of the course's
+    #                                  direction, keeps its point: the straight line to the gate comes
+    #                                  in as the course does, so the point's offset from the course says
+    #                                  what the course does not -- an obstacle the map does not have yet
+    #                                  (the pole 2.4 m before gate 3 of soccer_field_changed, clicked
+    #                                  beside at 14-17 deg; re-cut onto the course, the drone hit it in
+    #                                  5 of 20 runs at 6 m/s); the clicks on the rotated gate 6 from the
+    #                                  curve before it come in at 26-36 deg.  0: every such click re-cut
+    on_gate_keep: float = 0.75       # m: ... and lies at most this far from where it would be re-cut to
+    #                                  (a sidestep; those pole clicks: 0.15-0.7 m; farther, it is the
+    #                                  straight line cutting the course's curve into a rotated gate --
+    #                                  gate 7 clicked from 17 m at 14-17 deg, 0.8-1.8 m)
     ray_weight: float = 0.0          # x w_hg per sample: with the click's ray origin (guidance_origin),
     #                                  the approach to the guidance point is pulled onto the ray too
     #                                  (_ray_targets): ray_samples points between t_s and t_hg, from
@@ -308,6 +321,11 @@ class ReplanConfig:
                              f"{self.ray_weight!r}, {self.ray_samples!r}, {self.ray_from!r}")
         if not (isinstance(self.on_gate, (int, float)) and math.isfinite(self.on_gate) and self.on_gate >= 0):
             raise ValueError(f"ReplanConfig.on_gate must be a number >= 0 m, got {self.on_gate!r}")
+        if not (isinstance(self.on_gate_angle, (int, float)) and 0 <= self.on_gate_angle <= 90):
+            raise ValueError(f"ReplanConfig.on_gate_angle must be 0 .. 90 deg, got {self.on_gate_angle!r}")
+        if not (isinstance(self.on_gate_keep, (int, float)) and math.isfinite(self.on_gate_keep)
+                and self.on_gate_keep >= 0):
+            raise ValueError(f"ReplanConfig.on_gate_keep must be a number >= 0 m, got {self.on_gate_keep!r}")
         if not (math.isfinite(self.retry_min_gain) and self.retry_min_gain >= 0):
             raise ValueError(f"ReplanConfig.retry_min_gain must be a number >= 0 m, got {self.retry_min_gain!r}")
         if self.hg_time not in ("closest", "arrival"):
@@ -970,7 +988,9 @@ def _on_gate_guidance(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, o
     ``origin`` (3,) m: the camera the ray through ``guidance`` was cast from; ``gates`` (N, 3) m:
     the prior map's gate centres.  A gate counts when the ray passes within ``config.on_gate`` m
     of its centre ahead of the camera (before the point or beyond it) and the course from
-    ``t_s`` to ``t_s + lookahead_s`` passes within ``config.on_gate`` of the ray's point there.
+    ``t_s`` to ``t_s + lookahead_s`` passes within ``config.on_gate`` of the ray's point there --
+    unless the gate lies beyond the point and the ray meets the course there within
+    ``config.on_gate_angle`` of its direction (then None: the point is kept).
     The guidance is then ``traj(t_hg)`` plus the ray's miss of the course at that gate (across
     the path): what the click says about the course -- a little off at the gate -- without the
     straight line its point, cut at speed x t_pred, draws: inside the curve before a gate
@@ -985,11 +1005,19 @@ def _on_gate_guidance(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, o
     if not on_ray.any():
         return None
     _, (course, velocity) = _knot_grid_samples(traj, plan.t_s, t_last, 10, (0, 1))
+    depth = float(np.linalg.norm(guidance - origin))
+    cos_max = math.cos(math.radians(config.on_gate_angle))
     for i in np.flatnonzero(on_ray)[np.argsort(foot[on_ray])]:       # the nearest such gate
         gap = np.linalg.norm(course - aim[i], axis=1)
         k = int(np.argmin(gap))
         if gap[k] < config.on_gate:
-            return traj(plan.t_hg) + _across(aim[i] - course[k], velocity[k])
+            ray_dir = (guidance - origin) / depth
+            speed = float(np.linalg.norm(velocity[k]))
+            recut = traj(plan.t_hg) + _across(aim[i] - course[k], velocity[k])
+            if (foot[i] > depth and speed > 1e-3 and float(ray_dir @ velocity[k]) / speed > cos_max
+                    and float(np.linalg.norm(recut - guidance)) <= config.on_gate_keep):
+                return None       # a sidestep short of a gate the straight line reaches as the course does
+            return recut
     return None
 
 

@@ -10,7 +10,7 @@ from common.scenario import load_scenario
 from common.bspline import UniformBSpline
 from services.planner.optimizer import (Algorithm, Fallback, Mode, ReplanConfig, ReplanStatus, _build_problem, _FieldQuery,
                                         _Objective, _Plan, _on_gate_guidance, _plan_horizon, _ray_targets,
-                                        _tail_offsets, replan)
+                                        _smoothstep, _tail_offsets, replan)
 
 EPS = 0.25
 
@@ -306,6 +306,10 @@ def test_config_validation():
     for bad in (-0.1, math.nan, "0.4"):
         with pytest.raises(ValueError, match="on_gate"):
             ReplanConfig(on_gate=bad)
+    for bad in ({"on_gate_angle": -1.0}, {"on_gate_angle": 91.0}, {"on_gate_angle": math.nan},
+                {"on_gate_keep": -0.1}, {"on_gate_keep": math.inf}, {"on_gate_keep": "1"}):
+        with pytest.raises(ValueError, match="on_gate_"):
+            ReplanConfig(**bad)
 
 
 # --------------------------------------------------------------- infeasible: fallback
@@ -616,6 +620,57 @@ def test_a_click_on_a_gate_the_course_runs_through_guides_the_course_not_the_str
     else:
         np.testing.assert_allclose(got, [*expect, 1.5], atol=0.02)
     assert _on_gate_guidance(traj, plan, g, o, np.zeros((0, 3)), ReplanConfig(on_gate=0.4)) is None
+
+
+@pytest.mark.parametrize("origin_y, gate_x, along, settings, expect", [
+    (0.6, 8.0, 4.0, {}, None),                           # 0.3 m beside, 4 deg off the course: kept
+    (0.6, 8.0, 4.0, {"on_gate_angle": 0.0}, (4, 0)),     # off: re-cut as every other
+    (0.6, 8.0, 4.0, {"on_gate_keep": 0.2}, (4, 0)),      # more than on_gate_keep beside: re-cut
+    (2.0, 8.0, 4.0, {"on_gate_angle": 30.0}, (4, 0)),    # 1 m beside (a corner cut, not a sidestep)
+    (1.2, 3.0, 1.5, {}, (4, 0)),                         # 0.64 m beside, but 22 deg off: re-cut
+    (0.6, 2.0, 4.0, {}, (4, 0)),                         # the point past the gate: re-cut
+])
+def test_a_sidestep_short_of_a_gate_the_straight_line_reaches_like_the_course_is_kept(
+        origin_y, gate_x, along, settings, expect):
+    """``on_gate_angle`` / ``on_gate_keep``: a point short of the gate, a little beside a course
+    that comes into the gate as the click's ray does, is what the person meant (beside something
+    the map does not have yet); only a steeper ray, a larger offset or a point past the gate is
+    re-cut onto the course."""
+    traj, plan = _straight_course()
+    o, a = np.array([0.0, origin_y, 1.5]), np.array([gate_x, 0.0, 1.5])
+    g = o + along * (a - o) / np.linalg.norm(a - o)
+    got = _on_gate_guidance(traj, plan, g, o, a[None], ReplanConfig(on_gate=0.4, **settings))
+    if expect is None:
+        assert got is None
+    else:
+        np.testing.assert_allclose(got, [*expect, 1.5], atol=0.02)
+
+
+def test_a_click_beside_a_pole_the_map_does_not_have_yet_keeps_the_drone_off_it(empty_field):
+    """The pole 2.4 m before gate 3 of the changed soccer field, on the course: clicked from
+    afar the person aims through the gate's opening beside it, the ray 0.3 m off the gate's
+    centre and 0.64 m off the pole's.  The field has no pole yet (it is sensed 2.5 m ahead,
+    0.4 s at 6 m/s).  Re-cut onto the course, the replan runs through the pole; kept, it
+    passes it by more than the vehicle's 0.2 m radius."""
+    drop, pole = 1.5, np.array([6.0, -1.5])
+    x = 4.0 * 0.2 * (np.arange(40) - 2.0)
+    traj = UniformBSpline(0.0, 0.2, np.column_stack([x, -drop * _smoothstep(x / 6.0), np.full(40, 1.5)]))
+    gate = np.array([8.4, -drop, 1.5])
+    o = traj(0.0)
+    g = o + 4.0 * (gate + [0.0, 0.3, 0.0] - o) / np.linalg.norm(gate + [0.0, 0.3, 0.0] - o)
+    t = np.linspace(0.0, 6.0, 6001)
+
+    def clearance(result):
+        p = result.trajectory(t)
+        return float(np.min(np.hypot(p[:, 0] - pole[0], p[:, 1] - pole[1])) - 0.35)
+
+    kept, recut = (replan(traj, traj, empty_field, 0.0, "htp", g, ReplanConfig(on_gate_angle=angle),
+                          guidance_origin=o, gates=gate[None]) for angle in (20.0, 0.0))
+    assert kept.ok and recut.ok
+    np.testing.assert_allclose(kept.guidance, g)
+    assert np.linalg.norm(recut.guidance - g) > 0.2
+    assert clearance(recut) < 0.0 and clearance(kept) > 0.2, (clearance(recut), clearance(kept))
+    assert ReplanConfig().on_gate_angle == 20.0 and ReplanConfig().on_gate_keep == 0.75    # the defaults
 
 
 def test_a_click_on_a_rotated_gate_from_the_curve_before_it_keeps_the_courses_approach(empty_field):
