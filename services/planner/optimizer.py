@@ -211,6 +211,10 @@ class ReplanConfig:
     #                                  (a sidestep; those pole clicks: 0.15-0.7 m; farther, it is the
     #                                  straight line cutting the course's curve into a rotated gate --
     #                                  gate 7 clicked from 17 m at 14-17 deg, 0.8-1.8 m)
+    on_gate_room: float = 1.5        # m: ... and lies at least this far short of the gate (room for what
+    #                                  it steps past): a point nearer the gate is a click on the gate --
+    #                                  kept 0.5 m before the rotated gate 6, the course ran into its frame
+    #                                  and braked there in 4 of 48 process flights (BENCHMARKS.md, "Flights")
     ray_weight: float = 0.0          # x w_hg per sample: with the click's ray origin (guidance_origin),
     #                                  the approach to the guidance point is pulled onto the ray too
     #                                  (_ray_targets): ray_samples points between t_s and t_hg, from
@@ -326,6 +330,9 @@ class ReplanConfig:
         if not (isinstance(self.on_gate_keep, (int, float)) and math.isfinite(self.on_gate_keep)
                 and self.on_gate_keep >= 0):
             raise ValueError(f"ReplanConfig.on_gate_keep must be a number >= 0 m, got {self.on_gate_keep!r}")
+        if not (isinstance(self.on_gate_room, (int, float)) and math.isfinite(self.on_gate_room)
+                and self.on_gate_room >= 0):
+            raise ValueError(f"ReplanConfig.on_gate_room must be a number >= 0 m, got {self.on_gate_room!r}")
         if not (math.isfinite(self.retry_min_gain) and self.retry_min_gain >= 0):
             raise ValueError(f"ReplanConfig.retry_min_gain must be a number >= 0 m, got {self.retry_min_gain!r}")
         if self.hg_time not in ("closest", "arrival"):
@@ -989,8 +996,9 @@ def _on_gate_guidance(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, o
     the prior map's gate centres.  A gate counts when the ray passes within ``config.on_gate`` m
     of its centre ahead of the camera (before the point or beyond it) and the course from
     ``t_s`` to ``t_s + lookahead_s`` passes within ``config.on_gate`` of the ray's point there --
-    unless the gate lies beyond the point and the ray meets the course there within
-    ``config.on_gate_angle`` of its direction (then None: the point is kept).
+    unless the gate lies ``config.on_gate_room`` or more beyond the point, the ray meets the
+    course there within ``config.on_gate_angle`` of its direction and the re-cut would move the
+    point no more than ``config.on_gate_keep`` (then None: the point is kept, a sidestep).
     The guidance is then ``traj(t_hg)`` plus the ray's miss of the course at that gate (across
     the path): what the click says about the course -- a little off at the gate -- without the
     straight line its point, cut at speed x t_pred, draws: inside the curve before a gate
@@ -1014,7 +1022,8 @@ def _on_gate_guidance(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, o
             ray_dir = (guidance - origin) / depth
             speed = float(np.linalg.norm(velocity[k]))
             recut = traj(plan.t_hg) + _across(aim[i] - course[k], velocity[k])
-            if (foot[i] > depth and speed > 1e-3 and float(ray_dir @ velocity[k]) / speed > cos_max
+            if (foot[i] >= depth + config.on_gate_room and speed > 1e-3
+                    and float(ray_dir @ velocity[k]) / speed > cos_max
                     and float(np.linalg.norm(recut - guidance)) <= config.on_gate_keep):
                 return None       # a sidestep short of a gate the straight line reaches as the course does
             return recut

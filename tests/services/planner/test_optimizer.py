@@ -307,7 +307,8 @@ def test_config_validation():
         with pytest.raises(ValueError, match="on_gate"):
             ReplanConfig(on_gate=bad)
     for bad in ({"on_gate_angle": -1.0}, {"on_gate_angle": 91.0}, {"on_gate_angle": math.nan},
-                {"on_gate_keep": -0.1}, {"on_gate_keep": math.inf}, {"on_gate_keep": "1"}):
+                {"on_gate_keep": -0.1}, {"on_gate_keep": math.inf}, {"on_gate_keep": "1"},
+                {"on_gate_room": -1.0}, {"on_gate_room": math.nan}):
         with pytest.raises(ValueError, match="on_gate_"):
             ReplanConfig(**bad)
 
@@ -629,13 +630,15 @@ def test_a_click_on_a_gate_the_course_runs_through_guides_the_course_not_the_str
     (2.0, 8.0, 4.0, {"on_gate_angle": 30.0}, (4, 0)),    # 1 m beside (a corner cut, not a sidestep)
     (1.2, 3.0, 1.5, {}, (4, 0)),                         # 0.64 m beside, but 22 deg off: re-cut
     (0.6, 2.0, 4.0, {}, (4, 0)),                         # the point past the gate: re-cut
+    (0.6, 5.0, 4.0, {}, (4, 0)),                         # 1 m short of it (< on_gate_room): a click on the gate
+    (0.6, 5.0, 4.0, {"on_gate_room": 0.5}, None),        # ... unless the room asked for is less
 ])
 def test_a_sidestep_short_of_a_gate_the_straight_line_reaches_like_the_course_is_kept(
         origin_y, gate_x, along, settings, expect):
-    """``on_gate_angle`` / ``on_gate_keep``: a point short of the gate, a little beside a course
-    that comes into the gate as the click's ray does, is what the person meant (beside something
-    the map does not have yet); only a steeper ray, a larger offset or a point past the gate is
-    re-cut onto the course."""
+    """``on_gate_angle`` / ``on_gate_keep`` / ``on_gate_room``: a point well short of the gate, a
+    little beside a course that comes into the gate as the click's ray does, is what the person
+    meant (beside something the map does not have yet); a steeper ray, a larger offset, a point
+    near the gate or past it is re-cut onto the course."""
     traj, plan = _straight_course()
     o, a = np.array([0.0, origin_y, 1.5]), np.array([gate_x, 0.0, 1.5])
     g = o + along * (a - o) / np.linalg.norm(a - o)
