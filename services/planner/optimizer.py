@@ -198,15 +198,20 @@ class ReplanConfig:
     #                                  towards the far bar.  The guidance becomes the course at t_hg
     #                                  moved by the ray's miss at the gate (_on_gate_guidance).  Needs
     #                                  the prior map's gates (replan(gates=); PlannerCore passes them)
-    on_gate_angle: float = 20.0      # deg: ... but a click whose point lies short of that gate, with its
-    #                                  ray meeting the course there within this angle of the course's
-    #                                  direction, keeps its point: the straight line to the gate comes
-    #                                  in as the course does, so the point's offset from the course says
-    #                                  what the course does not -- an obstacle the map does not have yet
-    #                                  (the pole 2.4 m before gate 3 of soccer_field_changed, clicked
-    #                                  beside at 14-17 deg; re-cut onto the course, the drone hit it in
-    #                                  5 of 20 runs at 6 m/s); the clicks on the rotated gate 6 from the
-    #                                  curve before it come in at 26-36 deg.  0: every such click re-cut
+    on_gate_angle: float = 0.0       # deg, 0 = off (20 measured): ... but a click whose point lies
+    #                                  short of that gate, with its ray meeting the course there within
+    #                                  this angle of the course's direction, keeps its point: the
+    #                                  straight line to the gate comes in as the course does, so the
+    #                                  point's offset from the course says what the course does not --
+    #                                  an obstacle the map does not have yet (the pole 2.4 m before
+    #                                  gate 3 of soccer_field_changed, clicked beside at 14-17 deg;
+    #                                  re-cut onto the course, the drone hit it in 8 of 20 runs at
+    #                                  6 m/s, 3 with on_gate off); the clicks on gate 6 from the curve before
+    #                                  it come in at 26-36 deg.  0: every such click re-cut.  Off by
+    #                                  default: in lockstep at 5-6 m/s the pole was hit 8 -> 1 times
+    #                                  in 20, but through the processes at 4.3 m/s the course braked
+    #                                  before the rotated gate 6 in 4 of 32 flights (the code before:
+    #                                  0 of 16; BENCHMARKS.md, "Flights")
     on_gate_keep: float = 0.75       # m: ... and lies at most this far from where it would be re-cut to
     #                                  (a sidestep; those pole clicks: 0.15-0.7 m; farther, it is the
     #                                  straight line cutting the course's curve into a rotated gate --
@@ -214,7 +219,7 @@ class ReplanConfig:
     on_gate_room: float = 1.5        # m: ... and lies at least this far short of the gate (room for what
     #                                  it steps past): a point nearer the gate is a click on the gate --
     #                                  kept 0.5 m before the rotated gate 6, the course ran into its frame
-    #                                  and braked there in 4 of 48 process flights (BENCHMARKS.md, "Flights")
+    #                                  and braked there in 9 of 48 process flights (4 of 32 with the room)
     ray_weight: float = 0.0          # x w_hg per sample: with the click's ray origin (guidance_origin),
     #                                  the approach to the guidance point is pulled onto the ray too
     #                                  (_ray_targets): ray_samples points between t_s and t_hg, from

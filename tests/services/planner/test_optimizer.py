@@ -642,7 +642,7 @@ def test_a_sidestep_short_of_a_gate_the_straight_line_reaches_like_the_course_is
     traj, plan = _straight_course()
     o, a = np.array([0.0, origin_y, 1.5]), np.array([gate_x, 0.0, 1.5])
     g = o + along * (a - o) / np.linalg.norm(a - o)
-    got = _on_gate_guidance(traj, plan, g, o, a[None], ReplanConfig(on_gate=0.4, **settings))
+    got = _on_gate_guidance(traj, plan, g, o, a[None], ReplanConfig(on_gate=0.4, **{"on_gate_angle": 20.0, **settings}))
     if expect is None:
         assert got is None
     else:
@@ -673,7 +673,7 @@ def test_a_click_beside_a_pole_the_map_does_not_have_yet_keeps_the_drone_off_it(
     np.testing.assert_allclose(kept.guidance, g)
     assert np.linalg.norm(recut.guidance - g) > 0.2
     assert clearance(recut) < 0.0 and clearance(kept) > 0.2, (clearance(recut), clearance(kept))
-    assert ReplanConfig().on_gate_angle == 20.0 and ReplanConfig().on_gate_keep == 0.75    # the defaults
+    assert ReplanConfig().on_gate_angle == 0.0 and ReplanConfig().on_gate_keep == 0.75    # the defaults: off
 
 
 def test_a_click_on_a_rotated_gate_from_the_curve_before_it_keeps_the_courses_approach(empty_field):
