@@ -206,12 +206,12 @@ class ReplanConfig:
     #                                  an obstacle the map does not have yet (the pole 2.4 m before
     #                                  gate 3 of soccer_field_changed, clicked beside at 14-17 deg;
     #                                  re-cut onto the course, the drone hit it in 8 of 20 runs at
-    #                                  6 m/s, 3 with on_gate off); the clicks on gate 6 from the curve before
-    #                                  it come in at 26-36 deg.  0: every such click re-cut.  Off by
-    #                                  default: in lockstep at 5-6 m/s the pole was hit 8 -> 1 times
-    #                                  in 20, but through the processes at 4.3 m/s the course braked
-    #                                  before the rotated gate 6 in 4 of 32 flights (the code before:
-    #                                  0 of 16; BENCHMARKS.md, "Flights")
+    #                                  6 m/s, 3 with on_gate off); the clicks on the rotated gate 6
+    #                                  from the curve before it come in at 26-36 deg.  0: every such
+    #                                  click re-cut.  Off by default: in lockstep at 6 m/s the pole was
+    #                                  hit in 4 of 20 runs instead of 8, but through the processes at
+    #                                  4.3 m/s the course braked before the rotated gate 6 in 4 of 32
+    #                                  flights (the code before: 0 of 16; BENCHMARKS.md, "Flights")
     on_gate_keep: float = 0.75       # m: ... and lies at most this far from where it would be re-cut to
     #                                  (a sidestep; those pole clicks: 0.15-0.7 m; farther, it is the
     #                                  straight line cutting the course's curve into a rotated gate --
@@ -1018,13 +1018,13 @@ def _on_gate_guidance(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, o
     if not on_ray.any():
         return None
     _, (course, velocity) = _knot_grid_samples(traj, plan.t_s, t_last, 10, (0, 1))
-    depth = float(np.linalg.norm(guidance - origin))
+    depth = float(np.linalg.norm(guidance - origin))           # > 0: _ray_gate_misses answered
+    ray_dir = (guidance - origin) / depth
     cos_max = math.cos(math.radians(config.on_gate_angle))
     for i in np.flatnonzero(on_ray)[np.argsort(foot[on_ray])]:       # the nearest such gate
         gap = np.linalg.norm(course - aim[i], axis=1)
         k = int(np.argmin(gap))
         if gap[k] < config.on_gate:
-            ray_dir = (guidance - origin) / depth
             speed = float(np.linalg.norm(velocity[k]))
             recut = traj(plan.t_hg) + _across(aim[i] - course[k], velocity[k])
             if (foot[i] >= depth + config.on_gate_room and speed > 1e-3

@@ -88,9 +88,7 @@ def test_bad_arguments_are_refused():
 def test_planner_settings_configure_the_default_planner(monkeypatch):
     import services.planner.core as core_module
 
-    seen = []
-
-    clocks = []
+    seen, clocks = [], []
 
     class Recording(core_module.PlannerCore):
         def __init__(self, scenario, config=core_module.PlannerConfig(), **kwargs):

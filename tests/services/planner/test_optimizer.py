@@ -642,7 +642,7 @@ def test_a_sidestep_short_of_a_gate_the_straight_line_reaches_like_the_course_is
     traj, plan = _straight_course()
     o, a = np.array([0.0, origin_y, 1.5]), np.array([gate_x, 0.0, 1.5])
     g = o + along * (a - o) / np.linalg.norm(a - o)
-    got = _on_gate_guidance(traj, plan, g, o, a[None], ReplanConfig(on_gate=0.4, **{"on_gate_angle": 20.0, **settings}))
+    got = _on_gate_guidance(traj, plan, g, o, a[None], ReplanConfig(**{"on_gate": 0.4, "on_gate_angle": 20.0, **settings}))
     if expect is None:
         assert got is None
     else:
@@ -659,8 +659,8 @@ def test_a_click_beside_a_pole_the_map_does_not_have_yet_keeps_the_drone_off_it(
     x = 4.0 * 0.2 * (np.arange(40) - 2.0)
     traj = UniformBSpline(0.0, 0.2, np.column_stack([x, -drop * _smoothstep(x / 6.0), np.full(40, 1.5)]))
     gate = np.array([8.4, -drop, 1.5])
-    o = traj(0.0)
-    g = o + 4.0 * (gate + [0.0, 0.3, 0.0] - o) / np.linalg.norm(gate + [0.0, 0.3, 0.0] - o)
+    o, aim = traj(0.0), gate + [0.0, 0.3, 0.0]
+    g = o + 4.0 * (aim - o) / np.linalg.norm(aim - o)
     t = np.linspace(0.0, 6.0, 6001)
 
     def clearance(result):
