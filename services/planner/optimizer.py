@@ -210,8 +210,8 @@ class ReplanConfig:
     #                                  from the curve before it come in at 26-36 deg.  0: every such
     #                                  click re-cut.  Off by default: in lockstep at 6 m/s the pole was
     #                                  hit in 4 of 20 runs instead of 8, but through the processes at
-    #                                  4.3 m/s the course braked before the rotated gate 6 in 4 of 32
-    #                                  flights (the code before: 0 of 16; BENCHMARKS.md, "Flights")
+    #                                  4.3 m/s 26 of 32 flights were clean against 28 of 32 without it
+    #                                  the same day: not shown to be no worse (BENCHMARKS.md, "Flights")
     on_gate_keep: float = 0.75       # m: ... and lies at most this far from where it would be re-cut to
     #                                  (a sidestep; those pole clicks: 0.15-0.7 m; farther, it is the
     #                                  straight line cutting the course's curve into a rotated gate --
@@ -219,7 +219,8 @@ class ReplanConfig:
     on_gate_room: float = 1.5        # m: ... and lies at least this far short of the gate (room for what
     #                                  it steps past): a point nearer the gate is a click on the gate --
     #                                  kept 0.5 m before the rotated gate 6, the course ran into its frame
-    #                                  and braked there in 9 of 48 process flights (4 of 32 with the room)
+    #                                  and braked there in 9 of 48 process flights, 4 then missing the
+    #                                  gate (with the room: 4 of 32, all recovered)
     ray_weight: float = 0.0          # x w_hg per sample: with the click's ray origin (guidance_origin),
     #                                  the approach to the guidance point is pulled onto the ray too
     #                                  (_ray_targets): ray_samples points between t_s and t_hg, from
