@@ -329,16 +329,12 @@ class ReplanConfig:
                 and isinstance(self.ray_samples, int) and self.ray_samples >= 1 and 0 <= self.ray_from < 1):
             raise ValueError(f"ReplanConfig: ray_weight >= 0, ray_samples >= 1 and 0 <= ray_from < 1 required, got "
                              f"{self.ray_weight!r}, {self.ray_samples!r}, {self.ray_from!r}")
-        if not (isinstance(self.on_gate, (int, float)) and math.isfinite(self.on_gate) and self.on_gate >= 0):
-            raise ValueError(f"ReplanConfig.on_gate must be a number >= 0 m, got {self.on_gate!r}")
+        for name in ("on_gate", "on_gate_keep", "on_gate_room"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"ReplanConfig.{name} must be a number >= 0 m, got {value!r}")
         if not (isinstance(self.on_gate_angle, (int, float)) and 0 <= self.on_gate_angle <= 90):
             raise ValueError(f"ReplanConfig.on_gate_angle must be 0 .. 90 deg, got {self.on_gate_angle!r}")
-        if not (isinstance(self.on_gate_keep, (int, float)) and math.isfinite(self.on_gate_keep)
-                and self.on_gate_keep >= 0):
-            raise ValueError(f"ReplanConfig.on_gate_keep must be a number >= 0 m, got {self.on_gate_keep!r}")
-        if not (isinstance(self.on_gate_room, (int, float)) and math.isfinite(self.on_gate_room)
-                and self.on_gate_room >= 0):
-            raise ValueError(f"ReplanConfig.on_gate_room must be a number >= 0 m, got {self.on_gate_room!r}")
         if not (math.isfinite(self.retry_min_gain) and self.retry_min_gain >= 0):
             raise ValueError(f"ReplanConfig.retry_min_gain must be a number >= 0 m, got {self.retry_min_gain!r}")
         if self.hg_time not in ("closest", "arrival"):
@@ -1028,7 +1024,7 @@ def _on_gate_guidance(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, o
         if gap[k] < config.on_gate:
             speed = float(np.linalg.norm(velocity[k]))
             recut = traj(plan.t_hg) + _across(aim[i] - course[k], velocity[k])
-            if (foot[i] >= depth + config.on_gate_room and speed > 1e-3
+            if (config.on_gate_angle > 0 and foot[i] >= depth + config.on_gate_room and speed > 1e-3
                     and float(ray_dir @ velocity[k]) / speed > cos_max
                     and float(np.linalg.norm(recut - guidance)) <= config.on_gate_keep):
                 return None       # a sidestep short of a gate the straight line reaches as the course does
