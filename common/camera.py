@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.geometry import Pose, quat_mul, quat_normalize, rot_to_quat
+from common.geometry import Pose, quat_from_rotvec, quat_mul, quat_normalize, rot_to_quat
 
 __all__ = ["PinholeCamera", "R_BODY_CAM", "Q_BODY_CAM", "camera_pose_from_body"]
 
@@ -112,7 +112,11 @@ class PinholeCamera:
             return (px[:, 0] >= 0) & (px[:, 0] < self.width) & (px[:, 1] >= 0) & (px[:, 1] < self.height)
 
 
-def camera_pose_from_body(body: Pose, offset=(0.0, 0.0, 0.0)) -> Pose:
+def camera_pose_from_body(body: Pose, offset=(0.0, 0.0, 0.0), uptilt: float = 0.0) -> Pose:
     """World pose of a camera looking along body +x, mounted at ``offset`` (3,) m in the
-    body frame (FLU)."""
-    return Pose(body.transform(np.asarray(offset, dtype=float)), quat_normalize(quat_mul(body.q, Q_BODY_CAM)))
+    body frame (FLU) and pitched up by ``uptilt`` rad (about the camera's x axis, which is
+    body right: the optical axis turns from body +x towards body +z)."""
+    q = quat_mul(body.q, Q_BODY_CAM)
+    if uptilt:
+        q = quat_mul(q, quat_from_rotvec([float(uptilt), 0.0, 0.0]))
+    return Pose(body.transform(np.asarray(offset, dtype=float)), quat_normalize(q))

@@ -88,7 +88,7 @@ def measure(scenario_name: str = "soccer_field_changed", seconds: float = 10.0, 
                 if fpv_mode == "lod":
                     fpv = core.fpv_frame()
                 else:   # the same frame without the shortcuts, for comparison
-                    fpv = core.fpv_camera.render(core.world, core.camera_pose(), core.t, cull=fpv_mode == "exact",
+                    fpv = core.fpv_camera.render(core.world, core.fpv_pose(), core.t, cull=fpv_mode == "exact",
                                                  lod=False)
                     core.skip_fpv()
             if encode != "none":

@@ -27,6 +27,11 @@ class SimConfig:
     fpv_format: str = "jpeg"           # "jpeg" or "png", encoding of published frames
     fpv_jpeg_quality: int = 85         # 1..95
     camera_offset: tuple = (0.0, 0.0, 0.0)   # m, both cameras' mount in the body frame (FLU)
+    fpv_uptilt_deg: float = 0.0        # deg, the FPV camera pitched up on its mount (racing FPV cameras
+    #                                    are, by 15-40 deg, so the view looks ahead while the drone
+    #                                    leans forward at speed); the depth camera stays level
+    yaw_lookahead_s: float = 0.0       # s, the controller yaws towards the reference this far ahead
+    #                                    instead of along its velocity (ControllerGains.yaw_lookahead_s)
     wind: tuple = (0.0, 0.0, 0.0)      # m/s, steady wind (world frame); the controller does not know it
     gust_std: float = 0.0              # m/s, std of the gusts about the steady wind, per axis (0 = none)
     gust_tau: float = 2.0              # s, correlation time of the gusts (Ornstein-Uhlenbeck)
@@ -56,6 +61,12 @@ class SimConfig:
             raise ValueError(f"SimConfig.fpv_format must be 'jpeg' or 'png', got {self.fpv_format!r}")
         if not (isinstance(self.fpv_jpeg_quality, int) and 1 <= self.fpv_jpeg_quality <= 95):
             raise ValueError(f"SimConfig.fpv_jpeg_quality must be an integer in 1..95, got {self.fpv_jpeg_quality!r}")
+        if not (isinstance(self.fpv_uptilt_deg, (int, float)) and not isinstance(self.fpv_uptilt_deg, bool)
+                and -90 < self.fpv_uptilt_deg < 90):
+            raise ValueError(f"SimConfig.fpv_uptilt_deg must be a number in (-90, 90) degrees, got {self.fpv_uptilt_deg!r}")
+        if not (isinstance(self.yaw_lookahead_s, (int, float)) and not isinstance(self.yaw_lookahead_s, bool)
+                and 0 <= self.yaw_lookahead_s < 10):
+            raise ValueError(f"SimConfig.yaw_lookahead_s must be a number in [0, 10) s, got {self.yaw_lookahead_s!r}")
         if len(self.camera_offset) != 3 or not all(math.isfinite(float(x)) for x in self.camera_offset):
             raise ValueError(f"SimConfig.camera_offset must be 3 finite numbers, got {self.camera_offset!r}")
         if len(self.wind) != 3 or not all(math.isfinite(float(x)) for x in self.wind):

@@ -6,7 +6,9 @@ P loop -> body-rate command, plus jerk feed-forward on the body rates.  The vehi
 onboard rate loop (services/sim/vehicle.py) turns body rates into torques.
 
 Yaw faces the direction of flight (the reference's horizontal velocity once it exceeds
-``yaw_speed_min``), so the FPV camera, which looks along body +x, sees ahead.
+``yaw_speed_min``), so the FPV camera, which looks along body +x, sees ahead; with
+``yaw_lookahead_s`` it faces the reference's position that far ahead instead (the chord),
+turning into a bend before the velocity does, as a racing pilot yaws.
 
 Safe fallback: when no trajectory covers the current time (none yet, ended, or stale) the
 controller brakes along a constant-deceleration profile and then holds the point where it
@@ -43,6 +45,12 @@ class ControllerGains:
     max_tilt: float = math.radians(60)   # rad, tilt limit of the commanded thrust
     brake_fraction: float = 0.6          # fallback braking deceleration, fraction of max_accel
     yaw_speed_min: float = 1.0           # m/s, below this horizontal speed the yaw is held
+    yaw_lookahead_s: float = 0.0         # s, 0 = yaw along the velocity; > 0: towards the reference's
+    #                                      position this much later (its horizontal chord)
+
+    def __post_init__(self):
+        if not (math.isfinite(self.yaw_lookahead_s) and self.yaw_lookahead_s >= 0):
+            raise ValueError(f"ControllerGains.yaw_lookahead_s must be >= 0 s, got {self.yaw_lookahead_s!r}")
 
 
 class ControlMode(Enum):
@@ -107,6 +115,7 @@ class TrackingController:
         self._tan_tilt = math.tan(gains.max_tilt)
         self.trajectory = None
         self._sampler = None
+        self._ahead = None
         self.mode = ControlMode.HOLDING
         self._hold = None            # (t_entry, p_entry, v_entry, brake decel vector, brake time)
         self._yaw_ref = float(yaw0)
@@ -119,6 +128,7 @@ class TrackingController:
             raise ValueError("a trajectory needs t0, t_end and __call__(t, nu)")
         self.trajectory = trajectory
         self._sampler = _Sampler(trajectory) if trajectory is not None else None
+        self._ahead = _Sampler(trajectory) if trajectory is not None else None   # its own segment cache
 
     def covers(self, t: float) -> bool:
         tr = self.trajectory
@@ -155,15 +165,31 @@ class TrackingController:
                 self.mode = ControlMode.TRACKING
             self._hold = None
             ref = self._trajectory_reference(t)
+            heading = self._heading_ahead(t, ref) if self.gains.yaw_lookahead_s > 0 else None
         else:
             if self.mode is not ControlMode.HOLDING:
                 self.mode = ControlMode.HOLDING
                 self._hold = None
             ref = self._hold_reference(t, state)
+            heading = None
         self.last_reference = ref
-        return self._cascade(state, ref, h)
+        return self._cascade(state, ref, h, heading)
 
-    def _cascade(self, state: VehicleState, ref: Reference, h: float) -> VehicleCommand:
+    def _heading_ahead(self, t: float, ref: Reference) -> tuple[float, float, float, float] | None:
+        """The horizontal chord (cx, cy) m from the reference's position now to where it is
+        ``yaw_lookahead_s`` later (the trajectory's end at most), and its rate (dcx, dcy) m/s;
+        None when the chord is shorter than ``yaw_speed_min`` x the look-ahead (hovering)."""
+        tau = self.gains.yaw_lookahead_s
+        t_ahead = min(t + tau, self.trajectory.t_end)
+        pvaj = self._ahead(t_ahead)
+        cx, cy = float(pvaj[0][0] - ref.p[0]), float(pvaj[0][1] - ref.p[1])
+        if math.hypot(cx, cy) < self.gains.yaw_speed_min * tau:
+            return None
+        moving = 1.0 if t + tau < self.trajectory.t_end else 0.0      # the end point stands still
+        return cx, cy, float(moving * pvaj[1][0] - ref.v[0]), float(moving * pvaj[1][1] - ref.v[1])
+
+    def _cascade(self, state: VehicleState, ref: Reference, h: float,
+                 heading: tuple[float, float, float, float] | None = None) -> VehicleCommand:
         # Written on Python floats: it runs at every physics step, and numpy's per-call
         # overhead on 3-vectors (~1-5 us each) would dominate the ~40 operations here.
         prm, g = self.params, self.gains
@@ -200,10 +226,14 @@ class TrackingController:
         f_norm = math.sqrt(fx * fx + fy * fy + fz * fz)
         zdx, zdy, zdz = fx / f_norm, fy / f_norm, fz / f_norm
 
-        # yaw: face the reference's horizontal direction of flight
+        # yaw: face the reference's horizontal direction of flight (or the chord ahead)
         speed_h = math.hypot(rvx, rvy)
         yaw_rate_ff = 0.0
-        if speed_h > g.yaw_speed_min:
+        if heading is not None:
+            hx, hy, dhx, dhy = heading
+            self._yaw_ref = math.atan2(hy, hx)
+            yaw_rate_ff = (hx * dhy - hy * dhx) / (hx * hx + hy * hy)
+        elif speed_h > g.yaw_speed_min:
             self._yaw_ref = math.atan2(rvy, rvx)
             yaw_rate_ff = (rvx * ray - rvy * rax) / (speed_h * speed_h)
         cx, cy = math.cos(self._yaw_ref), math.sin(self._yaw_ref)

@@ -56,7 +56,7 @@ class SimCore:
 
     ``scenario``: the world flown in; ``config``: SimConfig; ``seed``: depth noise seed;
     ``vehicle``: VehicleParams (default: defaults + the scenario's [vehicle] overrides);
-    ``gains``: ControllerGains."""
+    ``gains``: ControllerGains (default: the defaults with ``config.yaw_lookahead_s``)."""
 
     def __init__(self, scenario: Scenario, config: SimConfig | None = None, seed: int = 0,
                  vehicle: VehicleParams | None = None, gains: ControllerGains | None = None):
@@ -70,7 +70,8 @@ class SimCore:
         self.params = vehicle or VehicleParams.from_overrides(scenario.vehicle)
         self.world = World(scenario, nthreads=config.nthreads)
         self.vehicle = Quadrotor(self.params, scenario.start_position, scenario.start_yaw)
-        self.controller = TrackingController(self.params, gains or ControllerGains(), yaw0=scenario.start_yaw)
+        gains = gains or ControllerGains(yaw_lookahead_s=config.yaw_lookahead_s)
+        self.controller = TrackingController(self.params, gains, yaw0=scenario.start_yaw)
         timeout = config.timeout_s if config.timeout_s is not None else 2 * scenario.total_time_s + 10.0
         self.referee = Referee(scenario, self.world, self.params.radius, timeout,
                                miss_radius=config.gate_miss_radius, bounds_margin=config.bounds_margin)
@@ -157,8 +158,13 @@ class SimCore:
         return Pose(self.vehicle.p, self.vehicle.q)
 
     def camera_pose(self) -> Pose:
-        """World pose of the cameras (both share the mount)."""
+        """World pose of the depth camera (level on the cameras' mount)."""
         return camera_pose_from_body(self.body_pose(), self.config.camera_offset)
+
+    def fpv_pose(self) -> Pose:
+        """World pose of the FPV camera: on the same mount, pitched up by ``fpv_uptilt_deg``."""
+        return camera_pose_from_body(self.body_pose(), self.config.camera_offset,
+                                     math.radians(self.config.fpv_uptilt_deg))
 
     def depth_due(self) -> bool:
         return self._depth.due(self.t)
@@ -175,7 +181,7 @@ class SimCore:
 
     def fpv_frame(self) -> FpvFrame:
         """Render the FPV camera now (the next one falls due one period later)."""
-        frame = self.fpv_camera.render(self.world, self.camera_pose(), self.t, self._fpv_seq)
+        frame = self.fpv_camera.render(self.world, self.fpv_pose(), self.t, self._fpv_seq)
         self._fpv_seq += 1
         self._fpv.taken(self.t)
         return frame

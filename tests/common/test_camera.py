@@ -54,6 +54,17 @@ def test_body_to_camera_mount_looks_forward_with_image_x_to_the_right():
     assert np.allclose(px[0], [32, 24]) and z[0] == pytest.approx(9.9)
 
 
+def test_an_uptilted_mount_looks_above_the_body_s_nose_by_the_tilt():
+    body = Pose(np.zeros(3), yaw_to_quat(math.pi / 2))                 # facing north, level
+    cam = camera_pose_from_body(body, uptilt=math.radians(15))
+    assert np.allclose(cam.rotation @ [0, 0, 1], [0, math.cos(math.radians(15)), math.sin(math.radians(15))])
+    assert np.allclose(cam.rotation @ [1, 0, 0], [1, 0, 0])            # image right stays level (east)
+    # a point level ahead of the body now shows below the image centre, by fy tan(tilt)
+    cam_model = PinholeCamera.from_fov(640, 480, math.radians(90))
+    px, _ = cam_model.project(cam.inverse_transform(np.array([[0.0, 10.0, 0.0]])))
+    assert px[0, 0] == pytest.approx(320) and px[0, 1] == pytest.approx(240 + 320 * math.tan(math.radians(15)))
+
+
 @pytest.mark.parametrize("kwargs", [dict(width=0, height=10, fx=1, fy=1, cx=0, cy=0),
                                     dict(width=10, height=10, fx=-1, fy=1, cx=0, cy=0),
                                     dict(width=10, height=10, fx=1, fy=1, cx=float("nan"), cy=0)])

@@ -7,7 +7,7 @@ from common.bspline import UniformBSpline
 from common.geometry import quat_to_yaw
 from common.reference import build_reference
 from common.scenario import load_scenario
-from services.sim.controller import ControlMode, TrackingController
+from services.sim.controller import ControllerGains, ControlMode, TrackingController
 from services.sim.vehicle import Quadrotor, VehicleParams
 
 H = 1 / 200
@@ -79,6 +79,43 @@ def test_tracks_the_reference_through_the_short_course_at_6_mps():
     fast = np.linalg.norm(vs[:, :2], axis=1) > 3.0
     heading_err = np.angle(np.exp(1j * (yaws[fast] - np.arctan2(vs[fast, 1], vs[fast, 0]))))
     assert np.max(np.abs(heading_err)) < math.radians(15)
+
+
+class Circle:
+    """A level circle of radius ``r`` m about the origin at ``speed`` m/s, counter-clockwise."""
+
+    t0, t_end = 0.0, 30.0
+
+    def __init__(self, r=10.0, speed=5.0, z=2.0):
+        self.r, self.w, self.z = r, speed / r, z
+
+    def __call__(self, t, nu=0):
+        a = self.w * t
+        c, s = math.cos(a), math.sin(a)
+        k = self.r * self.w ** nu
+        return np.array([(k * c, k * s, self.z), (-k * s, k * c, 0.0), (-k * c, -k * s, 0.0),
+                         (k * s, -k * c, 0.0)][nu])
+
+
+def test_with_a_yaw_look_ahead_the_camera_leads_a_bend_by_half_the_chord_s_turn():
+    circle = Circle()                 # 0.5 rad/s
+    tau = 0.4                         # the chord turns 0.2 rad: it points 0.1 rad ahead of the velocity
+    prm = VehicleParams()
+    yaws = {}
+    for look in (0.0, tau):
+        quad = Quadrotor(prm, circle(0.0), math.pi / 2)
+        quad.v[:] = circle(0.0, 1)
+        ctl = TrackingController(prm, ControllerGains(yaw_lookahead_s=look), yaw0=math.pi / 2)
+        ctl.set_trajectory(circle)
+        ts, ps, vs, yaw = fly(prm, ctl, quad, 8.0)
+        settled = ts > 4.0
+        velocity_yaw = np.arctan2(vs[settled, 1], vs[settled, 0])
+        yaws[look] = np.angle(np.exp(1j * (yaw[settled] - velocity_yaw)))
+        assert np.max(np.linalg.norm(ps[settled] - np.array([circle(t) for t in ts[settled]]), axis=1)) < 0.1
+    assert np.max(np.abs(yaws[0.0])) < 0.02        # the yaw loop lags the heading by ~0.016 rad
+    assert np.median(yaws[tau] - yaws[0.0]) == pytest.approx(0.5 * circle.w * tau, abs=0.015)
+    with pytest.raises(ValueError, match="yaw_lookahead_s"):
+        ControllerGains(yaw_lookahead_s=-0.1)
 
 
 def test_brakes_and_holds_when_the_trajectory_ends():

@@ -131,6 +131,24 @@ def test_bad_inputs_are_rejected(short):
         SimConfig(physics_hz=100.0)
     with pytest.raises(ValueError, match="fpv_format"):
         SimConfig(fpv_format="gif")
+    for tilt in (90.0, float("nan"), "15", True):
+        with pytest.raises(ValueError, match="fpv_uptilt_deg"):
+            SimConfig(fpv_uptilt_deg=tilt)
+
+
+def test_the_fpv_camera_is_pitched_up_by_its_uptilt_and_the_depth_camera_stays_level(short):
+    level, tilted = (SimCore(short, SimConfig(fpv_width=160, fpv_height=120, depth_width=80, depth_height=60,
+                                              fpv_uptilt_deg=tilt), seed=0) for tilt in (0.0, 20.0))
+    for core in (level, tilted):
+        core.step(0.5)                                                   # hovering, level
+    axis = [core.fpv_frame().pose.rotation @ [0.0, 0.0, 1.0] for core in (level, tilted)]
+    assert axis[0][2] == pytest.approx(0.0, abs=0.01)
+    assert axis[1][2] == pytest.approx(np.sin(np.radians(20.0)), abs=0.01)
+    depth_axis = tilted.depth_frame().pose.rotation @ [0.0, 0.0, 1.0]
+    assert depth_axis == pytest.approx(axis[0], abs=1e-9)
+    # the first gate, ahead at about the camera's height, shows lower in the tilted view
+    rows = [np.nonzero(core.fpv_frame().object_ids == 100)[0].mean() for core in (level, tilted)]
+    assert rows[1] > rows[0] + 10
 
 
 def test_timeout_defaults_from_the_mission_time(short):
