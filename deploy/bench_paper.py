@@ -76,6 +76,7 @@ class RunSpec:
     opt_delay_s: float | None = None   # lockstep: a fixed delay before a new trajectory acts, s, instead
     #                                    of the optimizer's measured time (None): runs that do not
     #                                    depend on the machine's timing, for comparing planner variants
+    sim_settings: tuple = ()        # "FIELD=VALUE" SimConfig overrides (--sim-set)
 
     @property
     def name(self) -> str:
@@ -104,6 +105,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--planner-set", action="append", default=[], metavar="FIELD=VALUE",
                         help="fly a planner variant: PlannerConfig override for every run (repeatable; dotted "
                              "for nested fields), e.g. --planner-set replan.hg_time=arrival")
+    parser.add_argument("--sim-set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="fly a simulator variant: SimConfig override for every run (repeatable), "
+                             "e.g. --sim-set fpv_uptilt_deg=0")
     parser.add_argument("--map-delay", type=float, default=0.0, metavar="S",
                         help="lockstep: s (sim) from a depth frame to its tiles in the planner's map, to play "
                              "the process deployment's depth -> planner latency (default 0)")
@@ -125,7 +129,8 @@ def run_one(spec: RunSpec, scenario: str, report_dir: Path) -> dict:
     if spec.processes:
         cmd = [sys.executable, "-m", "services.cli", "fly", "--scenario", scenario, "--mode", spec.mode,
                "--pilot", pilot, "--total-time", f"{spec.total_time_s:g}", "--seed", str(spec.seed),
-               "--report", str(path), *sum((["--planner-set", s] for s in spec.planner_settings), [])]
+               "--report", str(path), *sum((["--planner-set", s] for s in spec.planner_settings), []),
+               *sum((["--sim-set", s] for s in spec.sim_settings), [])]
         done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode != 0 or not path.exists():
             raise RuntimeError(f"htp fly failed for {spec.name} (exit {done.returncode}): {done.stderr[-2000:]}")
@@ -134,6 +139,7 @@ def run_one(spec: RunSpec, scenario: str, report_dir: Path) -> dict:
 
     report = run_lockstep(scenario, spec.mode, pilot, total_time=spec.total_time_s, seed=spec.seed,
                           config=LockstepConfig(planner_settings=spec.planner_settings,
+                                                sim_settings=spec.sim_settings,
                                                 map_delay_s=spec.map_delay_s,
                                                 opt_delay="measured" if spec.opt_delay_s is None
                                                 else spec.opt_delay_s))
@@ -350,8 +356,10 @@ def _f(x, fmt="{:.2f}", none="–"):
 
 def markdown_table(rows: list[dict], simplified: dict | None, ratio: dict, meta: dict) -> str:
     variant = meta.get("planner_settings") or []
+    sim_variant = meta.get("sim_settings") or []
     lines = [f"Paper bench: `{meta['command']}` — {meta['date']}, {meta['machine']}", "",
              *([f"Planner variant: {', '.join(f'`{v}`' for v in variant)}", ""] if variant else []),
+             *([f"Simulator variant: {', '.join(f'`{v}`' for v in sim_variant)}", ""] if sim_variant else []),
              *([f"Map delay (lockstep): {meta['map_delay_s']:g} s from a depth frame to its tiles in the planner's "
                 "map", ""] if meta.get("map_delay_s") else []),
              *([f"Optimizer delay (lockstep): fixed {1e3 * meta['opt_delay_s']:g} ms, not the measured time; the "
@@ -589,12 +597,14 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
           processes: bool = False, seed: int = 0, jobs: int = 1, figures: bool = True, simplified_reps: int = 30,
           command: str = "htp bench paper", progress: bool = True, from_reports: bool = False,
           resume: bool = False, planner_settings=(), map_delay_s: float = 0.0,
-          opt_delay_s: float | None = None) -> dict:
+          opt_delay_s: float | None = None, sim_settings=()) -> dict:
     """Run the bench; write bench.json, bench.md, reports/ and the figures into ``out``.
     ``from_reports``: fly nothing, rebuild everything from ``out/reports``.
     ``planner_settings``: "FIELD=VALUE" PlannerConfig overrides for every run and for the
-    simplified case (a planner variant; ValueError on a bad one, before anything flies)."""
+    simplified case (a planner variant; ValueError on a bad one, before anything flies);
+    ``sim_settings``: SimConfig overrides for every run (a simulator variant, checked alike)."""
     from services.planner.config import PlannerConfig
+    from services.sim.config import SimConfig
 
     planner_settings = tuple(planner_settings)
     if not any(s.split("=", 1)[0].strip() == "request_budget_ms" for s in planner_settings):
@@ -602,6 +612,8 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
         # (Non-HG makes none) unless the variant asks for one
         planner_settings = ("request_budget_ms=0",) + planner_settings
     apply_settings(PlannerConfig(), planner_settings)     # refuse a bad variant up front
+    sim_settings = tuple(sim_settings)
+    apply_settings(SimConfig(), sim_settings)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if not (math.isfinite(map_delay_s) and map_delay_s >= 0):
@@ -614,7 +626,7 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
         if processes:
             raise ValueError("opt_delay_s fixes the optimizer's delay in lockstep; --processes has the real one")
         opt_delay_s = float(opt_delay_s)
-    specs = [RunSpec(m, float(t), seed + k, processes, planner_settings, float(map_delay_s), opt_delay_s)
+    specs = [RunSpec(m, float(t), seed + k, processes, planner_settings, float(map_delay_s), opt_delay_s, sim_settings)
              for t in totals for m in modes for k in range(runs)]
     t_start = time.perf_counter()
     if from_reports:
@@ -629,7 +641,8 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
             "machine": f"{_cpu_model()}, {os.cpu_count()} CPUs, {platform.machine()}, Python {platform.python_version()}",
             "scenario": scenario, "deployment": "processes" if processes else "lockstep", "jobs": jobs,
             "wall_s": round(time.perf_counter() - t_start, 1), "from_reports": from_reports,
-            "planner_settings": list(planner_settings), "map_delay_s": float(map_delay_s),
+            "planner_settings": list(planner_settings), "sim_settings": list(sim_settings),
+            "map_delay_s": float(map_delay_s),
             "opt_delay_s": opt_delay_s}
     result = {"rows": rows, "ratios": ratio, "simplified": simplified, "meta": meta,
               "errors": [{"run": s.name, "error": e} for s, _, e in results if e],
@@ -644,13 +657,14 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
     return result
 
 
-def _checked_settings(items) -> tuple:
+def _checked_settings(items, flag: str = "--planner-set") -> tuple:
     from services.planner.config import PlannerConfig
+    from services.sim.config import SimConfig
 
     try:
-        apply_settings(PlannerConfig(), items)
+        apply_settings(SimConfig() if flag == "--sim-set" else PlannerConfig(), items)
     except ValueError as exc:
-        print(f"htp bench paper: --planner-set: {exc}", file=sys.stderr)
+        print(f"htp bench paper: {flag}: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
     return tuple(items or ())
 
@@ -670,7 +684,8 @@ def run(args) -> int:
                    not args.no_figures, 5 if args.quick and args.simplified_reps == 30 else args.simplified_reps,
                    command=f"htp {argv}", from_reports=args.from_reports, resume=args.resume,
                    planner_settings=_checked_settings(args.planner_set), map_delay_s=args.map_delay,
-                   opt_delay_s=None if args.opt_delay is None else args.opt_delay / 1e3)
+                   opt_delay_s=None if args.opt_delay is None else args.opt_delay / 1e3,
+                   sim_settings=_checked_settings(args.sim_set, "--sim-set"))
     print((args.out / "bench.md").read_text(), end="")
     print(f"written: {args.out / 'bench.json'}, {args.out / 'bench.md'}"
           + (f", figures {', '.join(result.get('figures', []))}" if result.get("figures") else ""))

@@ -23,20 +23,30 @@ def test_a_bad_planner_variant_is_refused_before_anything_flies(tmp_path, monkey
     assert "htp bench latency: --planner-set" in capsys.readouterr().err
 
 
+def test_a_bad_sim_variant_is_refused_before_anything_flies(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(fly, "fly_processes", lambda a: pytest.fail("flew"))
+    with pytest.raises(SystemExit) as exc:
+        bench_latency.run(_args(tmp_path, "--sim-set", "fpv_uptilt_deg=95"))
+    assert exc.value.code == 2
+    assert "htp bench latency: --sim-set" in capsys.readouterr().err
+
+
 def test_the_variant_reaches_every_flight_and_the_parts_are_tabled(tmp_path, monkeypatch, capsys):
     seen = []
 
     def fake_fly(a):
-        seen.append((a.seed, tuple(a.planner_set)))
+        seen.append((a.seed, tuple(a.planner_set), tuple(a.sim_set)))
         return {"seed": a.seed, "gates_passed": 10, "gates_total": 10, "collisions": 0, "finished": True,
                 "replans": 5, "wall_time_s": 1.0,
                 "latency_samples_ms": {"click_to_reply": [5.0, 7.0], "planner_queue": [0.5], "reply_transport": [1.0]}}
 
     monkeypatch.setattr(fly, "fly_processes", fake_fly)
-    assert bench_latency.run(_args(tmp_path, "--planner-set", "request_budget_ms=0", "--seed", "3")) == 0
-    assert seen == [(3, ("request_budget_ms=0",)), (4, ("request_budget_ms=0",))]
+    assert bench_latency.run(_args(tmp_path, "--planner-set", "request_budget_ms=0", "--seed", "3",
+                                   "--sim-set", "fpv_uptilt_deg=0")) == 0
+    assert seen == [(3, ("request_budget_ms=0",), ("fpv_uptilt_deg=0",)),
+                    (4, ("request_budget_ms=0",), ("fpv_uptilt_deg=0",))]
     out = capsys.readouterr().out
-    assert "planner request_budget_ms=0" in out
+    assert "planner request_budget_ms=0, sim fpv_uptilt_deg=0" in out
     rows = {line.split()[0]: line.split() for line in out.splitlines() if line.strip()}
     assert rows["click_to_reply"][1:3] == ["4", "6.0"]      # n, median over both flights
     assert rows["planner_queue"][1] == "2" and rows["reply_transport"][1] == "2"

@@ -94,6 +94,13 @@ def test_a_bad_planner_variant_is_refused_before_anything_flies(tmp_path, capsys
         bench_paper.bench("short_course_changed", totals=[10.0], runs=1, out=tmp_path / "c",
                           planner_settings=["replan.hg_time=soon"], progress=False)
     assert not (tmp_path / "c").exists()
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "paper", "--quick", "--out", str(tmp_path / "d"), "--sim-set", "fpv_uptilt_deg=95"])
+    assert exc.value.code == 2 and "htp bench paper: --sim-set" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="fpv_uptilt_deg"):
+        bench_paper.bench("short_course_changed", totals=[10.0], runs=1, out=tmp_path / "e",
+                          sim_settings=["fpv_uptilt_deg=nan"], progress=False)
+    assert not (tmp_path / "d").exists() and not (tmp_path / "e").exists()
 
 
 @pytest.fixture
@@ -123,6 +130,38 @@ def test_the_planner_variant_reaches_every_run_and_the_record(tmp_path, run_spec
     bench_paper.bench("short_course_changed", totals=[10.0], runs=1, out=tmp_path / "b", simplified_reps=0,
                       figures=False, progress=False, planner_settings=["request_budget_ms=15"])
     assert [s.planner_settings for s in run_specs] == [("request_budget_ms=15",)] * 2
+
+
+def test_the_sim_variant_reaches_every_run_and_the_record(tmp_path, run_specs):
+    data = bench_paper.bench("short_course_changed", totals=[10.0], runs=2, out=tmp_path, simplified_reps=0,
+                             figures=False, progress=False, sim_settings=["fpv_uptilt_deg=0"])
+    assert [s.sim_settings for s in run_specs] == [("fpv_uptilt_deg=0",)] * 4
+    assert data["meta"]["sim_settings"] == ["fpv_uptilt_deg=0"]
+    assert "Simulator variant: `fpv_uptilt_deg=0`" in (tmp_path / "bench.md").read_text()
+
+
+def test_a_sim_variant_is_passed_to_each_lockstep_and_process_run(tmp_path, monkeypatch):
+    import deploy.lockstep as lockstep
+
+    seen = {}
+
+    def fake_lockstep(scenario, mode, pilot, total_time, seed, config):
+        seen["lockstep"] = config.sim_settings
+        raise RuntimeError("stop here")
+
+    def fake_subprocess(cmd, **kwargs):
+        seen["processes"] = cmd
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(lockstep, "run_lockstep", fake_lockstep)
+    monkeypatch.setattr(bench_paper.subprocess, "run", fake_subprocess)
+    for processes in (False, True):
+        with pytest.raises(RuntimeError, match="stop here"):
+            bench_paper.run_one(bench_paper.RunSpec("htp", 10.0, 0, processes, sim_settings=("fpv_uptilt_deg=5",)),
+                                "short_course_changed", tmp_path)
+    assert seen["lockstep"] == ("fpv_uptilt_deg=5",)
+    i = seen["processes"].index("--sim-set")
+    assert seen["processes"][i + 1] == "fpv_uptilt_deg=5"
 
 
 def test_a_fixed_optimizer_delay_reaches_every_lockstep_run_and_the_record(tmp_path, run_specs):
