@@ -247,6 +247,19 @@ class ReplanConfig:
     #                                  soccer_field_changed: clicks on unmoved gates pass their centres
     #                                  within 0.6 m, on gates moved 1.7-2.5 m 1.3-2.4 m off; a click
     #                                  beside the pole before gate 3 passes it 1.3 m off
+    moved_gate: float = 0.0          # m, 0 = off: a click aimed off the prior map whose ray passes a
+    #                                  prior gate closer than this (and at least unmapped_miss off), on a
+    #                                  course that passes it within this too, moved_gate_depth or more
+    #                                  ahead of the camera, aims at that gate moved: the shift follows the
+    #                                  ray out to where the course passes the gate, beyond the point's
+    #                                  offset, up to moved_gate_shift (_moved_gate_time).  A moved gate
+    #                                  clicked from afar lies on the ray ~12 m out, the point (speed x
+    #                                  t_pred) 6-8 m out and ~1 m off the course; the ray passes the old
+    #                                  place 1.7-2.4 m off (gate 9 of soccer_field_changed, moved 2.5 m,
+    #                                  reached over two clicks of 1 m each at 6 m/s: missed in half the runs)
+    moved_gate_shift: float = 2.5    # m, the largest shift such a click makes
+    moved_gate_depth: float = 4.0    # m: ... for a gate this far along the ray or more: from nearer, a
+    #                                  click on the next gate passes the one being passed 1.2-2 m off
     tail_max_shift: float = 1.0      # m, largest shift per replan: a larger one (1.5 m) followed
     #                                  clicks made on rotated gates from the side (their point lies
     #                                  off the opening, short of it) past the gate and moved the course
@@ -329,7 +342,8 @@ class ReplanConfig:
                 and isinstance(self.ray_samples, int) and self.ray_samples >= 1 and 0 <= self.ray_from < 1):
             raise ValueError(f"ReplanConfig: ray_weight >= 0, ray_samples >= 1 and 0 <= ray_from < 1 required, got "
                              f"{self.ray_weight!r}, {self.ray_samples!r}, {self.ray_from!r}")
-        for name in ("on_gate", "on_gate_keep", "on_gate_room"):
+        for name in ("on_gate", "on_gate_keep", "on_gate_room", "moved_gate", "moved_gate_shift",
+                     "moved_gate_depth"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"ReplanConfig.{name} must be a number >= 0 m, got {value!r}")
@@ -1032,8 +1046,39 @@ def _on_gate_guidance(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, o
     return None
 
 
+def _moved_gate_time(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, origin: np.ndarray,
+                     gates: np.ndarray, config: ReplanConfig) -> float | None:
+    """The time s at which the course passes the prior-map gate a click aims at, moved; else None.
+
+    ``origin`` (3,) m: the camera the ray through ``guidance`` (3,) m was cast from; ``gates``
+    (N, 3) m: the prior map's gate centres.  A gate counts when the ray passes its centre at
+    least ``config.unmapped_miss`` and less than ``config.moved_gate`` m off, ``moved_gate_depth``
+    m or more ahead of the camera, and the course from ``t_hg`` on (as far as a guided tail
+    reaches) passes it within ``moved_gate`` m: the nearest such gate along the ray.  A gate the
+    course passes at ``t_hg`` or before (the point lies past it) gives ``t_hg``.  For a click
+    the caller found aimed off the prior map (``_aims_off_the_map``); 0 = off."""
+    if config.moved_gate <= 0 or plan.t_hg is None:
+        return None
+    misses = _ray_gate_misses(guidance, origin, gates)
+    t_last = min(plan.t_e + config.tail_hold_s + config.tail_ray_hold_s + config.tail_fade_s, traj.t_end)
+    if misses is None or t_last <= plan.t_hg:
+        return None
+    foot, _, off = misses
+    near = (foot >= config.moved_gate_depth) & (off >= config.unmapped_miss) & (off < config.moved_gate)
+    if not near.any():
+        return None
+    times, (course,) = _knot_grid_samples(traj, plan.t_hg, t_last, 10, (0,))
+    for i in np.flatnonzero(near)[np.argsort(foot[near])]:
+        gap = np.linalg.norm(course - gates[i], axis=1)
+        k = int(np.argmin(gap))
+        if gap[k] < config.moved_gate and k < len(times) - 1:      # passed within the window
+            return max(float(times[k]), plan.t_hg)
+    return None
+
+
 def _tail_offsets(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, origin: np.ndarray | None,
-                  times: np.ndarray, config: ReplanConfig, ray_hold: float = 0.0) -> tuple[np.ndarray, float | None]:
+                  times: np.ndarray, config: ReplanConfig, ray_hold: float = 0.0,
+                  moved_gate_t: float | None = None) -> tuple[np.ndarray, float | None]:
     """The guided tail's shift (len(times), 3) m, across the path, of the course at ``times`` s,
     and the time s of the ray's closest approach to the course when it comes back towards it
     (else None).
@@ -1049,8 +1094,10 @@ def _tail_offsets(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, origi
     offset on moved the crossing of a rotated gate 0.7-1.3 m off its centre while the ray
     crossed 0.1 m off (soccer_field_changed, gates 6 and 7).  A ray that leaves the course
     (a moved gate; or a point past the gate, where the course turns and the ray flies on)
-    keeps the point's offset: it never adds to the shift.  Each shift is at most
-    ``tail_max_shift`` m long."""
+    keeps the point's offset: it never adds to the shift -- unless it aims at a moved gate the
+    course passes at ``moved_gate_t`` s (``_moved_gate_time``): then the shift follows the ray
+    out to that time, past the point's offset, and stays what it is there.  Each shift is at
+    most ``tail_max_shift`` m long (``moved_gate_shift`` for a moved gate)."""
     t_hg = plan.t_hg
     off_g = _across(guidance - traj(t_hg), traj(t_hg, 1))
     out = np.repeat(off_g[None, :], len(times), axis=0)
@@ -1070,6 +1117,14 @@ def _tail_offsets(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, origi
         level = np.sum((course - guidance) * tangent, axis=1)
         along = np.where(np.abs(cos) > 0.3, level / np.where(np.abs(cos) > 0.3, cos, 1.0), (course - guidance) @ d)
         offs = _across(guidance + np.maximum(along, 0.0)[:, None] * d - course, velocity)
+        if moved_gate_t is not None and moved_gate_t > t_hg:
+            # out along the ray to the moved gate, and what it is there from then on
+            offs[0] = off_g
+            t_meet = float(moved_gate_t)
+            after = times > t_hg
+            tq = np.minimum(times[after], t_meet)
+            out[after] = np.stack([np.interp(tq, grid, offs[:, j]) for j in range(3)], axis=1)
+            return _capped(out, config.moved_gate_shift), t_meet
         offs = _capped(offs, float(np.linalg.norm(off_g)))       # never more than the point's
         offs[0] = off_g
         size = np.linalg.norm(offs, axis=1)
@@ -1079,12 +1134,13 @@ def _tail_offsets(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, origi
             after = times > t_hg
             tq = np.minimum(times[after], grid[i_min])
             out[after] = np.stack([np.interp(tq, grid[:i_min + 1], offs[:i_min + 1, j]) for j in range(3)], axis=1)
-    return _capped(out, config.tail_max_shift), t_meet
+    return _capped(out, config.moved_gate_shift if moved_gate_t is not None else config.tail_max_shift), t_meet
 
 
 def _guided_tail(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray,
                  config: ReplanConfig, bias: float = 0.0,
-                 origin: np.ndarray | None = None, ray_hold: float = 0.0) -> tuple[UniformBSpline, np.ndarray]:
+                 origin: np.ndarray | None = None, ray_hold: float = 0.0,
+                 moved_gate_t: float | None = None) -> tuple[UniformBSpline, np.ndarray]:
     """``traj`` with its control points from the first free one (``plan.a``) on shifted
     across the path towards the guidance (``_tail_offsets``: the guidance point's offset from
     ``traj(t_hg)``, following the click's ray beyond it when its ``origin`` is known).  The
@@ -1110,7 +1166,8 @@ def _guided_tail(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray,
         return traj, np.zeros(3)
     idx = np.arange(plan.a, traj.n_ctrl)
     greville = traj.t0 + (idx - (k - 1) / 2.0) * traj.dt
-    offsets, t_meet = _tail_offsets(traj, plan, guidance, origin, np.append(greville, plan.t_e), config, ray_hold)
+    offsets, t_meet = _tail_offsets(traj, plan, guidance, origin, np.append(greville, plan.t_e), config, ray_hold,
+                                    moved_gate_t)
     offset, offsets = offsets[-1], offsets[:-1]
     rise = _smoothstep((greville - plan.t_s) / max(plan.t_e - plan.t_s, 1e-9))
     hold_end = plan.t_e + config.tail_hold_s
@@ -1618,9 +1675,11 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     if guidance is not None and config.guided_tail and not config.hg_at_end and not plan.collides:
         # both modes: the same problem
         origin = guidance_origin if config.tail_follows_ray else None
-        hold = (config.tail_ray_hold_s if origin is not None and gates is not None and config.tail_ray_hold_s > 0
-                and _aims_off_the_map(guidance, origin, gates, config.unmapped_miss) else 0.0)
-        traj, ref_shift = _guided_tail(traj, plan, guidance, config, edf.bias, origin, hold)
+        off_map = (origin is not None and gates is not None and (config.tail_ray_hold_s > 0 or config.moved_gate > 0)
+                   and _aims_off_the_map(guidance, origin, gates, config.unmapped_miss))
+        hold = config.tail_ray_hold_s if off_map else 0.0
+        moved_t = _moved_gate_time(traj, plan, guidance, origin, gates, config) if off_map else None
+        traj, ref_shift = _guided_tail(traj, plan, guidance, config, edf.bias, origin, hold, moved_t)
     problem = _build_problem(traj, reference, plan, mode, guidance, config, weights, ref_shift, given,
                              guidance_origin)
     hint = guidance if (mode is Mode.HTP and guidance is not None) else None

@@ -1,5 +1,6 @@
 """Local replan: continuity, avoidance, guidance, limits, HTP vs Non-HG, bad inputs."""
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -560,6 +561,51 @@ def test_the_guided_tail_is_held_while_the_clicks_ray_still_comes_back_towards_t
         ReplanConfig(tail_ray_hold_s=-1.0)
 
 
+@pytest.mark.parametrize("gate, aim, cfg, want", [
+    ((12.0, 0.0), (12.0, 2.0), dict(moved_gate=3.0), 3.0),      # passed 1.97 m off: the course passes it at 3 s
+    ((12.0, 0.0), (12.0, 2.0), dict(), None),                   # off by default
+    ((12.0, 0.0), (12.0, 2.0), dict(moved_gate=1.5), None),     # farther off than moved_gate
+    ((12.0, 0.0), (12.0, 0.5), dict(moved_gate=3.0), None),     # within unmapped_miss: a gate of the map
+    ((3.0, 0.0), (3.0, 1.5), dict(moved_gate=3.0), None),       # nearer than moved_gate_depth (4 m)
+    ((12.0, 3.5), (12.0, 5.5), dict(moved_gate=3.0), None),     # a gate the course does not pass
+    ((3.6, -1.2), (1.0, 0.0), dict(moved_gate=3.0, moved_gate_depth=3.5), 1.0),   # passed before the point: t_hg
+])
+def test_a_click_aims_at_a_moved_gate_when_its_ray_passes_a_gate_of_the_course_a_little_off(gate, aim, cfg, want):
+    """The straight course (4 m/s along +x, t_hg 1 s) and a prior gate on or beside it; the
+    click's ray from the camera at the start towards ``aim``, its point 4 m out.
+    ``_moved_gate_time`` is when the course passes the gate the ray aims at, moved."""
+    from services.planner.optimizer import _moved_gate_time
+
+    traj, plan = _straight_course()
+    origin = np.array([0.0, 0.0, 1.5])
+    d = np.array([aim[0], aim[1], 0.0]) / np.hypot(*aim)
+    t = _moved_gate_time(traj, plan, origin + 4.0 * d, origin, np.array([[gate[0], gate[1], 1.5]]),
+                         ReplanConfig(**cfg))
+    assert t == (None if want is None else pytest.approx(want, abs=0.03))
+
+
+def test_the_guided_tail_follows_the_ray_out_to_a_moved_gate_and_holds_there():
+    """The ray from (0, 0) towards (12, 2) and its point 4 m out (0.66 m beside the course):
+    aimed at a moved gate the course passes at 3 s, the shift after t_hg is the ray's offset
+    abreast of the course (2/12 of x = 0.67 t) out to 3 s, beyond the point's, and 2 m from then
+    on; at most moved_gate_shift.  Without the gate it never exceeds the point's offset."""
+    traj, plan = _straight_course()
+    origin = np.array([0.0, 0.0, 1.5])
+    d = np.array([12.0, 2.0, 0.0]) / np.hypot(12.0, 2.0)
+    g = origin + 4.0 * d
+    times = np.array([0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.5])
+    cfg = ReplanConfig(moved_gate=3.0)
+    off, t_meet = _tail_offsets(traj, plan, g, origin, times, cfg, moved_gate_t=3.0)
+    assert t_meet == 3.0
+    np.testing.assert_allclose(off[:, [0, 2]], 0.0, atol=0.02)
+    want = np.where(times <= 1.0, g[1], 2.0 / 3.0 * np.minimum(times, 3.0))
+    np.testing.assert_allclose(off[:, 1], want, atol=0.02)
+    capped, _ = _tail_offsets(traj, plan, g, origin, times, replace(cfg, moved_gate_shift=1.5), moved_gate_t=3.0)
+    np.testing.assert_allclose(capped[:, 1], np.minimum(want, 1.5), atol=0.02)
+    plain, _ = _tail_offsets(traj, plan, g, origin, times, cfg)
+    np.testing.assert_allclose(plain[:, 1], g[1], atol=0.02)
+
+
 def test_a_click_aims_off_the_map_when_its_ray_passes_no_prior_gate_ahead_closely():
     from services.planner.optimizer import _aims_off_the_map
 
@@ -744,6 +790,27 @@ def test_a_moved_gate_clicked_from_afar_is_reached_further_with_the_ray_hold(mov
     assert miss(ref) > 2.0
     assert miss(held.trajectory) < miss(plain.trajectory) - 0.5, (miss(plain.trajectory), miss(held.trajectory))
     assert miss(mapped.trajectory) == pytest.approx(miss(plain.trajectory), abs=1e-6)
+
+
+def test_a_moved_gate_clicked_from_afar_is_reached_in_one_click_when_read_as_moved(moved_gate, empty_field):
+    """The same click on gate 9's new centre from 12 m: held, the shift is the point's (1 m at
+    most) and the course still crosses the gate's plane outside the opening; read as aimed at
+    the prior gate moved (``moved_gate``), the shift follows the ray out to the gate and the
+    crossing comes inside the opening (less the vehicle's 0.2 m radius)."""
+    ref, gate, t_cross = moved_gate
+    prior = load_scenario("soccer_field")
+    t_now = t_cross - 2.6
+    p = ref(t_now)
+    g = p + float(np.linalg.norm(ref(t_now, 1))) * (gate.center - p) / np.linalg.norm(gate.center - p)
+    prior_gates = np.array([gt.center for gt in prior.gates])
+    half = 0.5 * gate.inner[0] - 0.2
+    crossing = {}
+    for cfg in (ReplanConfig(), ReplanConfig(moved_gate=3.0)):
+        res = replan(ref, ref, empty_field, t_now, "htp", g, cfg, gates=prior_gates, guidance_origin=p)
+        assert res.ok, res.message
+        crossing[cfg.moved_gate] = _gate_crossing(res.trajectory, gate, t_now, t_now + 4.0)
+    assert crossing[0.0] is not None and np.max(np.abs(crossing[0.0])) > half, crossing
+    assert crossing[3.0] is not None and np.max(np.abs(crossing[3.0])) <= half, crossing
 
 
 def test_ray_targets_lie_on_the_ray_at_their_share_of_the_way_from_the_start():
