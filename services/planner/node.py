@@ -323,7 +323,12 @@ class PlannerNode:
                     self.doing = "obstacle check"
                     next_check = time.monotonic() + self.args.check_period
                     trigger_ns = time.time_ns()
-                    outcome = self.core.auto_replan(interrupt=self._request_waiting)
+                    # it gives way to a waiting request, and to a shutdown (Ctrl-C does not wait
+                    # for a replan that is being cut short anyway)
+                    outcome = self.core.auto_replan(
+                        interrupt=lambda: self._request_waiting() or shutdown.requested)
+                    if shutdown.requested:
+                        break
                     if getattr(getattr(outcome, "result", None), "interrupted", False):
                         # a click came in: it is served next, and the obstacle checked right after it
                         self.metrics.count("obstacle_replans_interrupted")

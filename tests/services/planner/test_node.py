@@ -106,6 +106,7 @@ def planner():
         made.append((shutdown, th, client))
         return core, client
 
+    start.made = made
     yield start
     for shutdown, th, client in made:
         client.close()
@@ -265,10 +266,11 @@ def test_new_tiles_trigger_the_obstacle_check_without_waiting_for_the_period(pla
 
 
 def test_a_request_interrupts_a_running_obstacle_replan_which_is_checked_again_right_after(planner):
-    # a 30 s check period and a 5 s obstacle replan: only the interrupt serves the click in
-    # time, and only the re-check it schedules brings the obstacle replan back soon
+    # a 30 s check period and a 10 s obstacle replan: only the interrupt serves the click in
+    # time, and only the re-check it schedules brings the obstacle replan back soon (the bounds,
+    # half the replan's time, leave room for a loaded machine: once 2.5 s of a 5 s replan were not)
     core, client = planner(check_period=30.0)
-    core.obstacle_s = 5.0
+    core.obstacle_s = 10.0
     logs = []
     client.subscribe(m.PlannerLog, lambda msg, k, ns: logs.append(msg))
     _feed(client, core)
@@ -281,13 +283,37 @@ def test_a_request_interrupts_a_running_obstacle_replan_which_is_checked_again_r
     assert core.auto_calls, "the obstacle replan did not start"
     t0 = time.monotonic()
     kind, reply = _ask(client, _req(7))
-    assert kind == "ok" and reply.status.value == "ok" and time.monotonic() - t0 < 2.5
-    deadline = time.monotonic() + 5
+    assert kind == "ok" and reply.status.value == "ok", (kind, reply)
+    assert time.monotonic() - t0 < 5.0
+    deadline = time.monotonic() + 8
     while len(core.auto_calls) < 2 and time.monotonic() < deadline:
         time.sleep(0.01)
-    assert len(core.auto_calls) >= 2 and core.auto_calls[1] - t0 < 2.5
+    assert len(core.auto_calls) >= 2 and core.auto_calls[1] - t0 < 5.0, [c - t0 for c in core.auto_calls]
     assert ("obstacle", "infeasible") in [(lg.reason, lg.status) for lg in logs]
     assert ("guidance", "ok") in [(lg.reason, lg.status) for lg in logs]
+
+
+def test_a_shutdown_cuts_a_running_obstacle_replan_short_and_publishes_nothing_after(planner):
+    core, client = planner(check_period=30.0)
+    core.obstacle_s = 30.0
+    trajectories = []
+    client.subscribe(m.TrajectoryMsg, lambda msg, k, ns: trajectories.append(msg))
+    _feed(client, core)
+    time.sleep(0.3)
+    core.obstacle = True
+    client.put(client.keys.edf_tile(0, 0, 0), _tile())
+    deadline = time.monotonic() + 5
+    while not core.auto_calls and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert core.auto_calls, "the obstacle replan did not start"
+    shutdown, th, _ = planner.made[-1]
+    published = len(trajectories)
+    t0 = time.monotonic()
+    shutdown.request("test")
+    th.join(10.0)
+    assert not th.is_alive() and time.monotonic() - t0 < 5.0      # not the replan's 30 s
+    time.sleep(0.2)
+    assert len(trajectories) == published
 
 
 def _offline_node(sent: list | None = None, core=None) -> planner_node.PlannerNode:
