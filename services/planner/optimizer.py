@@ -257,9 +257,9 @@ class ReplanConfig:
     #                                  t_pred) 6-8 m out and ~1 m off the course; the ray passes the old
     #                                  place 1.7-2.4 m off (gate 9 of soccer_field_changed, moved 2.5 m,
     #                                  reached over two clicks of 1 m each at 6 m/s: missed in half the runs).
-    #                                  Off by default: 3 m took lockstep at 6 m/s from 8 to 17 collision-free
-    #                                  runs of 40 (gate 8, moved 1.75 m, hit 14 -> 5 times) but not gate 9
-    #                                  (25 -> 29 failed), and at 4.3 m/s 28 -> 26 of 30 clean: a click on a
+    #                                  Off by default: 3 m took lockstep at 6 m/s from 10 to 17 collision-free
+    #                                  runs of 40 (gate 8, moved 1.75 m, failed 12 -> 5 times) but not gate 9
+    #                                  (24 -> 29 failed), and at 4.3 m/s 28 -> 26 of 30 clean: a click on a
     #                                  gate cut by the image's edge misses its centre by 1-1.6 m, and read
     #                                  as moved it led the course into gate 9's frame (BENCHMARKS.md, "Flights")
     moved_gate_shift: float = 2.5    # m, the largest shift such a click makes
