@@ -27,6 +27,11 @@ class GuidanceConfig:
     #                              when the click lands (see guidance.py), not from the old frame's pose
     world_inset: float = 0.3     # m, a guidance point stays this far inside the world box (when the
     #                              operator knows it): a click on the floor ahead is cut above it
+    edge_ray: float = 0.0        # of the image's size, 0 = off: a click this near its border is sent
+    #                              without its ray's origin (ReplanRequest.guidance_origin): what it aims
+    #                              at lies beyond the edge (a gate cut by it; the click cannot go there),
+    #                              so the ray is not the line of sight to it, and the planner uses the
+    #                              point alone (no ray-following tail, no reading of which gate it aims at)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.t_pred) and self.t_pred > 0):
@@ -37,6 +42,8 @@ class GuidanceConfig:
             raise ValueError(f"max_depth must be >= min_depth ({self.min_depth} m), got {self.max_depth!r}")
         if not (math.isfinite(self.world_inset) and self.world_inset >= 0):
             raise ValueError(f"world_inset must be >= 0 m, got {self.world_inset!r}")
+        if not (isinstance(self.edge_ray, (int, float)) and 0 <= self.edge_ray < 0.5):
+            raise ValueError(f"edge_ray must be a fraction in [0, 0.5), got {self.edge_ray!r}")
 
 
 @dataclass(frozen=True)

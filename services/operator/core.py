@@ -182,9 +182,10 @@ class OperatorCore:
         self._guidance_seq += 1
         mode = ReplanMode(self.config.mode)
         htp = mode is ReplanMode.HTP
+        at_edge = min(msg.u, 1.0 - msg.u, msg.v, 1.0 - msg.v) < g.edge_ray
         request = ReplanRequest(seq=self._request_seq, mode=mode, guidance=point if htp else None, t=None,
                                 click_seq=msg.seq, click_stamp_ns=stamp_ns, stamp_ns=stamp_ns,
-                                guidance_origin=np.array(meta.p, dtype=float) if htp else None)
+                                guidance_origin=np.array(meta.p, dtype=float) if htp and not at_edge else None)
         self._request_seq += 1
         self._pending[request.seq] = (request, msg)
         self.clicks.append(msg)

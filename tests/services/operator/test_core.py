@@ -78,6 +78,21 @@ def test_forgotten_or_missing_frames_are_rejected_not_guessed():
     assert len(core.rejected) == 3 and len(core.requests) == 1
 
 
+@pytest.mark.parametrize("u, v, edge_ray, sent", [
+    (0.3, 0.6, 0.01, True), (0.005, 0.6, 0.01, False), (0.3, 0.996, 0.01, False),
+    (0.3, 0.0, 0.0, True),                      # off: even a click on the border keeps its ray
+])
+def test_a_click_at_the_image_s_edge_goes_without_its_ray_s_origin(u, v, edge_ray, sent):
+    core = OperatorCore(OperatorConfig(guidance=GuidanceConfig(edge_ray=edge_ray)))
+    core.on_fpv(Frame(0.0, 0, CAM, cam_pose(0.0, 0.0)))
+    core.on_state(State(0.1, np.array([3.0, 4.0, 0.0]), np.array([0.2, 2.0, 1.5])))
+    out = core.click(Click(t=0.5, u=u, v=v, frame_seq=0, seq=0))
+    assert out.status is ClickStatus.OK and out.request.guidance is not None    # the point is sent either way
+    assert (out.request.guidance_origin is not None) is sent
+    with pytest.raises(ValueError, match="edge_ray"):
+        GuidanceConfig(edge_ray=0.5)
+
+
 def test_non_hg_requests_carry_no_guidance():
     core = OperatorCore(OperatorConfig(mode="non_hg"))
     core.on_fpv(Frame(0.0, 0, CAM, cam_pose(0.0, 0.0)))
