@@ -43,6 +43,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "for nested fields), e.g. --planner-set replan.time_budget_ms=15")
     parser.add_argument("--sim-set", action="append", default=[], metavar="FIELD=VALUE",
                         help="SimConfig override for every run (repeatable), e.g. --sim-set fpv_uptilt_deg=0")
+    parser.add_argument("--operator-set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="OperatorConfig override for every run (repeatable), e.g. --operator-set guidance.t_pred=1.5")
+    parser.add_argument("--pilot-set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="PilotConfig override for every run (repeatable), e.g. --pilot-set pixel_noise_px=6")
     parser.add_argument("--transport", action="store_true",
                         help="only the bus: get round trips through a router to a worker-thread queryable")
 
@@ -135,7 +139,8 @@ def run(args) -> int:
         fa = argparse.Namespace(scenario=scenario, mode=args.mode, pilot=args.pilot, total_time=total,
                                 seed=args.seed + i, lockstep=False, report=report_path, rtf=1.0, timeout=None,
                                 logs=args.out / f"run{i}-logs", record=None, record_exclude=None, connect=None,
-                                console_port=0, sim_set=list(args.sim_set), planner_set=list(args.planner_set))
+                                console_port=0, sim_set=list(args.sim_set), planner_set=list(args.planner_set),
+                                operator_set=list(args.operator_set), pilot_set=list(args.pilot_set))
         report = fly.fly_processes(fa)
         if report is None:
             print(f"run {i}: the deployment did not come up (logs in {fa.logs})")
@@ -144,8 +149,9 @@ def run(args) -> int:
         # the raw samples are not in the report; re-read them from the per-run summary
         for name in NAMES + PARTS:
             samples[name].extend(_samples(report, name))
-    variant = (f", planner {' '.join(args.planner_set)}" if args.planner_set else "") + (
-        f", sim {' '.join(args.sim_set)}" if args.sim_set else "")
+    variant = "".join(f", {what} {' '.join(items)}" for what, items in (
+        ("planner", args.planner_set), ("sim", args.sim_set), ("operator", args.operator_set),
+        ("pilot", args.pilot_set)) if items)
     print(f"\nlatency, ms ({args.runs} run(s) of {Path(scenario).stem}, {args.mode}, {args.pilot} pilot, "
           f"processes{variant})")
     print(f"{'latency':<20}{'n':>7}{'median':>9}{'p95':>9}{'p99':>9}{'max':>9}")

@@ -77,6 +77,8 @@ class RunSpec:
     #                                    of the optimizer's measured time (None): runs that do not
     #                                    depend on the machine's timing, for comparing planner variants
     sim_settings: tuple = ()        # "FIELD=VALUE" SimConfig overrides (--sim-set)
+    operator_settings: tuple = ()   # "FIELD=VALUE" OperatorConfig overrides (--operator-set)
+    pilot_settings: tuple = ()      # "FIELD=VALUE" PilotConfig overrides (--pilot-set)
 
     @property
     def name(self) -> str:
@@ -108,6 +110,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sim-set", action="append", default=[], metavar="FIELD=VALUE",
                         help="fly a simulator variant: SimConfig override for every run (repeatable), "
                              "e.g. --sim-set fpv_uptilt_deg=0")
+    parser.add_argument("--operator-set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="an operator variant: OperatorConfig override for every run (repeatable), "
+                             "e.g. --operator-set guidance.t_pred=1.5")
+    parser.add_argument("--pilot-set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="a pilot variant: the synthetic pilot's PilotConfig override for every run "
+                             "(repeatable), e.g. --pilot-set pixel_noise_px=6")
     parser.add_argument("--map-delay", type=float, default=0.0, metavar="S",
                         help="lockstep: s (sim) from a depth frame to its tiles in the planner's map, to play "
                              "the process deployment's depth -> planner latency (default 0)")
@@ -130,7 +138,9 @@ def run_one(spec: RunSpec, scenario: str, report_dir: Path) -> dict:
         cmd = [sys.executable, "-m", "services.cli", "fly", "--scenario", scenario, "--mode", spec.mode,
                "--pilot", pilot, "--total-time", f"{spec.total_time_s:g}", "--seed", str(spec.seed),
                "--report", str(path), *sum((["--planner-set", s] for s in spec.planner_settings), []),
-               *sum((["--sim-set", s] for s in spec.sim_settings), [])]
+               *sum((["--sim-set", s] for s in spec.sim_settings), []),
+               *sum((["--operator-set", s] for s in spec.operator_settings), []),
+               *sum((["--pilot-set", s] for s in spec.pilot_settings), [])]
         done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode != 0 or not path.exists():
             raise RuntimeError(f"htp fly failed for {spec.name} (exit {done.returncode}): {done.stderr[-2000:]}")
@@ -140,6 +150,8 @@ def run_one(spec: RunSpec, scenario: str, report_dir: Path) -> dict:
     report = run_lockstep(scenario, spec.mode, pilot, total_time=spec.total_time_s, seed=spec.seed,
                           config=LockstepConfig(planner_settings=spec.planner_settings,
                                                 sim_settings=spec.sim_settings,
+                                                operator_settings=spec.operator_settings,
+                                                pilot_settings=spec.pilot_settings,
                                                 map_delay_s=spec.map_delay_s,
                                                 opt_delay="measured" if spec.opt_delay_s is None
                                                 else spec.opt_delay_s))
@@ -356,10 +368,13 @@ def _f(x, fmt="{:.2f}", none="–"):
 
 def markdown_table(rows: list[dict], simplified: dict | None, ratio: dict, meta: dict) -> str:
     variant = meta.get("planner_settings") or []
-    sim_variant = meta.get("sim_settings") or []
+    others = [(what, meta.get(key) or []) for what, key in (("Simulator", "sim_settings"),
+                                                            ("Operator", "operator_settings"),
+                                                            ("Pilot", "pilot_settings"))]
     lines = [f"Paper bench: `{meta['command']}` — {meta['date']}, {meta['machine']}", "",
              *([f"Planner variant: {', '.join(f'`{v}`' for v in variant)}", ""] if variant else []),
-             *([f"Simulator variant: {', '.join(f'`{v}`' for v in sim_variant)}", ""] if sim_variant else []),
+             *sum(([f"{what} variant: {', '.join(f'`{v}`' for v in items)}", ""] for what, items in others
+                   if items), []),
              *([f"Map delay (lockstep): {meta['map_delay_s']:g} s from a depth frame to its tiles in the planner's "
                 "map", ""] if meta.get("map_delay_s") else []),
              *([f"Optimizer delay (lockstep): fixed {1e3 * meta['opt_delay_s']:g} ms, not the measured time; the "
@@ -597,12 +612,14 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
           processes: bool = False, seed: int = 0, jobs: int = 1, figures: bool = True, simplified_reps: int = 30,
           command: str = "htp bench paper", progress: bool = True, from_reports: bool = False,
           resume: bool = False, planner_settings=(), map_delay_s: float = 0.0,
-          opt_delay_s: float | None = None, sim_settings=()) -> dict:
+          opt_delay_s: float | None = None, sim_settings=(), operator_settings=(), pilot_settings=()) -> dict:
     """Run the bench; write bench.json, bench.md, reports/ and the figures into ``out``.
     ``from_reports``: fly nothing, rebuild everything from ``out/reports``.
     ``planner_settings``: "FIELD=VALUE" PlannerConfig overrides for every run and for the
     simplified case (a planner variant; ValueError on a bad one, before anything flies);
-    ``sim_settings``: SimConfig overrides for every run (a simulator variant, checked alike)."""
+    ``sim_settings``, ``operator_settings``, ``pilot_settings``: SimConfig, OperatorConfig and
+    PilotConfig overrides for every run (checked alike)."""
+    from services.operator.config import operator_configs
     from services.planner.config import PlannerConfig
     from services.sim.config import SimConfig
 
@@ -614,6 +631,8 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
     apply_settings(PlannerConfig(), planner_settings)     # refuse a bad variant up front
     sim_settings = tuple(sim_settings)
     apply_settings(SimConfig(), sim_settings)
+    operator_settings, pilot_settings = tuple(operator_settings), tuple(pilot_settings)
+    operator_configs("htp", operator_settings, pilot_settings)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if not (math.isfinite(map_delay_s) and map_delay_s >= 0):
@@ -626,7 +645,8 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
         if processes:
             raise ValueError("opt_delay_s fixes the optimizer's delay in lockstep; --processes has the real one")
         opt_delay_s = float(opt_delay_s)
-    specs = [RunSpec(m, float(t), seed + k, processes, planner_settings, float(map_delay_s), opt_delay_s, sim_settings)
+    specs = [RunSpec(m, float(t), seed + k, processes, planner_settings, float(map_delay_s), opt_delay_s, sim_settings,
+                     operator_settings, pilot_settings)
              for t in totals for m in modes for k in range(runs)]
     t_start = time.perf_counter()
     if from_reports:
@@ -642,6 +662,7 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
             "scenario": scenario, "deployment": "processes" if processes else "lockstep", "jobs": jobs,
             "wall_s": round(time.perf_counter() - t_start, 1), "from_reports": from_reports,
             "planner_settings": list(planner_settings), "sim_settings": list(sim_settings),
+            "operator_settings": list(operator_settings), "pilot_settings": list(pilot_settings),
             "map_delay_s": float(map_delay_s),
             "opt_delay_s": opt_delay_s}
     result = {"rows": rows, "ratios": ratio, "simplified": simplified, "meta": meta,
@@ -658,11 +679,13 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
 
 
 def _checked_settings(items, flag: str = "--planner-set") -> tuple:
+    from services.operator.config import OperatorConfig, PilotConfig
     from services.planner.config import PlannerConfig
     from services.sim.config import SimConfig
 
+    configs = {"--sim-set": SimConfig, "--operator-set": OperatorConfig, "--pilot-set": PilotConfig}
     try:
-        apply_settings(SimConfig() if flag == "--sim-set" else PlannerConfig(), items)
+        apply_settings(configs.get(flag, PlannerConfig)(), items)
     except ValueError as exc:
         print(f"htp bench paper: {flag}: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
@@ -685,7 +708,9 @@ def run(args) -> int:
                    command=f"htp {argv}", from_reports=args.from_reports, resume=args.resume,
                    planner_settings=_checked_settings(args.planner_set), map_delay_s=args.map_delay,
                    opt_delay_s=None if args.opt_delay is None else args.opt_delay / 1e3,
-                   sim_settings=_checked_settings(args.sim_set, "--sim-set"))
+                   sim_settings=_checked_settings(args.sim_set, "--sim-set"),
+                   operator_settings=_checked_settings(args.operator_set, "--operator-set"),
+                   pilot_settings=_checked_settings(args.pilot_set, "--pilot-set"))
     print((args.out / "bench.md").read_text(), end="")
     print(f"written: {args.out / 'bench.json'}, {args.out / 'bench.md'}"
           + (f", figures {', '.join(result.get('figures', []))}" if result.get("figures") else ""))

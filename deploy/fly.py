@@ -59,15 +59,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--planner-set", action="append", default=[], metavar="FIELD=VALUE",
                         help="PlannerConfig override passed to the planner (repeatable; dotted for nested "
                              "fields), e.g. --planner-set replan.hg_time=arrival")
+    parser.add_argument("--operator-set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="OperatorConfig override passed to the operator (repeatable; dotted for nested "
+                             "fields), e.g. --operator-set guidance.t_pred=1.5")
+    parser.add_argument("--pilot-set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="PilotConfig override for the synthetic pilot (repeatable), "
+                             "e.g. --pilot-set reaction_delay_s=0.5,0.9")
 
 
 def check_settings(args, prog: str = "htp fly") -> None:
-    """Refuse bad --sim-set / --planner-set before anything starts (SystemExit 2)."""
+    """Refuse bad --sim-set / --planner-set / --operator-set / --pilot-set before anything
+    starts (SystemExit 2)."""
+    from services.operator.config import OperatorConfig, PilotConfig
     from services.planner.config import PlannerConfig
     from services.sim.config import SimConfig
 
     for flag, config, items in (("--sim-set", SimConfig(), getattr(args, "sim_set", None)),
-                                ("--planner-set", PlannerConfig(), getattr(args, "planner_set", None))):
+                                ("--planner-set", PlannerConfig(), getattr(args, "planner_set", None)),
+                                ("--operator-set", OperatorConfig(), getattr(args, "operator_set", None)),
+                                ("--pilot-set", PilotConfig(), getattr(args, "pilot_set", None))):
         try:
             apply_settings(config, items)
         except ValueError as exc:
@@ -214,6 +224,9 @@ def fly_processes(args) -> dict | None:
                           ns=ns, console_port=args.console_port, max_restarts=0,
                           sim_extra=["--exit-on-finish", *sum((["--set", s] for s in args.sim_set), [])],
                           planner_extra=sum((["--set", s] for s in getattr(args, "planner_set", None) or []), []),
+                          operator_extra=[*sum((["--set", s] for s in getattr(args, "operator_set", None) or []), []),
+                                          *sum((["--pilot-set", s] for s in getattr(args, "pilot_set", None) or []),
+                                               [])],
                           with_router=not args.connect)
     by_name = {s.name: s for s in specs}
     writer = None

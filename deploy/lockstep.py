@@ -72,6 +72,8 @@ class LockstepConfig:
     sim_settings: tuple = ()         # "FIELD=VALUE" for SimConfig (common.settings), after sim_overrides
     planner_settings: tuple = ()     # "FIELD=VALUE" for the default planner's PlannerConfig (dotted
     #                                  for nested ones: "replan.hg_time=arrival"); not with a planner_factory
+    operator_settings: tuple = ()    # "FIELD=VALUE" for the OperatorConfig ("guidance.t_pred=1.5")
+    pilot_settings: tuple = ()       # "FIELD=VALUE" for the synthetic pilot's PilotConfig
 
     def __post_init__(self):
         if not (self.state_hz > 0 and self.check_period_s > 0 and self.guidance_ttl_s >= 0):
@@ -94,8 +96,10 @@ class _Job:
     t_click: float          # sim time the click was issued (s)
 
 
-def make_pilot(spec, seed: int, n_gates: int):
-    """A pilot from a spec: "synthetic", "replay:PATH", "none"/None, or a pilot object."""
+def make_pilot(spec, seed: int, n_gates: int, config=None):
+    """A pilot from a spec: "synthetic", "replay:PATH", "none"/None, or a pilot object;
+    ``config``: the synthetic pilot's PilotConfig (default: the defaults)."""
+    from services.operator.config import PilotConfig
     from services.operator.pilot import ReplayPilot, SyntheticPilot
 
     if spec is None or spec == "none":
@@ -103,7 +107,7 @@ def make_pilot(spec, seed: int, n_gates: int):
     if not isinstance(spec, str):
         return spec, getattr(spec, "source", type(spec).__name__)
     if spec == "synthetic":
-        return SyntheticPilot(seed, n_gates=n_gates), "synthetic"
+        return SyntheticPilot(seed, config or PilotConfig(), n_gates=n_gates), "synthetic"
     if spec.startswith("replay:"):
         path = spec.split(":", 1)[1]
         if not path:
@@ -271,7 +275,7 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
     """
     from services.mapper.config import MapperConfig
     from services.mapper.core import MapperCore
-    from services.operator.config import OperatorConfig
+    from services.operator.config import operator_configs
     from services.operator.core import ClickStatus, OperatorCore
     from services.sim.config import SimConfig
     from services.sim.core import SimCore
@@ -306,8 +310,9 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
         def planner_factory(s):
             return PlannerCore(s, pcfg, brake_clock=brake_clock)
     planner = _PlannerPort(planner_factory(sc), mapper, mode, config.guidance_ttl_s)
-    operator = OperatorCore(OperatorConfig(mode=mode), sc.world_size)
-    person, pilot_name = make_pilot(pilot if mode == "htp" else None, seed, len(sc.gates))
+    operator_config, pilot_config = operator_configs(mode, config.operator_settings, config.pilot_settings)
+    operator = OperatorCore(operator_config, sc.world_size)
+    person, pilot_name = make_pilot(pilot if mode == "htp" else None, seed, len(sc.gates), pilot_config)
     if mode == "non_hg":
         pilot_name = "none"
     flight = FlightLog()
@@ -513,6 +518,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--report", type=Path, default=Path("out/flight.json"))
     parser.add_argument("--sim-set", action="append", default=[])
     parser.add_argument("--planner-set", action="append", default=[])
+    parser.add_argument("--operator-set", action="append", default=[])
+    parser.add_argument("--pilot-set", action="append", default=[])
     parser.add_argument("--record", type=Path, default=None, help="also write the flight as an MCAP session")
 
 
@@ -522,7 +529,9 @@ def run(args) -> int:
 
     try:
         cfg = LockstepConfig(sim_settings=tuple(getattr(args, "sim_set", None) or ()),
-                             planner_settings=tuple(getattr(args, "planner_set", None) or ()))
+                             planner_settings=tuple(getattr(args, "planner_set", None) or ()),
+                             operator_settings=tuple(getattr(args, "operator_set", None) or ()),
+                             pilot_settings=tuple(getattr(args, "pilot_set", None) or ()))
         report = run_lockstep(args.scenario, args.mode, args.pilot, args.total_time, args.seed, cfg,
                               session_path=getattr(args, "record", None))
     except ValueError as exc:

@@ -124,3 +124,19 @@ class OperatorConfig:
             raise ValueError(f"mode must be 'htp' or 'non_hg', got {self.mode!r}")
         if self.frame_ring < 1:
             raise ValueError(f"frame_ring must be >= 1, got {self.frame_ring!r}")
+
+
+def operator_configs(mode: str, settings=(), pilot_settings=()):
+    """(OperatorConfig for ``mode`` with the "FIELD=VALUE" ``settings``, PilotConfig with
+    ``pilot_settings``); ValueError naming the config and the setting on a bad one."""
+    from common.settings import apply_settings
+
+    try:
+        config = apply_settings(OperatorConfig(mode=mode), settings or ())
+    except ValueError as exc:
+        raise ValueError(f"OperatorConfig: {exc}") from None
+    try:
+        pilot_config = apply_settings(PilotConfig(), pilot_settings or ())
+    except ValueError as exc:
+        raise ValueError(f"PilotConfig: {exc}") from None
+    return config, pilot_config

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from common import messages as msgs
+from services.operator.config import operator_configs
 from common.transport import (Bus, MetricsReporter, Shutdown, add_transport_arguments, transport_config_from_args,
                               tune_for_latency)
 
@@ -44,6 +45,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", choices=("htp", "non_hg"), default="htp", help="replan mode asked of the planner")
     parser.add_argument("--pilot", default="synthetic", help="synthetic | replay:PATH | console | none")
     parser.add_argument("--seed", type=int, default=0, help="seed of the synthetic pilot")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override an OperatorConfig field (repeatable; dotted for nested ones), "
+                             "e.g. --set guidance.t_pred=1.5")
+    parser.add_argument("--pilot-set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override a PilotConfig field of the synthetic pilot (repeatable), "
+                             "e.g. --pilot-set pixel_noise_px=6")
     parser.add_argument("--pilot-in-process", dest="pilot_process", action="store_false",
                         help="run the synthetic pilot inside the operator process (default: its own process)")
     parser.add_argument("--console", action="store_true",
@@ -96,12 +103,12 @@ class PilotProcess:
     The child is started with the ``spawn`` method before any zenoh session is opened.
     """
 
-    def __init__(self, spec: str, seed: int, n_gates: int | None):
+    def __init__(self, spec: str, seed: int, n_gates: int | None, config=None):
         import multiprocessing
 
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_pilot_child, args=(child, spec, seed, n_gates), name="htp-pilot",
+        self._proc = ctx.Process(target=_pilot_child, args=(child, spec, seed, n_gates, config), name="htp-pilot",
                                  daemon=True)
         self._proc.start()
         child.close()
@@ -152,7 +159,7 @@ class PilotProcess:
             self._proc.join(2.0)
 
 
-def _pilot_child(conn, spec: str, seed: int, n_gates: int | None) -> None:
+def _pilot_child(conn, spec: str, seed: int, n_gates: int | None, config=None) -> None:
     """The pilot process: looks at the frames it is sent, answers with the clicks it decides."""
     import signal as _signal
 
@@ -161,7 +168,7 @@ def _pilot_child(conn, spec: str, seed: int, n_gates: int | None) -> None:
         os.nice(PILOT_NICE)
     except OSError:
         pass
-    pilot = make_pilot(spec, seed, n_gates)
+    pilot = make_pilot(spec, seed, n_gates, config)
     while True:
         try:
             kind, payload = conn.recv()
@@ -181,14 +188,15 @@ def _pilot_child(conn, spec: str, seed: int, n_gates: int | None) -> None:
             conn.send(("error", f"{type(exc).__name__}: {exc}"))
 
 
-def make_pilot(spec: str, seed: int, n_gates: int | None):
+def make_pilot(spec: str, seed: int, n_gates: int | None, config=None):
     """``synthetic`` | ``replay:PATH`` | ``console`` | ``none`` -> a pilot object (or None
-    for console/none: console clicks arrive through the server's callback)."""
+    for console/none: console clicks arrive through the server's callback).  ``config``:
+    the synthetic pilot's PilotConfig (default: the defaults)."""
     from services.operator.config import PilotConfig
     from services.operator.pilot import ReplayPilot, SyntheticPilot
 
     if spec == "synthetic":
-        return SyntheticPilot(seed, PilotConfig(), n_gates=n_gates)
+        return SyntheticPilot(seed, config or PilotConfig(), n_gates=n_gates)
     if spec.startswith("replay:"):
         path = spec.split(":", 1)[1]
         if not path:
@@ -247,7 +255,6 @@ class _ConsoleClick:
 def run(args, shutdown: Shutdown | None = None) -> int:
     import zenoh
 
-    from services.operator.config import OperatorConfig
     from services.operator.core import ClickStatus, OperatorCore
 
     for name in ("replan_timeout", "command_repeat"):
@@ -256,6 +263,11 @@ def run(args, shutdown: Shutdown | None = None) -> int:
             print(f"htp operator: --{name.replace('_', '-')} must be a finite number of seconds >= 0, got {value!r}",
                   file=sys.stderr, flush=True)
             return 2
+    try:
+        config, pilot_config = operator_configs(args.mode, getattr(args, "set", None), getattr(args, "pilot_set", None))
+    except ValueError as exc:
+        print(f"htp operator: {exc}", file=sys.stderr, flush=True)
+        return 2
     token = None
     if args.pilot == "console" or args.console:
         try:
@@ -277,9 +289,9 @@ def run(args, shutdown: Shutdown | None = None) -> int:
         limits = msgs.Limits.for_world(scenario.world_size, margin=msgs.WORLD_MARGIN_M)
     n_gates = None if scenario is None else len(scenario.gates)
     # The synthetic pilot thinks in its own process (see PilotProcess); replay is cheap.
-    pilot = (PilotProcess(args.pilot, args.seed, n_gates) if args.pilot == "synthetic" and args.pilot_process
-             else make_pilot(args.pilot, args.seed, n_gates))
-    core = OperatorCore(OperatorConfig(mode=args.mode), None if scenario is None else scenario.world_size)
+    pilot = (PilotProcess(args.pilot, args.seed, n_gates, pilot_config) if args.pilot == "synthetic" and args.pilot_process
+             else make_pilot(args.pilot, args.seed, n_gates, pilot_config))
+    core = OperatorCore(config, None if scenario is None else scenario.world_size)
     core_lock = threading.Lock()
     tc = transport_config_from_args(args)
     tune_for_latency()

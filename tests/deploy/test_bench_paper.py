@@ -138,15 +138,25 @@ def test_the_sim_variant_reaches_every_run_and_the_record(tmp_path, run_specs):
     assert [s.sim_settings for s in run_specs] == [("fpv_uptilt_deg=0",)] * 4
     assert data["meta"]["sim_settings"] == ["fpv_uptilt_deg=0"]
     assert "Simulator variant: `fpv_uptilt_deg=0`" in (tmp_path / "bench.md").read_text()
+    run_specs.clear()
+    data = bench_paper.bench("short_course_changed", totals=[10.0], runs=1, out=tmp_path / "p", simplified_reps=0,
+                             figures=False, progress=False, pilot_settings=["pixel_noise_px=6"],
+                             operator_settings=["guidance.t_pred=1.5"])
+    assert [s.pilot_settings for s in run_specs] == [("pixel_noise_px=6",)] * 2
+    assert data["meta"]["operator_settings"] == ["guidance.t_pred=1.5"]
+    assert "Pilot variant: `pixel_noise_px=6`" in (tmp_path / "p" / "bench.md").read_text()
+    with pytest.raises(ValueError, match="PilotConfig"):
+        bench_paper.bench("short_course_changed", totals=[10.0], runs=1, out=tmp_path / "q",
+                          pilot_settings=["pixel_noise_px=-1"], progress=False)
 
 
-def test_a_sim_variant_is_passed_to_each_lockstep_and_process_run(tmp_path, monkeypatch):
+def test_sim_operator_and_pilot_variants_are_passed_to_each_lockstep_and_process_run(tmp_path, monkeypatch):
     import deploy.lockstep as lockstep
 
     seen = {}
 
     def fake_lockstep(scenario, mode, pilot, total_time, seed, config):
-        seen["lockstep"] = config.sim_settings
+        seen["lockstep"] = (config.sim_settings, config.operator_settings, config.pilot_settings)
         raise RuntimeError("stop here")
 
     def fake_subprocess(cmd, **kwargs):
@@ -157,11 +167,14 @@ def test_a_sim_variant_is_passed_to_each_lockstep_and_process_run(tmp_path, monk
     monkeypatch.setattr(bench_paper.subprocess, "run", fake_subprocess)
     for processes in (False, True):
         with pytest.raises(RuntimeError, match="stop here"):
-            bench_paper.run_one(bench_paper.RunSpec("htp", 10.0, 0, processes, sim_settings=("fpv_uptilt_deg=5",)),
+            bench_paper.run_one(bench_paper.RunSpec("htp", 10.0, 0, processes, sim_settings=("fpv_uptilt_deg=5",),
+                                                    operator_settings=("guidance.t_pred=1.5",),
+                                                    pilot_settings=("pixel_noise_px=6",)),
                                 "short_course_changed", tmp_path)
-    assert seen["lockstep"] == ("fpv_uptilt_deg=5",)
-    i = seen["processes"].index("--sim-set")
-    assert seen["processes"][i + 1] == "fpv_uptilt_deg=5"
+    assert seen["lockstep"] == (("fpv_uptilt_deg=5",), ("guidance.t_pred=1.5",), ("pixel_noise_px=6",))
+    for flag, item in (("--sim-set", "fpv_uptilt_deg=5"), ("--operator-set", "guidance.t_pred=1.5"),
+                       ("--pilot-set", "pixel_noise_px=6")):
+        assert seen["processes"][seen["processes"].index(flag) + 1] == item
 
 
 def test_a_fixed_optimizer_delay_reaches_every_lockstep_run_and_the_record(tmp_path, run_specs):

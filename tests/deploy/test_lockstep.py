@@ -115,7 +115,39 @@ def test_planner_settings_configure_the_default_planner(monkeypatch):
                      planner_factory=lambda sc: core_module.PlannerCore(sc))
 
 
-@pytest.mark.parametrize("flag, item", [("--planner-set", "replan.hg_time=soon"), ("--sim-set", "fpv_width=wide")])
+def test_operator_and_pilot_settings_configure_the_lockstep_s_operator_and_synthetic_pilot(monkeypatch):
+    import services.operator.core as operator_core
+    import services.operator.pilot as pilot_module
+
+    seen = {}
+
+    class Operator(operator_core.OperatorCore):
+        def __init__(self, config=operator_core.OperatorConfig(), world_size=None):
+            seen["operator"] = config
+            super().__init__(config, world_size)
+
+    class Pilot(pilot_module.SyntheticPilot):
+        def __init__(self, seed, config=pilot_module.PilotConfig(), n_gates=None):
+            seen["pilot"] = config
+            super().__init__(seed, config, n_gates)
+
+    monkeypatch.setattr(operator_core, "OperatorCore", Operator)
+    monkeypatch.setattr(pilot_module, "SyntheticPilot", Pilot)
+    cfg = LockstepConfig(max_time_s=0.5, operator_settings=("guidance.t_pred=1.5", "frame_ring=8"),
+                         pilot_settings=("pixel_noise_px=6", "reaction_delay_s=0.5,0.9"))
+    run_lockstep("short_course_changed", "htp", "synthetic", seed=0, config=cfg)
+    assert seen["operator"].guidance.t_pred == 1.5 and seen["operator"].frame_ring == 8
+    assert seen["operator"].mode == "htp"
+    assert seen["pilot"].pixel_noise_px == 6.0 and seen["pilot"].reaction_delay_s == (0.5, 0.9)
+    for bad, match in ((dict(operator_settings=("guidance.t_pred=0",)), "OperatorConfig"),
+                       (dict(pilot_settings=("nope=1",)), "PilotConfig")):
+        with pytest.raises(ValueError, match=match):
+            run_lockstep("short_course_changed", "htp", config=LockstepConfig(**bad))
+
+
+@pytest.mark.parametrize("flag, item", [("--planner-set", "replan.hg_time=soon"), ("--sim-set", "fpv_width=wide"),
+                                        ("--operator-set", "guidance.edge_ray=0.7"),
+                                        ("--pilot-set", "pixel_noise_px=loud")])
 @pytest.mark.parametrize("lockstep", [True, False])
 def test_htp_fly_refuses_a_bad_setting_before_anything_starts(tmp_path, capsys, flag, item, lockstep):
     from services.cli import main

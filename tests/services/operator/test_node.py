@@ -199,3 +199,24 @@ def test_the_pilot_process_sees_what_the_lockstep_pilot_sees():
     assert len(clicks["lockstep"]) >= 3
     key = lambda c: (round(c.t, 6), round(c.u, 4), round(c.v, 4), c.intent, c.gate)   # noqa: E731
     assert [key(c) for c in clicks["child"]] == [key(c) for c in clicks["lockstep"]]
+
+
+@pytest.mark.parametrize("flag, item, config", [("--set", "guidance.t_pred=-1", "OperatorConfig"),
+                                                ("--set", "nope=1", "OperatorConfig"),
+                                                ("--pilot-set", "click_rate_hz=fast", "PilotConfig")])
+def test_a_bad_operator_or_pilot_setting_is_refused_before_the_service_starts(capsys, flag, item, config):
+    p = argparse.ArgumentParser()
+    operator_node.add_arguments(p)
+    args = p.parse_args(["--scenario", SCENARIO, "--listen", tr.loopback_endpoint(), "--ns", "tb", flag, item])
+    assert operator_node.run(args, shutdown=tr.Shutdown(install=False)) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("htp operator: ") and config in err and item.split("=")[0] in err
+
+
+def test_operator_and_pilot_settings_reach_the_core_and_the_synthetic_pilot():
+    from services.operator.config import operator_configs
+
+    config, pilot = operator_configs("non_hg", ["guidance.edge_ray=0.02", "frame_ring=16"], ["pixel_noise_px=0"])
+    assert config.mode == "non_hg" and config.guidance.edge_ray == 0.02 and config.frame_ring == 16
+    assert operator_node.make_pilot("synthetic", 3, 5, pilot).config.pixel_noise_px == 0.0
+    assert operator_node.make_pilot("synthetic", 3, 5).config.pixel_noise_px == 3.0     # the default
