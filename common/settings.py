@@ -106,3 +106,22 @@ def apply_settings(config: T, items: Iterable[str] | None) -> T:
         name, raw = parse_assignment(item)
         config = _apply(config, name.split("."), raw, f"setting {item!r}")
     return config
+
+
+# The variant flags of htp fly and the benches: flag -> (the config it overrides, an example).
+VARIANT_FLAGS = {
+    "--planner-set": ("PlannerConfig (dotted for nested fields)", "replan.hg_time=arrival"),
+    "--sim-set": ("SimConfig", "fpv_uptilt_deg=15"),
+    "--operator-set": ("OperatorConfig (dotted for nested fields)", "guidance.t_pred=1.5"),
+    "--pilot-set": ("the synthetic pilot's PilotConfig", "pixel_noise_px=6"),
+}
+
+
+def add_variant_arguments(parser, flags=tuple(VARIANT_FLAGS)) -> None:
+    """Add the repeatable ``FIELD=VALUE`` override ``flags`` (of VARIANT_FLAGS) to an argparse
+    parser; each collects into a list (``--planner-set`` -> ``args.planner_set``)."""
+    for flag in flags:
+        config, example = VARIANT_FLAGS[flag]
+        parser.add_argument(flag, action="append", default=[], metavar="FIELD=VALUE",
+                            help=f"override a field of {config} for the flight(s) (repeatable), "
+                                 f"e.g. {flag} {example}")

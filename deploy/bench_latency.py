@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.settings import add_variant_arguments
+
 NAMES = ("click_to_reply", "depth_to_tile", "tile_to_planner", "replan_to_applied")
 # their parts, as the nodes measure them: click stamp -> query sent (operator), -> query received,
 # queued, optimized and replied (planner), reply sent -> received (operator); depth stamp ->
@@ -38,15 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="first seed; run i uses seed + i")
     parser.add_argument("--quick", action="store_true", help="short_course_changed at its own mission time")
     parser.add_argument("--out", type=Path, default=Path("out/bench-latency"), help="reports and logs here")
-    parser.add_argument("--planner-set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="fly a planner variant: PlannerConfig override for every run (repeatable; dotted "
-                             "for nested fields), e.g. --planner-set replan.time_budget_ms=15")
-    parser.add_argument("--sim-set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="SimConfig override for every run (repeatable), e.g. --sim-set fpv_uptilt_deg=0")
-    parser.add_argument("--operator-set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="OperatorConfig override for every run (repeatable), e.g. --operator-set guidance.t_pred=1.5")
-    parser.add_argument("--pilot-set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="PilotConfig override for every run (repeatable), e.g. --pilot-set pixel_noise_px=6")
+    add_variant_arguments(parser)
     parser.add_argument("--transport", action="store_true",
                         help="only the bus: get round trips through a router to a worker-thread queryable")
 

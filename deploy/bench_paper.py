@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.settings import apply_settings
+from common.settings import add_variant_arguments, apply_settings
 from deploy.report import RAN_STATUSES, write_report
 
 log = logging.getLogger("htp.bench.paper")
@@ -104,18 +104,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="repetitions of the simplified case (section VI-E) per mode")
     parser.add_argument("--resume", action="store_true",
                         help="keep the runs whose report is already in OUT/reports, fly only the missing ones")
-    parser.add_argument("--planner-set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="fly a planner variant: PlannerConfig override for every run (repeatable; dotted "
-                             "for nested fields), e.g. --planner-set replan.hg_time=arrival")
-    parser.add_argument("--sim-set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="fly a simulator variant: SimConfig override for every run (repeatable), "
-                             "e.g. --sim-set fpv_uptilt_deg=0")
-    parser.add_argument("--operator-set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="an operator variant: OperatorConfig override for every run (repeatable), "
-                             "e.g. --operator-set guidance.t_pred=1.5")
-    parser.add_argument("--pilot-set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="a pilot variant: the synthetic pilot's PilotConfig override for every run "
-                             "(repeatable), e.g. --pilot-set pixel_noise_px=6")
+    add_variant_arguments(parser)
     parser.add_argument("--map-delay", type=float, default=0.0, metavar="S",
                         help="lockstep: s (sim) from a depth frame to its tiles in the planner's map, to play "
                              "the process deployment's depth -> planner latency (default 0)")

@@ -27,7 +27,7 @@ from pathlib import Path
 
 from common import messages as msgs
 from common.scenario import load_scenario
-from common.settings import apply_settings
+from common.settings import add_variant_arguments, apply_settings
 from common.transport import Bus, Shutdown, TransportConfig, free_port, wait_for_services
 from deploy.up import ProcessGroup, service_specs
 
@@ -54,17 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--connect", default=None, metavar="ENDPOINT",
                         help="use a running router at ENDPOINT instead of starting one on a free port")
     parser.add_argument("--console-port", type=int, default=0, help="console port for --pilot console (0 = free)")
-    parser.add_argument("--sim-set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="SimConfig override passed to the sim (repeatable)")
-    parser.add_argument("--planner-set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="PlannerConfig override passed to the planner (repeatable; dotted for nested "
-                             "fields), e.g. --planner-set replan.hg_time=arrival")
-    parser.add_argument("--operator-set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="OperatorConfig override passed to the operator (repeatable; dotted for nested "
-                             "fields), e.g. --operator-set guidance.t_pred=1.5")
-    parser.add_argument("--pilot-set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="PilotConfig override for the synthetic pilot (repeatable), "
-                             "e.g. --pilot-set reaction_delay_s=0.5,0.9")
+    add_variant_arguments(parser)
 
 
 def check_settings(args, prog: str = "htp fly") -> None:

@@ -44,7 +44,7 @@ import numpy as np
 
 from common import messages as msgs
 from common.scenario import Scenario, load_scenario
-from common.settings import apply_settings
+from common.settings import add_variant_arguments, apply_settings
 from deploy.report import FlightLog, build_report, contact_extras, write_report
 
 log = logging.getLogger("htp.lockstep")
@@ -516,10 +516,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--total-time", type=float, default=None)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--report", type=Path, default=Path("out/flight.json"))
-    parser.add_argument("--sim-set", action="append", default=[])
-    parser.add_argument("--planner-set", action="append", default=[])
-    parser.add_argument("--operator-set", action="append", default=[])
-    parser.add_argument("--pilot-set", action="append", default=[])
+    add_variant_arguments(parser)
     parser.add_argument("--record", type=Path, default=None, help="also write the flight as an MCAP session")
 
 

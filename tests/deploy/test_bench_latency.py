@@ -15,20 +15,14 @@ def _args(tmp_path, *extra):
     return p.parse_args(["--runs", "2", "--out", str(tmp_path), *extra])
 
 
-def test_a_bad_planner_variant_is_refused_before_anything_flies(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("flag, item", [("--planner-set", "request_budget_ms=-1"), ("--sim-set", "fpv_uptilt_deg=95"),
+                                        ("--operator-set", "guidance.t_pred=0"), ("--pilot-set", "nope=1")])
+def test_a_bad_variant_is_refused_before_anything_flies(tmp_path, monkeypatch, capsys, flag, item):
     monkeypatch.setattr(fly, "fly_processes", lambda a: pytest.fail("flew"))
     with pytest.raises(SystemExit) as exc:
-        bench_latency.run(_args(tmp_path, "--planner-set", "request_budget_ms=-1"))
+        bench_latency.run(_args(tmp_path, flag, item))
     assert exc.value.code == 2
-    assert "htp bench latency: --planner-set" in capsys.readouterr().err
-
-
-def test_a_bad_sim_variant_is_refused_before_anything_flies(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(fly, "fly_processes", lambda a: pytest.fail("flew"))
-    with pytest.raises(SystemExit) as exc:
-        bench_latency.run(_args(tmp_path, "--sim-set", "fpv_uptilt_deg=95"))
-    assert exc.value.code == 2
-    assert "htp bench latency: --sim-set" in capsys.readouterr().err
+    assert f"htp bench latency: {flag}" in capsys.readouterr().err
 
 
 def test_the_variant_reaches_every_flight_and_the_parts_are_tabled(tmp_path, monkeypatch, capsys):

@@ -265,6 +265,19 @@ def test_new_tiles_trigger_the_obstacle_check_without_waiting_for_the_period(pla
     assert [(lg.reason, lg.status) for lg in logs] == [("obstacle", "ok")]
 
 
+def _start_obstacle_replan(client, core) -> None:
+    """Give the node a state and a map, then an obstacle: a tile brings the check forward, and
+    the scripted obstacle replan (``core.obstacle_s`` long) is running when this returns."""
+    _feed(client, core)
+    time.sleep(0.3)
+    core.obstacle = True
+    client.put(client.keys.edf_tile(0, 0, 0), _tile())
+    deadline = time.monotonic() + 5
+    while not core.auto_calls and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert core.auto_calls, "the obstacle replan did not start"
+
+
 def test_a_request_interrupts_a_running_obstacle_replan_which_is_checked_again_right_after(planner):
     # a 30 s check period and a 10 s obstacle replan: only the interrupt serves the click in
     # time, and only the re-check it schedules brings the obstacle replan back soon (the bounds,
@@ -273,14 +286,7 @@ def test_a_request_interrupts_a_running_obstacle_replan_which_is_checked_again_r
     core.obstacle_s = 10.0
     logs = []
     client.subscribe(m.PlannerLog, lambda msg, k, ns: logs.append(msg))
-    _feed(client, core)
-    time.sleep(0.3)
-    core.obstacle = True
-    client.put(client.keys.edf_tile(0, 0, 0), _tile())       # a tile brings the check forward
-    deadline = time.monotonic() + 5
-    while not core.auto_calls and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert core.auto_calls, "the obstacle replan did not start"
+    _start_obstacle_replan(client, core)
     t0 = time.monotonic()
     kind, reply = _ask(client, _req(7))
     assert kind == "ok" and reply.status.value == "ok", (kind, reply)
@@ -298,14 +304,7 @@ def test_a_shutdown_cuts_a_running_obstacle_replan_short_and_publishes_nothing_a
     core.obstacle_s = 30.0
     trajectories = []
     client.subscribe(m.TrajectoryMsg, lambda msg, k, ns: trajectories.append(msg))
-    _feed(client, core)
-    time.sleep(0.3)
-    core.obstacle = True
-    client.put(client.keys.edf_tile(0, 0, 0), _tile())
-    deadline = time.monotonic() + 5
-    while not core.auto_calls and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert core.auto_calls, "the obstacle replan did not start"
+    _start_obstacle_replan(client, core)
     shutdown, th, _ = planner.made[-1]
     published = len(trajectories)
     t0 = time.monotonic()
@@ -358,13 +357,7 @@ def test_while_the_core_brakes_a_request_is_answered_busy_at_once_and_logged(pla
     core.refuses_requests = lambda: True
     logs = []
     client.subscribe(m.PlannerLog, lambda msg, k, ns: logs.append(msg))
-    _feed(client, core)
-    time.sleep(0.3)
-    core.obstacle = True
-    client.put(client.keys.edf_tile(0, 0, 0), _tile())
-    deadline = time.monotonic() + 5
-    while not core.auto_calls and time.monotonic() < deadline:
-        time.sleep(0.01)
+    _start_obstacle_replan(client, core)
     t0 = time.monotonic()
     kind, reply = _ask(client, _req(9))
     assert kind == "ok" and reply.status.value == "busy" and time.monotonic() - t0 < 1.0
