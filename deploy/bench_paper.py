@@ -126,10 +126,10 @@ def run_one(spec: RunSpec, scenario: str, report_dir: Path) -> dict:
     if spec.processes:
         cmd = [sys.executable, "-m", "services.cli", "fly", "--scenario", scenario, "--mode", spec.mode,
                "--pilot", pilot, "--total-time", f"{spec.total_time_s:g}", "--seed", str(spec.seed),
-               "--report", str(path), *sum((["--planner-set", s] for s in spec.planner_settings), []),
-               *sum((["--sim-set", s] for s in spec.sim_settings), []),
-               *sum((["--operator-set", s] for s in spec.operator_settings), []),
-               *sum((["--pilot-set", s] for s in spec.pilot_settings), [])]
+               "--report", str(path)]
+        for flag, items in (("--planner-set", spec.planner_settings), ("--sim-set", spec.sim_settings),
+                            ("--operator-set", spec.operator_settings), ("--pilot-set", spec.pilot_settings)):
+            cmd += [word for item in items for word in (flag, item)]
         done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode != 0 or not path.exists():
             raise RuntimeError(f"htp fly failed for {spec.name} (exit {done.returncode}): {done.stderr[-2000:]}")
@@ -667,20 +667,6 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
     return result
 
 
-def _checked_settings(items, flag: str = "--planner-set") -> tuple:
-    from services.operator.config import OperatorConfig, PilotConfig
-    from services.planner.config import PlannerConfig
-    from services.sim.config import SimConfig
-
-    configs = {"--sim-set": SimConfig, "--operator-set": OperatorConfig, "--pilot-set": PilotConfig}
-    try:
-        apply_settings(configs.get(flag, PlannerConfig)(), items)
-    except ValueError as exc:
-        print(f"htp bench paper: {flag}: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
-    return tuple(items or ())
-
-
 def run(args) -> int:
     totals = [QUICK_TIME] if args.quick and args.times is None else (args.times or list(TOTAL_TIMES))
     runs = 2 if args.quick else args.runs
@@ -691,15 +677,17 @@ def run(args) -> int:
             raise SystemExit(f"htp bench paper: {flag} must be a number >= 0, got {value:g}")
         if value and args.processes:
             raise SystemExit(f"htp bench paper: {flag} is for lockstep runs; --processes has the real delays")
+    from deploy.fly import check_settings
+
+    check_settings(args, prog="htp bench paper")      # a bad variant exits 2 before anything flies
     argv = " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("htp") else "bench paper"
     result = bench(args.scenario, totals, runs, tuple(args.modes), args.out, args.processes, args.seed, args.jobs,
                    not args.no_figures, 5 if args.quick and args.simplified_reps == 30 else args.simplified_reps,
                    command=f"htp {argv}", from_reports=args.from_reports, resume=args.resume,
-                   planner_settings=_checked_settings(args.planner_set), map_delay_s=args.map_delay,
+                   planner_settings=tuple(args.planner_set), map_delay_s=args.map_delay,
                    opt_delay_s=None if args.opt_delay is None else args.opt_delay / 1e3,
-                   sim_settings=_checked_settings(args.sim_set, "--sim-set"),
-                   operator_settings=_checked_settings(args.operator_set, "--operator-set"),
-                   pilot_settings=_checked_settings(args.pilot_set, "--pilot-set"))
+                   sim_settings=tuple(args.sim_set), operator_settings=tuple(args.operator_set),
+                   pilot_settings=tuple(args.pilot_set))
     print((args.out / "bench.md").read_text(), end="")
     print(f"written: {args.out / 'bench.json'}, {args.out / 'bench.md'}"
           + (f", figures {', '.join(result.get('figures', []))}" if result.get("figures") else ""))
