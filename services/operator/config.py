@@ -60,10 +60,10 @@ class PilotConfig:
     min_gate_pixels: int = 12        # px count: fewer gate pixels = the gate is not seen
     min_opening_pixels: int = 6      # px count: fewer visible opening pixels = no clear target
     clearance_frac: float = 0.3      # of the opening's apparent size: wanted gap to its bars
-    near_obstacle_frac: float = 0.04     # of the image width: an obstacle this thick looks near
-    obstacle_in_way_frac: float = 0.08   # of the image width: this thick and ahead, it blocks a hidden gate
+    near_obstacle_frac: float = 0.04     # of a 90 deg view's width (2 fx): an obstacle this thick looks near
+    obstacle_in_way_frac: float = 0.08   # of a 90 deg view's width (2 fx): this thick and ahead, it blocks a hidden gate
     obstacle_gap_widths: float = 1.0     # gap kept from a near obstacle, in its apparent thicknesses
-    center_band_frac: float = 0.25   # of the image width: half-width of the "way ahead" band
+    center_band_frac: float = 0.25   # of a 90 deg view's width (2 fx): half-width of the "way ahead" band
     # A fresh user clicks clearly beside an obstacle: the guidance point (the click ray cut at
     # speed x t_pred, GuidanceConfig) should clear the obstacle's surface by this much.
     obstacle_clearance_m: float = 1.0   # m, wanted clearance of the guidance point from an obstacle
@@ -77,7 +77,7 @@ class PilotConfig:
     #                                     0.5 s was less than the reaction delay plus a little: a click
     #                                     beside a pole 0.6 s ahead landed when the drone was at it and led
     #                                     it 2.9 m wide of the gate behind (short_course_changed, gate 2)
-    look_ahead_gate_frac: float = 0.6   # of the image width: a gate this wide is about to be passed;
+    look_ahead_gate_frac: float = 0.6   # of a 90 deg view's width (2 fx): a gate this wide is about to be passed;
     #                                     attention moves on to the next one (0 = wait for the referee)
     gate_passing_s: float = 0.5         # s: a gate judged nearer than speed x this (distance from its
     #                                     apparent size, fx x typical_gate_size_m / span_px) is being passed,

@@ -89,8 +89,18 @@ class _Blob:
     thickness: float
 
 
-def _near_obstacles(ids: np.ndarray, config: PilotConfig) -> list[_Blob]:
-    """The obstacles that look near: apparent thickness >= ``near_obstacle_frac`` x W."""
+def _view_width_px(ids: np.ndarray, fx: float | None) -> float:
+    """The width (px) a 90 deg view would have at focal length ``fx`` (px; None: the
+    frame's own width, i.e. a 90 deg view).  The pilot's sizes given as fractions of the
+    image width are fractions of this: a person judges how near a thing is from the angle
+    it fills, so a wider camera does not make obstacles look farther (2 fx px = 2 rad
+    near the axis; equal to W for the default 90 deg FPV)."""
+    return float(np.shape(ids)[1]) if fx is None else 2.0 * float(fx)
+
+
+def _near_obstacles(ids: np.ndarray, config: PilotConfig, fx: float | None = None) -> list[_Blob]:
+    """The obstacles that look near: apparent thickness >= ``near_obstacle_frac`` x the
+    width of a 90 deg view (:func:`_view_width_px`)."""
     obstacle = ids >= OBSTACLE_ID_BASE
     if not obstacle.any():
         return []
@@ -101,7 +111,7 @@ def _near_obstacles(ids: np.ndarray, config: PilotConfig) -> list[_Blob]:
             continue
         sub = labels[sl] == lab
         thickness = 2.0 * float(ndimage.distance_transform_edt(np.pad(sub, 1)).max())
-        if thickness >= config.near_obstacle_frac * ids.shape[1]:
+        if thickness >= config.near_obstacle_frac * _view_width_px(ids, fx):
             mask = np.zeros(ids.shape, bool)
             mask[sl] = sub
             out.append(_Blob(mask, thickness))
@@ -214,7 +224,8 @@ def _cut_gate_centre(r0: int, r1: int, c0: int, c1: int, h: int, w: int) -> tupl
 
 def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
              last_gate_x: float | None = None, avoid_side: int | None = None,
-             min_gap_px: float = 0.0, max_thickness_px: float = math.inf) -> AimPoint | None:
+             min_gap_px: float = 0.0, max_thickness_px: float = math.inf,
+             fx: float | None = None) -> AimPoint | None:
     """Where a person aims for gate ``gate`` on a frame of object ids (H, W) int.
 
     The opening is the hole inside the bounding box of the gate's pixels: the region the
@@ -231,8 +242,9 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
     keeps the side chosen for an earlier avoiding click.  ``min_gap_px``: the least gap
     kept from a near obstacle's edge (see :meth:`SyntheticPilot.min_gap_px`);
     ``max_thickness_px``: obstacles that look thicker are being passed and are ignored
-    (see :meth:`SyntheticPilot.passing_thickness_px`).  None:
-    nothing worth a click.
+    (see :meth:`SyntheticPilot.passing_thickness_px`); ``fx``: the frame's focal length
+    (px; None: a 90 deg view), which scales the sizes given as fractions of the image
+    width (:func:`_view_width_px`).  None: nothing worth a click.
     """
     ids = np.asarray(ids)
     if ids.ndim != 2:
@@ -240,12 +252,13 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
     h, w = ids.shape
     gate_mask = ids == GATE_ID_BASE + gate
     obstacle = ids >= OBSTACLE_ID_BASE
-    blobs = [b for b in _near_obstacles(ids, config) if b.thickness <= max_thickness_px]
+    view = _view_width_px(ids, fx)
+    blobs = [b for b in _near_obstacles(ids, config, fx) if b.thickness <= max_thickness_px]
     if int(gate_mask.sum()) < config.min_gate_pixels:
         # Gate not seen: only an obstacle filling the way ahead is worth a click.
+        band = slice(max(0, int(0.5 * w - view * config.center_band_frac)), int(0.5 * w + view * config.center_band_frac))
         centre_band = [b for b in blobs
-                       if b.mask[:, int(w * (0.5 - config.center_band_frac)):int(w * (0.5 + config.center_band_frac))].any()
-                       and b.thickness >= config.obstacle_in_way_frac * w]
+                       if b.mask[:, band].any() and b.thickness >= config.obstacle_in_way_frac * view]
         if not centre_band:
             return None
         blob = max(centre_band, key=lambda b: b.thickness)
@@ -430,25 +443,26 @@ class SyntheticPilot:
         (default: the frame's time); maybe decide a click; return the clicks due by ``t``."""
         t = float(frame.t if t is None else t)
         self._perceive_motion(frame)
-        if not self.finished and (self._being_passed(frame.object_ids) or self._gate_near(frame)):
+        if not self.finished and (self._being_passed(frame) or self._gate_near(frame)):
             self.set_next_gate(self.next_gate + 1)
         if not self.finished and t >= self._next_decision:
             aim = gate_aim(frame.object_ids, self.next_gate, self.config, self._last_gate_x, self._avoid_side,
-                           self.min_gap_px(frame), self.passing_thickness_px(frame))
+                           self.min_gap_px(frame), self.passing_thickness_px(frame), self._fx(frame))
             if aim is not None:
                 self._decide(frame, aim)
                 self._next_decision = t + 1.0 / self._rng.uniform(*self.config.click_rate_hz)
         return self.poll(t)
 
-    def _being_passed(self, ids) -> bool:
+    def _being_passed(self, frame) -> bool:
         """Whether the next gate is about to be passed: its frame spans at least
-        ``look_ahead_gate_frac`` of the image width.  A person then already looks past it
+        ``look_ahead_gate_frac`` of the width of a 90 deg view (:func:`_view_width_px`).  A person then already looks past it
         for the following gate (and what stands in the way there); the last gate is kept."""
         frac = self.config.look_ahead_gate_frac
         if frac <= 0 or (self.n_gates is not None and self.next_gate >= self.n_gates - 1):
             return False
-        cols = np.flatnonzero((np.asarray(ids) == GATE_ID_BASE + self.next_gate).any(axis=0))
-        return cols.size > 0 and (cols[-1] - cols[0] + 1) >= frac * np.shape(ids)[1]
+        ids = np.asarray(frame.object_ids)
+        cols = np.flatnonzero((ids == GATE_ID_BASE + self.next_gate).any(axis=0))
+        return cols.size > 0 and (cols[-1] - cols[0] + 1) >= frac * _view_width_px(ids, self._fx(frame))
 
     def _gate_near(self, frame) -> bool:
         """Whether the next gate looks nearer than speed x ``gate_passing_s``: its distance
@@ -491,10 +505,9 @@ class SyntheticPilot:
 
     @staticmethod
     def _fx(frame) -> float:
-        try:
-            return float(frame.camera.K[0])
-        except (AttributeError, TypeError, IndexError):
-            return 0.5 * float(np.shape(frame.object_ids)[1])   # 90 deg field of view
+        """Focal length (px) of a frame: its ``camera.K`` or ``K`` (the process
+        deployment's frames carry ``K``), else a 90 deg field of view."""
+        return _intrinsics(frame)[0]
 
     def passing_thickness_px(self, frame) -> float:
         """Apparent thickness (px) above which an obstacle is judged nearer than speed x

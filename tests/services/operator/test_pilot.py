@@ -351,3 +351,33 @@ def test_no_beside_click_for_an_obstacle_passed_before_the_click_lands():
         clicks[name] = fly(pilot, ids, t_end=2.0)   # frames without a pose: the speed stays
     assert clicks["default"] == []
     assert clicks["0.5 s"] and all(c.intent is ClickIntent.AVOID for c in clicks["0.5 s"])
+
+
+# ------------------------------------------------------------------ sizes are angles, not pixels
+def test_a_wider_view_does_not_make_an_obstacle_look_farther():
+    """A pole 10 px thick ahead, the gate hidden: in a 160 px wide 90 deg view (fx = 80 px)
+    it is not thick enough to block the way (0.08 x 160 = 12.8 px), so no click; in a
+    120 deg view (fx = 46 px) the same 10 px fill a wider angle than 12.8 px at 90 deg, so
+    it blocks the way and gets a click beside it: nearness is judged from the angle."""
+    ids = _pole_frame(col0=75, width=10)
+    wide_fx = (W / 2) / math.tan(math.radians(60.0))
+    assert gate_aim(ids, 0) is None
+    assert gate_aim(ids, 0, fx=W / 2) is None          # fx of a 90 deg view: the same as none
+    wide = gate_aim(ids, 0, fx=wide_fx)
+    assert wide is not None and wide.intent is ClickIntent.AVOID
+    assert wide.x < 75 or wide.x >= 85
+
+
+def test_the_focal_length_is_read_from_the_frame_as_either_deployment_sends_it():
+    """Lockstep hands the pilot the sim's frames (``camera.K``); the process deployment
+    sends ``K`` (services/operator/node.py, pilot_view).  Both give the same fx."""
+    from types import SimpleNamespace
+
+    cam = PinholeCamera.from_fov(W, H, math.radians(120.0))
+    ids = np.zeros((H, W), np.int32)
+    sim_frame = SimpleNamespace(camera=cam, object_ids=ids)
+    process_frame = SimpleNamespace(K=cam.K, object_ids=ids)
+    bare = SimpleNamespace(object_ids=ids)
+    assert SyntheticPilot._fx(sim_frame) == SyntheticPilot._fx(process_frame) == pytest.approx(cam.K[0])
+    assert cam.K[0] < W / 2 - 30
+    assert SyntheticPilot._fx(bare) == pytest.approx(W / 2)
