@@ -570,7 +570,10 @@ def _click_from_record(record, i: int) -> Click:
         raise ValueError(f"recorded click {i}: needs numbers t, u, v, got {record!r}") from None
     if not (math.isfinite(t) and 0.0 <= u <= 1.0 and 0.0 <= v <= 1.0):
         raise ValueError(f"recorded click {i}: t must be finite and u, v in [0, 1], got {record!r}")
-    return Click(t=t, u=u, v=v, frame_seq=None, seq=int(record.get("seq", i)), source="replay",
+    frame_seq = record.get("frame_seq")
+    if frame_seq is not None and (isinstance(frame_seq, bool) or not isinstance(frame_seq, int) or frame_seq < 0):
+        raise ValueError(f"recorded click {i}: frame_seq must be a non-negative integer or absent, got {record!r}")
+    return Click(t=t, u=u, v=v, frame_seq=frame_seq, seq=int(record.get("seq", i)), source="replay",
                  intent=ClickIntent.REPLAY, gate=record.get("gate"))
 
 
@@ -596,9 +599,15 @@ def load_clicks(path: str | Path) -> list[dict]:
 
 
 class ReplayPilot:
-    """Re-issues recorded clicks at their sim times against the live system (closed loop):
-    each click is cast from the frame current when it is issued (the live camera pose),
-    since the recorded frames belong to another flight."""
+    """Re-issues recorded clicks at their sim times against the live system (closed loop).
+
+    Each click is cast from the live frame with the recorded click's ``frame_seq``: the
+    frame the person decided on, a reaction delay (0.3-0.6 s) before the click.  Frames
+    come at a fixed rate from t = 0, so that seq is the same sim time in the live flight;
+    its camera pose is where the live drone was then.  Casting from the frame current at
+    the click instead turned every ray by what the drone turned in the reaction delay
+    (short_course_changed seed 5: gate 3 missed by 2.6-3.3 m).  A click recorded without a
+    frame_seq, or on a frame the live run has not shown yet, is cast from the current frame."""
 
     source = "replay"
 
@@ -622,8 +631,14 @@ class ReplayPilot:
     def poll(self, t: float) -> list[Click]:
         due = [c for c in self._pending if c.t <= t]
         self._pending = [c for c in self._pending if c.t > t]
-        return [Click(t=c.t, u=c.u, v=c.v, frame_seq=self._frame_seq, seq=c.seq, source=self.source,
-                      intent=ClickIntent.REPLAY, gate=c.gate) for c in due]
+        return [Click(t=c.t, u=c.u, v=c.v, frame_seq=self._cast_from(c.frame_seq), seq=c.seq,
+                      source=self.source, intent=ClickIntent.REPLAY, gate=c.gate) for c in due]
+
+    def _cast_from(self, recorded: int | None) -> int | None:
+        """The live frame a replayed click is cast from (see the class docstring)."""
+        if recorded is None or self._frame_seq is None or recorded > self._frame_seq:
+            return self._frame_seq
+        return recorded
 
     def next_due(self) -> float | None:
         return self._pending[0].t if self._pending else None

@@ -156,11 +156,27 @@ def test_replay_reissues_recorded_clicks_at_their_times(tmp_path):
         assert k * 0.1 >= c.t - 1e-9 > (k - 1) * 0.1 - 1e-9 and c.frame_seq == k and c.source == "replay"
 
 
+def test_replay_casts_each_click_from_the_frame_it_was_decided_on():
+    """A recorded click made at 0.9 s on frame 4 (0.4 s, the reaction delay before) is cast
+    from the live frame 4, not from the frame current at 0.9 s; one recorded on a frame the
+    live run has not shown yet, or with no frame, from the current frame."""
+    recorded = [{"t": 0.9, "u": 0.2, "v": 0.4, "seq": 0, "frame_seq": 4},
+                {"t": 1.5, "u": 0.7, "v": 0.5, "seq": 1, "frame_seq": 30},
+                {"t": 2.0, "u": 0.5, "v": 0.5, "seq": 2}]
+    pilot = ReplayPilot(recorded)
+    ids = np.zeros((H, W), np.int32)
+    got = {c.seq: (k, c.frame_seq) for k in range(40) for c in pilot.observe(Frame(k * 0.1, k, ids))}
+    assert got == {0: (9, 4), 1: (15, 15), 2: (20, 20)}
+
+
 def test_replay_rejects_bad_records():
     with pytest.raises(ValueError):
         ReplayPilot([{"t": 0.1, "u": 1.5, "v": 0.5}])
     with pytest.raises(ValueError):
         ReplayPilot([{"u": 0.5, "v": 0.5}])
+    for bad in (-1, 2.5, "3", True):
+        with pytest.raises(ValueError, match="frame_seq"):
+            ReplayPilot([{"t": 0.1, "u": 0.5, "v": 0.5, "frame_seq": bad}])
 
 
 def test_clicks_pending_for_a_passed_gate_are_withdrawn():
