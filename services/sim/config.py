@@ -22,7 +22,9 @@ class SimConfig:
     fpv_hz: float = 15.0               # Hz
     fpv_width: int = 640               # px
     fpv_height: int = 480              # px
-    fpv_hfov_deg: float = 90.0         # deg
+    fpv_hfov_deg: float = 120.0        # deg: a wide lens, as racing FPV cameras have (120-150 deg);
+    #                                    at 90 deg the gate after a turn was cut by the image's edge
+    #                                    and clicked off its centre (BENCHMARKS.md, "Flights")
     fpv_range: float = 100.0           # m, FPV draw distance (>= 60 so gates show from afar)
     fpv_format: str = "jpeg"           # "jpeg" or "png", encoding of published frames
     fpv_jpeg_quality: int = 85         # 1..95
