@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import socket
 import sys
 import threading
@@ -57,6 +58,39 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_variant_arguments(parser)
 
 
+def fpv_hfov_of(sim_settings) -> float:
+    """The FPV camera's horizontal field of view (deg) of a flight with these ``--sim-set``
+    items: a recorded click's (u, v) is a direction only with the camera it was made on."""
+    from services.sim.config import SimConfig
+
+    return float(apply_settings(SimConfig(), list(sim_settings or ())).fpv_hfov_deg)
+
+
+def replay_camera_note(pilot: str, sim_settings) -> str | None:
+    """A warning when ``pilot`` replays an MCAP session recorded with another FPV lens than
+    this flight's (``fpv_hfov_deg`` in its metadata; a session without it predates 24 Dec 2026
+    and was made with 90 deg): its clicks would be cast as other rays.  None when they match
+    or the pilot replays nothing readable."""
+    if not pilot.startswith("replay:") or not pilot.endswith(".mcap"):
+        return None
+    from common.recording import read_metadata
+
+    try:
+        recorded = read_metadata(pilot.split(":", 1)[1]).get("fpv_hfov_deg")
+    except (OSError, ValueError):
+        return None                      # the pilot itself says what is wrong with the file
+    flown = fpv_hfov_of(sim_settings)
+    if recorded is None and not math.isclose(flown, 90.0):
+        return (f"the replayed session names no FPV lens (sessions recorded before 24 Dec 2026 were made "
+                f"with 90 deg); its clicks are cast with this flight's {flown:g} deg -- add --sim-set "
+                "fpv_hfov_deg=90 to fly it with the camera it was recorded on")
+    if recorded is not None and not math.isclose(float(recorded), flown):
+        return (f"the replayed session was recorded with a {float(recorded):g} deg FPV lens, this flight's is "
+                f"{flown:g} deg: its clicks are cast as other rays -- add --sim-set fpv_hfov_deg={float(recorded):g} "
+                "to fly it with the camera it was recorded on")
+    return None
+
+
 def check_settings(args, prog: str = "htp fly") -> None:
     """Refuse bad --sim-set / --planner-set / --operator-set / --pilot-set before anything
     starts (SystemExit 2)."""
@@ -83,6 +117,8 @@ PROCESS_ONLY = (("record_exclude", None), ("connect", None), ("rtf", 1.0), ("con
 
 def run(args) -> int:
     check_settings(args)
+    if note := replay_camera_note(args.pilot, getattr(args, "sim_set", None)):
+        print(f"htp fly: warning: {note}", file=sys.stderr)
     if args.lockstep:
         from deploy import lockstep
 
@@ -238,6 +274,7 @@ def fly_processes(args) -> dict | None:
             writer = SessionWriter(args.record, {"ns": ns, "scenario": scenario.name, "mode": args.mode,
                                                  "pilot": args.pilot, "seed": str(args.seed),
                                                  "total_time_s": str(scenario.total_time_s),
+                                                 "fpv_hfov_deg": str(fpv_hfov_of(args.sim_set)),
                                                  "excluded": ",".join(exclude)})
             Recorder(bus, writer, exclude)
         for name in ("mapper", "planner", "operator", "sim"):

@@ -383,6 +383,7 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
     if session_path is not None:
         tap = _SessionTap(session_path, {"ns": "lockstep", "scenario": sc.name, "mode": mode, "pilot": pilot_name,
                                    "seed": str(seed), "total_time_s": str(sc.total_time_s), "deployment": "lockstep",
+                                   "fpv_hfov_deg": str(float(sim.config.fpv_hfov_deg)),
                                    "excluded": "operator/*,sim/fpv,sim/depth"})
         tap.put(msgs.TrajectoryMsg(t=sim.t, seq=0, trajectory=planner.trajectory,
                                    reason=msgs.TrajectoryReason.INITIAL), sim.t)

@@ -18,6 +18,7 @@ import argparse
 import json
 import logging
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,6 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--planner-set", action="append", default=[], metavar="FIELD=VALUE",
                         help="replay against a planner variant: PlannerConfig override (repeatable; dotted for "
                              "nested fields), e.g. --planner-set replan.hg_time=arrival")
+    parser.add_argument("--sim-set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="SimConfig override for the closed-loop flight (repeatable); by default the FPV "
+                             "lens is the recording's (fpv_hfov_deg in its metadata)")
     parser.add_argument("--tolerance", type=float, default=0.1,
                         help="--offline: largest accepted trajectory deviation, m")
 
@@ -67,12 +71,18 @@ def run(args) -> int:
 
     total = args.total_time if args.total_time is not None else (
         float(meta["total_time_s"]) if meta.get("total_time_s") else None)
+    sim_set = list(getattr(args, "sim_set", None) or [])
+    if meta.get("fpv_hfov_deg") and not any(s.split("=", 1)[0].strip() == "fpv_hfov_deg" for s in sim_set):
+        # the clicks' (u, v) are directions with the camera they were made on: fly that one
+        sim_set.insert(0, f"fpv_hfov_deg={meta['fpv_hfov_deg']}")
+    elif note := fly.replay_camera_note(f"replay:{args.path}", sim_set):
+        print(f"htp replay: warning: {note}", file=sys.stderr)
     fly_args = argparse.Namespace(
         scenario=_scenario_of(args, meta), mode=args.mode or meta.get("mode", "htp"),
         pilot=f"replay:{args.path}", total_time=total,
         seed=args.seed if args.seed is not None else int(meta.get("seed", 0)), lockstep=False,
         report=args.report, rtf=args.rtf, timeout=args.timeout, logs=None, record=None, record_exclude=None,
-        connect=None, console_port=0, sim_set=[], planner_set=list(getattr(args, "planner_set", None) or []))
+        connect=None, console_port=0, sim_set=sim_set, planner_set=list(getattr(args, "planner_set", None) or []))
     report = fly.fly_processes(fly_args)
     if report is None:
         return 1

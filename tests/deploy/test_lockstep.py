@@ -194,6 +194,7 @@ def test_a_flight_through_the_pole_is_one_collision_with_its_depth_in_the_report
     # the recording holds what htp explain needs, on the sim's clock
     meta = read_metadata(session)
     assert meta["deployment"] == "lockstep" and meta["scenario"] == "short_course_changed" and meta["mode"] == "non_hg"
+    assert float(meta["fpv_hfov_deg"]) == 120.0          # the camera its clicks (none here) would be cast with
     kinds = {}
     for rec in read_session(session):
         stream = "map/edf" if rec.suffix().startswith("map/edf") else rec.suffix()

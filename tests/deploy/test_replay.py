@@ -99,6 +99,55 @@ def test_closed_loop_replay_flies_the_recorded_scenario_with_its_clicks(monkeypa
     assert exc.value.code == 2
 
 
+def _fake_fly(monkeypatch):
+    from deploy import fly
+
+    seen = {}
+
+    def fake(args):
+        seen.update(vars(args))
+        return {"finished": True, "scenario": "x", "mode": args.mode, "pilot": args.pilot, "deployment": "processes",
+                "gates_passed": 3, "gates_total": 3, "collisions": 0, "replans": 0,
+                "opt_ms": {"median": None}, "iterations": {"median": None}, "latency_ms": {}}
+
+    monkeypatch.setattr(fly, "fly_processes", fake)
+    return seen
+
+
+def test_closed_loop_replay_flies_the_camera_the_clicks_were_made_on(monkeypatch, tmp_path, capsys):
+    """A click's (u, v) is a direction only with its camera: the replay flies the recorded FPV
+    lens; another one asked for is flown with a warning, as is a session that names none."""
+    import argparse
+
+    from common.recording import SessionWriter
+    from deploy import replay
+
+    seen = _fake_fly(monkeypatch)
+    p = argparse.ArgumentParser()
+    replay.add_arguments(p)
+    path = SESSIONS[0]
+    report = ["--report", str(tmp_path / "r.json")]
+    assert read_metadata(path)["fpv_hfov_deg"] == "120.0"
+    assert replay.run(p.parse_args([str(path), *report])) == 0
+    assert seen["sim_set"] == ["fpv_hfov_deg=120.0"] and "warning" not in capsys.readouterr().err
+    assert replay.run(p.parse_args([str(path), *report, "--sim-set", "fpv_hfov_deg=90"])) == 0
+    assert seen["sim_set"] == ["fpv_hfov_deg=90"]
+    assert "recorded with a 120 deg FPV lens, this flight's is 90 deg" in capsys.readouterr().err
+    # a session from before the lens was recorded (90 deg then): flown as asked, with a warning
+    old = tmp_path / "old.mcap"
+    meta = {k: v for k, v in read_metadata(path).items() if k != "fpv_hfov_deg"}
+    with SessionWriter(old, meta) as w:
+        for m in read_session(path, ("operator/click",)):
+            w.write(m.key, m.payload, m.log_time_ns)
+    assert replay.run(p.parse_args([str(old), *report])) == 0
+    assert seen["sim_set"] == [] and "names no FPV lens" in capsys.readouterr().err
+    assert replay.run(p.parse_args([str(old), *report, "--sim-set", "fpv_hfov_deg=90"])) == 0
+    assert "warning" not in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        replay.run(p.parse_args([str(path), *report, "--sim-set", "fpv_hfov_deg=200"]))
+    assert exc.value.code == 2
+
+
 def test_offline_replay_runs_a_planner_variant():
     from deploy.replay import offline_core
 
@@ -106,3 +155,16 @@ def test_offline_replay_runs_a_planner_variant():
     core = offline_core(scenario, "htp", ["replan.hg_time=arrival", "replan.quad_start=false"])
     assert core.config.replan.hg_time == "arrival" and core.config.replan.quad_start is False
     assert core.config.min_latency_s == 0.0     # the offline re-run's own margin stays
+
+
+def test_htp_fly_warns_when_a_replayed_session_had_another_camera(monkeypatch, tmp_path, capsys):
+    from deploy import fly
+
+    seen = _fake_fly(monkeypatch)
+    p = __import__("argparse").ArgumentParser()
+    fly.add_arguments(p)
+    args = ["--scenario", "short_course_changed", "--pilot", f"replay:{SESSIONS[0]}", "--report", str(tmp_path / "r.json")]
+    assert fly.run(p.parse_args(args)) == 0 and seen["pilot"] == f"replay:{SESSIONS[0]}"
+    assert "warning" not in capsys.readouterr().err
+    assert fly.run(p.parse_args([*args, "--sim-set", "fpv_hfov_deg=100"])) == 0
+    assert "recorded with a 120 deg FPV lens, this flight's is 100 deg" in capsys.readouterr().err
