@@ -70,17 +70,9 @@ def test_trajectory_deviation_is_a_distance():
 def test_closed_loop_replay_flies_the_recorded_scenario_with_its_clicks(monkeypatch, tmp_path):
     import argparse
 
-    from deploy import fly, replay
+    from deploy import replay
 
-    seen = {}
-
-    def fake_fly(args):
-        seen.update(vars(args))
-        return {"finished": True, "scenario": "x", "mode": args.mode, "pilot": args.pilot, "deployment": "processes",
-                "gates_passed": 3, "gates_total": 3, "collisions": 0, "replans": 0,
-                "opt_ms": {"median": None}, "iterations": {"median": None}, "latency_ms": {}}
-
-    monkeypatch.setattr(fly, "fly_processes", fake_fly)
+    seen = _fake_fly(monkeypatch)
     p = argparse.ArgumentParser()
     replay.add_arguments(p)
     path = SESSIONS[0]
@@ -100,6 +92,7 @@ def test_closed_loop_replay_flies_the_recorded_scenario_with_its_clicks(monkeypa
 
 
 def _fake_fly(monkeypatch):
+    """Replace the process flight with one that records its arguments (returned dict)."""
     from deploy import fly
 
     seen = {}
