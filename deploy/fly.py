@@ -77,8 +77,8 @@ def replay_camera_note(pilot: str, sim_settings) -> str | None:
 
     try:
         recorded = read_metadata(pilot.split(":", 1)[1]).get("fpv_hfov_deg")
-    except (OSError, ValueError):
-        return None                      # the pilot itself says what is wrong with the file
+    except Exception:                    # noqa: BLE001 -- advisory: not a readable session (mcap raises
+        return None                      # its own errors); the replay pilot says what is wrong with it
     flown = fpv_hfov_of(sim_settings)
     if recorded is None and not math.isclose(flown, 90.0):
         return (f"the replayed session names no FPV lens (sessions recorded before 24 Dec 2026 were made "

@@ -256,7 +256,8 @@ def gate_aim(ids: np.ndarray, gate: int, config: PilotConfig = PilotConfig(),
     blobs = [b for b in _near_obstacles(ids, config, fx) if b.thickness <= max_thickness_px]
     if int(gate_mask.sum()) < config.min_gate_pixels:
         # Gate not seen: only an obstacle filling the way ahead is worth a click.
-        band = slice(max(0, int(0.5 * w - view * config.center_band_frac)), int(0.5 * w + view * config.center_band_frac))
+        half = view * config.center_band_frac
+        band = slice(max(0, int(0.5 * w - half)), int(0.5 * w + half))
         centre_band = [b for b in blobs
                        if b.mask[:, band].any() and b.thickness >= config.obstacle_in_way_frac * view]
         if not centre_band:
@@ -455,8 +456,9 @@ class SyntheticPilot:
 
     def _being_passed(self, frame) -> bool:
         """Whether the next gate is about to be passed: its frame spans at least
-        ``look_ahead_gate_frac`` of the width of a 90 deg view (:func:`_view_width_px`).  A person then already looks past it
-        for the following gate (and what stands in the way there); the last gate is kept."""
+        ``look_ahead_gate_frac`` of the width of a 90 deg view (:func:`_view_width_px`).  A
+        person then already looks past it for the following gate (and what stands in the way
+        there); the last gate is kept."""
         frac = self.config.look_ahead_gate_frac
         if frac <= 0 or (self.n_gates is not None and self.next_gate >= self.n_gates - 1):
             return False

@@ -161,3 +161,8 @@ def test_htp_fly_warns_when_a_replayed_session_had_another_camera(monkeypatch, t
     assert "warning" not in capsys.readouterr().err
     assert fly.run(p.parse_args([*args, "--sim-set", "fpv_hfov_deg=100"])) == 0
     assert "recorded with a 120 deg FPV lens, this flight's is 100 deg" in capsys.readouterr().err
+    # not a session at all: no warning from the lens check (the replay pilot reports the file)
+    bad = tmp_path / "bad.mcap"
+    bad.write_text("not an mcap file")
+    assert fly.replay_camera_note(f"replay:{bad}", []) is None
+    assert fly.replay_camera_note(f"replay:{tmp_path / 'missing.mcap'}", []) is None
