@@ -26,6 +26,7 @@ import numpy as np
 
 from common import messages as msgs
 from common.recording import read_metadata, read_session
+from common.settings import parse_assignment
 
 log = logging.getLogger("htp.replay")
 
@@ -72,7 +73,7 @@ def run(args) -> int:
     total = args.total_time if args.total_time is not None else (
         float(meta["total_time_s"]) if meta.get("total_time_s") else None)
     sim_set = list(getattr(args, "sim_set", None) or [])
-    if meta.get("fpv_hfov_deg") and not any(s.split("=", 1)[0].strip() == "fpv_hfov_deg" for s in sim_set):
+    if meta.get("fpv_hfov_deg") and not any(parse_assignment(s)[0] == "fpv_hfov_deg" for s in sim_set):
         # the clicks' (u, v) are directions with the camera they were made on: fly that one
         sim_set.insert(0, f"fpv_hfov_deg={meta['fpv_hfov_deg']}")
     elif note := fly.replay_camera_note(f"replay:{args.path}", sim_set):
