@@ -68,9 +68,8 @@ def fpv_hfov_of(sim_settings) -> float:
 
 def replay_camera_note(pilot: str, sim_settings) -> str | None:
     """A warning when ``pilot`` replays an MCAP session recorded with another FPV lens than
-    this flight's (``fpv_hfov_deg`` in its metadata; a session without it predates 24 Dec 2026
-    and was made with 90 deg): its clicks would be cast as other rays.  None when they match
-    or the pilot replays nothing readable."""
+    this flight's (:func:`lens_note`).  None when they match or the pilot replays nothing
+    readable."""
     if not pilot.startswith("replay:") or not pilot.endswith(".mcap"):
         return None
     from common.recording import read_metadata
@@ -79,6 +78,13 @@ def replay_camera_note(pilot: str, sim_settings) -> str | None:
         recorded = read_metadata(pilot.split(":", 1)[1]).get("fpv_hfov_deg")
     except Exception:                    # noqa: BLE001 -- advisory: not a readable session (mcap raises
         return None                      # its own errors); the replay pilot says what is wrong with it
+    return lens_note(recorded, sim_settings)
+
+
+def lens_note(recorded: str | None, sim_settings) -> str | None:
+    """A warning when a session's FPV lens (``fpv_hfov_deg`` of its metadata, deg; None: the
+    session predates 24 Dec 2026 and was made with 90 deg) is not this flight's: its clicks
+    would be cast as other rays.  None when they match."""
     flown = fpv_hfov_of(sim_settings)
     if recorded is None and not math.isclose(flown, 90.0):
         return (f"the replayed session names no FPV lens (sessions recorded before 24 Dec 2026 were made "

@@ -76,7 +76,7 @@ def run(args) -> int:
     if meta.get("fpv_hfov_deg") and not any(parse_assignment(s)[0] == "fpv_hfov_deg" for s in sim_set):
         # the clicks' (u, v) are directions with the camera they were made on: fly that one
         sim_set.insert(0, f"fpv_hfov_deg={meta['fpv_hfov_deg']}")
-    elif note := fly.replay_camera_note(f"replay:{args.path}", sim_set):
+    elif note := fly.lens_note(meta.get("fpv_hfov_deg"), sim_set):
         print(f"htp replay: warning: {note}", file=sys.stderr)
     fly_args = argparse.Namespace(
         scenario=_scenario_of(args, meta), mode=args.mode or meta.get("mode", "htp"),
