@@ -81,18 +81,32 @@ def replay_camera_note(pilot: str, sim_settings) -> str | None:
     return lens_note(recorded, sim_settings)
 
 
+def recorded_lens(value) -> float | None:
+    """A session's ``fpv_hfov_deg`` metadata as deg, or None when absent or not a lens
+    (a number in (0, 180))."""
+    try:
+        deg = float(value)
+    except (TypeError, ValueError):
+        return None
+    return deg if 0.0 < deg < 180.0 else None
+
+
 def lens_note(recorded: str | None, sim_settings) -> str | None:
     """A warning when a session's FPV lens (``fpv_hfov_deg`` of its metadata, deg; None: the
     session predates 24 Dec 2026 and was made with 90 deg) is not this flight's: its clicks
     would be cast as other rays.  None when they match."""
     flown = fpv_hfov_of(sim_settings)
+    if recorded is not None and recorded_lens(recorded) is None:
+        return (f"the replayed session's FPV lens {recorded!r} is not a field of view in degrees; its clicks "
+                f"are cast with this flight's {flown:g} deg")
+    recorded = recorded_lens(recorded)
     if recorded is None and not math.isclose(flown, 90.0):
         return (f"the replayed session names no FPV lens (sessions recorded before 24 Dec 2026 were made "
                 f"with 90 deg); its clicks are cast with this flight's {flown:g} deg -- add --sim-set "
                 "fpv_hfov_deg=90 to fly it with the camera it was recorded on")
-    if recorded is not None and not math.isclose(float(recorded), flown):
-        return (f"the replayed session was recorded with a {float(recorded):g} deg FPV lens, this flight's is "
-                f"{flown:g} deg: its clicks are cast as other rays -- add --sim-set fpv_hfov_deg={float(recorded):g} "
+    if recorded is not None and not math.isclose(recorded, flown):
+        return (f"the replayed session was recorded with a {recorded:g} deg FPV lens, this flight's is "
+                f"{flown:g} deg: its clicks are cast as other rays -- add --sim-set fpv_hfov_deg={recorded:g} "
                 "to fly it with the camera it was recorded on")
     return None
 

@@ -73,9 +73,10 @@ def run(args) -> int:
     total = args.total_time if args.total_time is not None else (
         float(meta["total_time_s"]) if meta.get("total_time_s") else None)
     sim_set = list(getattr(args, "sim_set", None) or [])
-    if meta.get("fpv_hfov_deg") and not any(parse_assignment(s)[0] == "fpv_hfov_deg" for s in sim_set):
+    lens = fly.recorded_lens(meta.get("fpv_hfov_deg"))
+    if lens is not None and not any(parse_assignment(s)[0] == "fpv_hfov_deg" for s in sim_set):
         # the clicks' (u, v) are directions with the camera they were made on: fly that one
-        sim_set.insert(0, f"fpv_hfov_deg={meta['fpv_hfov_deg']}")
+        sim_set.insert(0, f"fpv_hfov_deg={lens:g}")
     elif note := fly.lens_note(meta.get("fpv_hfov_deg"), sim_set):
         print(f"htp replay: warning: {note}", file=sys.stderr)
     fly_args = argparse.Namespace(

@@ -122,7 +122,7 @@ def test_closed_loop_replay_flies_the_camera_the_clicks_were_made_on(monkeypatch
     report = ["--report", str(tmp_path / "r.json")]
     assert read_metadata(path)["fpv_hfov_deg"] == "120.0"
     assert replay.run(p.parse_args([str(path), *report])) == 0
-    assert seen["sim_set"] == ["fpv_hfov_deg=120.0"] and "warning" not in capsys.readouterr().err
+    assert seen["sim_set"] == ["fpv_hfov_deg=120"] and "warning" not in capsys.readouterr().err
     assert replay.run(p.parse_args([str(path), *report, "--sim-set", "fpv_hfov_deg=90"])) == 0
     assert seen["sim_set"] == ["fpv_hfov_deg=90"]
     assert "recorded with a 120 deg FPV lens, this flight's is 90 deg" in capsys.readouterr().err
@@ -166,3 +166,6 @@ def test_htp_fly_warns_when_a_replayed_session_had_another_camera(monkeypatch, t
     bad.write_text("not an mcap file")
     assert fly.replay_camera_note(f"replay:{bad}", []) is None
     assert fly.replay_camera_note(f"replay:{tmp_path / 'missing.mcap'}", []) is None
+    # a lens in the metadata that is no lens: a warning, the flight's own lens, no crash
+    assert "is not a field of view" in fly.lens_note("wide", [])
+    assert fly.lens_note("400", ["fpv_hfov_deg=120"]) is not None and fly.recorded_lens("400") is None
