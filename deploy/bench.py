@@ -1,4 +1,4 @@
-"""``htp bench planner|brake|sim|mapper|paper|latency|console ...``: benchmark commands, each a table on stdout.
+"""``htp bench planner|brake|sim|mapper|paper|compare|latency|console ...``: benchmark commands, each a table on stdout.
 
 Each subcommand's module provides ``add_arguments(parser)`` and ``run(args) -> int`` and is
 imported only when chosen (a benchmark's heavy imports never slow the others down).
@@ -14,6 +14,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "sim": ("services.sim.bench", "simulator step and sensor rates"),
     "mapper": ("services.mapper.bench", "depth integration and EDF tile rates"),
     "paper": ("deploy.bench_paper", "the paper's experiment: success rates and optimization times vs speed"),
+    "compare": ("deploy.bench_compare", "two sets of flights, seed by seed: rates, discordant pairs, McNemar p"),
     "latency": ("deploy.bench_latency", "end-to-end latencies of the process deployment (htp fly)"),
     "console": ("services.operator.console.bench", "console video in headless chromium: shown fps and frame age"),
 }

@@ -15,7 +15,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "fly": ("deploy.fly", "fly one mission to its end and write the flight report"),
     "up": ("deploy.up", "start router and all services as processes; runs until Ctrl-C"),
-    "bench": ("deploy.bench", "benchmarks: planner, brake, sim, mapper, latency, paper, console"),
+    "bench": ("deploy.bench", "benchmarks: planner, brake, sim, mapper, latency, paper, compare, console"),
     "demo": ("deploy.demo", "offline planning demo: one guided replan around an obstacle, with a plot"),
     "router": ("deploy.router", "run a Zenoh router"),
     "sim": ("services.sim.node", "run the simulator service"),
