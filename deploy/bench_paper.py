@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from common.settings import add_variant_arguments, apply_settings
+from deploy.bench_compare import wilson
 from deploy.report import RAN_STATUSES, write_report
 
 log = logging.getLogger("htp.bench.paper")
@@ -229,6 +230,12 @@ def aggregate(results, course_length_m: float | None = None) -> list[dict]:
         def rate(pred):
             return None if n == 0 else float(np.mean([bool(pred(r)) for r in reports]))
 
+        def interval(pred):     # Wilson 95 %: ten runs per setting tell rates apart only roughly
+            return None if n == 0 else list(wilson(sum(bool(pred(r)) for r in reports), n))
+
+        def clean(r):
+            return not r["collided"] and r["gates_passed"] == r["gates_total"]
+
         def fnum(a, f):
             return None if a.size == 0 else float(f(a))
 
@@ -249,6 +256,10 @@ def aggregate(results, course_length_m: float | None = None) -> list[dict]:
             # (radius - least signed distance of the centre; > radius: the centre went inside)
             "overlap_m_median": _median([r.get("max_overlap_m") for r in reports]),
             "finished_rate": rate(lambda r: r["finished"]),
+            "clean_rate": rate(clean),
+            "success_ci95": interval(lambda r: not r["collided"]),
+            "all_gates_ci95": interval(lambda r: r["gates_passed"] == r["gates_total"]),
+            "clean_ci95": interval(clean),
             "click_to_reply_p50_ms": _median_of(reports, "click_to_reply", "p50"),
             "failed_runs": failed.get((mode, total), 0),
         })
@@ -355,6 +366,14 @@ def _f(x, fmt="{:.2f}", none="–"):
     return none if x is None else fmt.format(x)
 
 
+def _rate(row: dict, key: str, ci_key: str) -> str:
+    """"50 % (24-76)": a rate and its interval (rows rebuilt from older reports may lack either)."""
+    rate, ci = row.get(key), row.get(ci_key)
+    if rate is None:
+        return "–"
+    return f"{rate:.0%}" if not ci else f"{rate:.0%} ({100 * ci[0]:.0f}-{100 * ci[1]:.0f})"
+
+
 def markdown_table(rows: list[dict], simplified: dict | None, ratio: dict, meta: dict) -> str:
     variant = meta.get("planner_settings") or []
     others = [(what, meta.get(key) or []) for what, key in (("Simulator", "sim_settings"),
@@ -369,9 +388,11 @@ def markdown_table(rows: list[dict], simplified: dict | None, ratio: dict, meta:
              *([f"Optimizer delay (lockstep): fixed {1e3 * meta['opt_delay_s']:g} ms, not the measured time; the "
                 "optimization times in the table are still measured", ""]
                if meta.get("opt_delay_s") is not None else []),
-             "| mode | T (s) | mean speed (m/s) | paper speed (m/s) | runs | collision-free | all gates | "
+             "Rates with their Wilson 95 % intervals; clean: collision-free and all gates.  "
+             "Compare variants seed by seed with `htp bench compare`.", "",
+             "| mode | T (s) | mean speed (m/s) | paper speed (m/s) | runs | collision-free | all gates | clean | "
              "overlap m | opt ms mean | opt ms median | opt ms p95 | iterations mean | replans/run | paper |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         paper = PAPER.get(r["mode"], {})
         paper_txt = f"{paper.get('opt_ms_mean', '–')} ms, {paper.get('iterations_mean', '–')} it"
@@ -380,7 +401,8 @@ def markdown_table(rows: list[dict], simplified: dict | None, ratio: dict, meta:
             paper_txt += f"; avoids: {extra}"
         lines.append(
             f"| {r['mode']} | {r['total_time_s']:g} | {_f(r['mean_speed_mps'])} | {r['paper_speed_mps']:.2f} | "
-            f"{r['runs']} | {_f(r['success_rate'], '{:.0%}')} | {_f(r['all_gates_rate'], '{:.0%}')} | "
+            f"{r['runs']} | {_rate(r, 'success_rate', 'success_ci95')} | {_rate(r, 'all_gates_rate', 'all_gates_ci95')} | "
+            f"{_rate(r, 'clean_rate', 'clean_ci95')} | "
             f"{_f(r.get('overlap_m_median'))} | {_f(r['opt_ms_mean'])} | {_f(r['opt_ms_median'])} | {_f(r['opt_ms_p95'])} | "
             f"{_f(r['iterations_mean'], '{:.1f}')} | {_f(r['replans_per_run'], '{:.1f}')} | {paper_txt} |")
     lines += ["", f"HTP / Non-HG (pooled over speeds): median opt time {_f(ratio.get('opt_ms_median'))}, "

@@ -75,6 +75,12 @@ def test_aggregate_and_ratios_follow_the_reports():
     assert htp["opt_ms_mean"] == pytest.approx(2.25) and htp["opt_ms_median"] == pytest.approx(2.5)
     assert htp["iterations_mean"] == pytest.approx(22.5) and htp["replans"] == 4
     assert htp["overlap_m_median"] == pytest.approx(0.25)          # over the collided runs that measured it
+    assert htp["clean_rate"] == pytest.approx(1 / 3)
+    lo, hi = htp["clean_ci95"]
+    assert lo < 1 / 3 < hi and htp["success_ci95"] == htp["clean_ci95"] and hi == pytest.approx(0.792, abs=1e-3)
+    table = bench_paper.markdown_table(rows, None, bench_paper.ratios(rows),
+                                       {"command": "htp bench paper", "date": "today", "machine": "here"})
+    assert "| 3 | 33% (6-79) | 33% (6-79) | 33% (6-79) |" in table
     assert non["runs"] == 1 and non["failed_runs"] == 1 and non["success_rate"] == 0.0
     assert non["overlap_m_median"] is None                            # an old report without the key
     ratio = bench_paper.ratios(rows)
