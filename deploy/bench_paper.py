@@ -233,16 +233,22 @@ def aggregate(results, course_length_m: float | None = None) -> list[dict]:
         def interval(pred):     # Wilson 95 %: ten runs per setting tell rates apart only roughly
             return None if n == 0 else list(wilson(sum(bool(pred(r)) for r in reports), n))
 
+        def collision_free(r):
+            return not r["collided"]
+
+        def all_gates(r):
+            return r["gates_passed"] == r["gates_total"]
+
         def clean(r):
-            return not r["collided"] and r["gates_passed"] == r["gates_total"]
+            return collision_free(r) and all_gates(r)
 
         def fnum(a, f):
             return None if a.size == 0 else float(f(a))
 
         rows.append({
             "mode": mode, "total_time_s": total, "mean_speed_mps": speed, "runs": n,
-            "success_rate": rate(lambda r: not r["collided"]),
-            "all_gates_rate": rate(lambda r: r["gates_passed"] == r["gates_total"]),
+            "success_rate": rate(collision_free),
+            "all_gates_rate": rate(all_gates),
             "opt_ms_mean": fnum(opt, np.mean), "opt_ms_median": fnum(opt, np.median),
             "iterations_mean": fnum(iters, np.mean),
             # extras
@@ -257,8 +263,8 @@ def aggregate(results, course_length_m: float | None = None) -> list[dict]:
             "overlap_m_median": _median([r.get("max_overlap_m") for r in reports]),
             "finished_rate": rate(lambda r: r["finished"]),
             "clean_rate": rate(clean),
-            "success_ci95": interval(lambda r: not r["collided"]),
-            "all_gates_ci95": interval(lambda r: r["gates_passed"] == r["gates_total"]),
+            "success_ci95": interval(collision_free),
+            "all_gates_ci95": interval(all_gates),
             "clean_ci95": interval(clean),
             "click_to_reply_p50_ms": _median_of(reports, "click_to_reply", "p50"),
             "failed_runs": failed.get((mode, total), 0),
