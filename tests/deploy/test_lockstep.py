@@ -14,17 +14,16 @@ def htp_flight():
     return run_lockstep("short_course_changed", "htp", "synthetic", seed=0)
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "integration of all cores, load-dependent (the optimizer's wall time is charged as latency): on "
-    "2026-12-12 02:00-02:10 UTC HTP flights of short_course_changed passed 3/3 gates in 10 of 10 seeds (0-9) "
-    "in every run, collision-free in 10/10 at load ~4 but 8/10 at load ~7 (seeds 1, 6 grazed a gate frame at "
-    "0.19-0.197 m < vehicle radius 0.2 m after late obstacle replans came back infeasible); seed 0 was clean "
-    "in every run; BENCHMARKS.md, 'Flights'.  Safety stop alone (03:13-03:17 UTC, load ~2): seeds 0-9 "
-    "3/3 gates, collision-free 9/10; guided tail alone (03:52 UTC, load ~0.6): seeds 0-5 3/3 in 6/6, "
-    "collision-free 4/6 (grazes 0.181-0.194 m at the pole and gate 2); the remaining grazes come after "
-    "feasible replans (tracking error) or during a late brake"))
-def test_htp_flight_of_the_changed_short_course_passes_every_gate_without_collision(htp_flight):
-    r = htp_flight
+@pytest.fixture(scope="module")
+def fixed_delay_flight():
+    """The same flight with the optimizer's delay fixed (4 ms): it repeats exactly whatever the
+    machine's load, so its outcome can be asserted.  With the measured delay the outcome follows
+    the load (2026-12-12: seeds 1 and 6 grazed a gate frame at load ~7, not at ~4)."""
+    return run_lockstep("short_course_changed", "htp", "synthetic", seed=0, config=LockstepConfig(opt_delay=0.004))
+
+
+def test_htp_flight_of_the_changed_short_course_passes_every_gate_without_collision(fixed_delay_flight):
+    r = fixed_delay_flight
     assert r["deployment"] == "lockstep" and r["mode"] == "htp" and r["pilot"] == "synthetic"
     events = [(e["kind"], e["gate"]) for e in r["events"]]
     assert r["collisions"] == 0 and not r["collided"], events
