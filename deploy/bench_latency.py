@@ -113,6 +113,9 @@ def transport_round_trips(n: int = 500) -> dict[str, np.ndarray]:
 
 
 def run(args) -> int:
+    from tqdm import tqdm
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
     from deploy import fly
 
     if args.transport:
@@ -128,21 +131,22 @@ def run(args) -> int:
         scenario, total = "services/sim/scenarios/short_course_changed.toml", None
     samples = {name: [] for name in NAMES + PARTS}
     outcomes = []
-    for i in range(args.runs):
-        report_path = args.out / f"run{i}.json"
-        fa = argparse.Namespace(scenario=scenario, mode=args.mode, pilot=args.pilot, total_time=total,
-                                seed=args.seed + i, lockstep=False, report=report_path, rtf=1.0, timeout=None,
-                                logs=args.out / f"run{i}-logs", record=None, record_exclude=None, connect=None,
-                                console_port=0, sim_set=list(args.sim_set), planner_set=list(args.planner_set),
-                                operator_set=list(args.operator_set), pilot_set=list(args.pilot_set))
-        report = fly.fly_processes(fa)
-        if report is None:
-            print(f"run {i}: the deployment did not come up (logs in {fa.logs})")
-            return 1
-        outcomes.append(report)
-        # the raw samples are not in the report; re-read them from the per-run summary
-        for name in NAMES + PARTS:
-            samples[name].extend(_samples(report, name))
+    # a bar over the flights (a 32-flight bench takes half an hour); the flights' own log lines
+    # go through it, above the bar
+    with logging_redirect_tqdm(), tqdm(total=args.runs, desc="bench latency", unit="flight",
+                                       dynamic_ncols=True) as bar:
+        for i in range(args.runs):
+            report = _fly_one(args, i, scenario, total)
+            if report is None:
+                print(f"run {i}: the deployment did not come up (logs in {args.out / f'run{i}-logs'})")
+                return 1
+            outcomes.append(report)
+            # the raw samples are not in the report; re-read them from the per-run summary
+            for name in NAMES + PARTS:
+                samples[name].extend(_samples(report, name))
+            bar.set_postfix_str(f"seed {report['seed']}: gates {report['gates_passed']}/{report['gates_total']}"
+                                f"{' COLLISION' if report['collisions'] else ''}")
+            bar.update()
     variant = "".join(f", {what} {' '.join(items)}" for what, items in (
         ("planner", args.planner_set), ("sim", args.sim_set), ("operator", args.operator_set),
         ("pilot", args.pilot_set)) if items)
@@ -164,6 +168,20 @@ def run(args) -> int:
               f"{str(r['finished']):>10}{r['replans']:>9}{r.get('wall_time_s', math.nan):>8.0f}")
     (args.out / "latency.json").write_text(json.dumps({n: samples[n] for n in NAMES + PARTS}) + "\n")
     return 0
+
+
+def _fly_one(args, i: int, scenario: str, total: float | None) -> dict | None:
+    """Flight ``i`` of the bench (seed ``args.seed + i``) through ``htp fly``; its report, or None
+    when the deployment did not come up."""
+    from deploy import fly
+
+    fa = argparse.Namespace(scenario=scenario, mode=args.mode, pilot=args.pilot, total_time=total,
+                            seed=args.seed + i, lockstep=False, report=args.out / f"run{i}.json", rtf=1.0,
+                            timeout=None, logs=args.out / f"run{i}-logs", record=None, record_exclude=None,
+                            connect=None, console_port=0, sim_set=list(args.sim_set),
+                            planner_set=list(args.planner_set), operator_set=list(args.operator_set),
+                            pilot_set=list(args.pilot_set))
+    return fly.fly_processes(fa)
 
 
 def _samples(report: dict, name: str) -> list[float]:

@@ -39,7 +39,10 @@ def test_the_variant_reaches_every_flight_and_the_parts_are_tabled(tmp_path, mon
                                    "--sim-set", "fpv_uptilt_deg=0")) == 0
     assert seen == [(3, ("request_budget_ms=0",), ("fpv_uptilt_deg=0",)),
                     (4, ("request_budget_ms=0",), ("fpv_uptilt_deg=0",))]
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
+    # a progress bar over the flights, on stderr, naming the last one flown
+    assert "bench latency" in captured.err and "2/2" in captured.err and "seed 4: gates 10/10" in captured.err
     assert "planner request_budget_ms=0, sim fpv_uptilt_deg=0" in out
     rows = {line.split()[0]: line.split() for line in out.splitlines() if line.strip()}
     assert rows["click_to_reply"][1:3] == ["4", "6.0"]      # n, median over both flights
