@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[2]
 SCENARIO = REPO / "services/sim/scenarios/short_course_changed.toml"
 SESSIONS = sorted((REPO / "tests/data").glob("short_course_changed*.mcap"))
 # The session the replay flies: seed 2's clicks replayed clean through the processes 3 of 3 times
-# (24 Dec, 05:25 UTC).  Seed 5's missed gate 3 in 3 of 3: its live brake comes 0.2 s earlier
+# (24 Dec, 05:22 UTC).  Seed 5's missed gate 3 in 3 of 3: its live brake comes 0.2 s earlier
 # than the recorded one and the closed loop goes another way from there (a replay re-issues the
 # clicks, not the flight).
 REPLAYED = REPO / "tests/data/short_course_changed_synthetic_seed2.mcap"
