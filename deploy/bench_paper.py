@@ -80,6 +80,7 @@ class RunSpec:
     sim_settings: tuple = ()        # "FIELD=VALUE" SimConfig overrides (--sim-set)
     operator_settings: tuple = ()   # "FIELD=VALUE" OperatorConfig overrides (--operator-set)
     pilot_settings: tuple = ()      # "FIELD=VALUE" PilotConfig overrides (--pilot-set)
+    session: bool = False           # also record the run's session beside its report (NAME.mcap, for htp explain)
 
     @property
     def name(self) -> str:
@@ -113,6 +114,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="lockstep: a fixed delay, ms, before each new trajectory acts instead of the "
                              "optimizer's measured time: runs that repeat exactly whatever the machine's load, "
                              "for comparing planner variants (default: measured, as in flight)")
+    parser.add_argument("--sessions", action="store_true",
+                        help="also record every run's session as OUT/reports/NAME.mcap (about 3 MB per lockstep run), "
+                             "so that htp explain can say why each collision happened")
     parser.add_argument("--from-reports", action="store_true",
                         help="fly nothing: rebuild bench.json, the table and the figures from OUT/reports")
 
@@ -131,6 +135,8 @@ def run_one(spec: RunSpec, scenario: str, report_dir: Path) -> dict:
         for flag, items in (("--planner-set", spec.planner_settings), ("--sim-set", spec.sim_settings),
                             ("--operator-set", spec.operator_settings), ("--pilot-set", spec.pilot_settings)):
             cmd += [word for item in items for word in (flag, item)]
+        if spec.session:
+            cmd += ["--record", str(path.with_suffix(".mcap"))]
         done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode != 0 or not path.exists():
             raise RuntimeError(f"htp fly failed for {spec.name} (exit {done.returncode}): {done.stderr[-2000:]}")
@@ -144,7 +150,8 @@ def run_one(spec: RunSpec, scenario: str, report_dir: Path) -> dict:
                                                 pilot_settings=spec.pilot_settings,
                                                 map_delay_s=spec.map_delay_s,
                                                 opt_delay="measured" if spec.opt_delay_s is None
-                                                else spec.opt_delay_s))
+                                                else spec.opt_delay_s),
+                          session_path=path.with_suffix(".mcap") if spec.session else None)
     write_report(report, path)
     return json.loads(path.read_text())
 
@@ -629,13 +636,15 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
           processes: bool = False, seed: int = 0, jobs: int = 1, figures: bool = True, simplified_reps: int = 30,
           command: str = "htp bench paper", progress: bool = True, from_reports: bool = False,
           resume: bool = False, planner_settings=(), map_delay_s: float = 0.0,
-          opt_delay_s: float | None = None, sim_settings=(), operator_settings=(), pilot_settings=()) -> dict:
+          opt_delay_s: float | None = None, sim_settings=(), operator_settings=(), pilot_settings=(),
+          sessions: bool = False) -> dict:
     """Run the bench; write bench.json, bench.md, reports/ and the figures into ``out``.
     ``from_reports``: fly nothing, rebuild everything from ``out/reports``.
     ``planner_settings``: "FIELD=VALUE" PlannerConfig overrides for every run and for the
     simplified case (a planner variant; ValueError on a bad one, before anything flies);
     ``sim_settings``, ``operator_settings``, ``pilot_settings``: SimConfig, OperatorConfig and
-    PilotConfig overrides for every run (checked alike)."""
+    PilotConfig overrides for every run (checked alike).  ``sessions``: also record every run's
+    session beside its report (``reports/NAME.mcap``)."""
     from services.operator.config import operator_configs
     from services.planner.config import PlannerConfig
     from services.sim.config import SimConfig
@@ -663,7 +672,7 @@ def bench(scenario: str = SCENARIO, totals=TOTAL_TIMES, runs: int = 10, modes=MO
             raise ValueError("opt_delay_s fixes the optimizer's delay in lockstep; --processes has the real one")
         opt_delay_s = float(opt_delay_s)
     specs = [RunSpec(m, float(t), seed + k, processes, planner_settings, float(map_delay_s), opt_delay_s, sim_settings,
-                     operator_settings, pilot_settings)
+                     operator_settings, pilot_settings, sessions)
              for t in totals for m in modes for k in range(runs)]
     t_start = time.perf_counter()
     if from_reports:
@@ -715,7 +724,7 @@ def run(args) -> int:
                    planner_settings=tuple(args.planner_set), map_delay_s=args.map_delay,
                    opt_delay_s=None if args.opt_delay is None else args.opt_delay / 1e3,
                    sim_settings=tuple(args.sim_set), operator_settings=tuple(args.operator_set),
-                   pilot_settings=tuple(args.pilot_set))
+                   pilot_settings=tuple(args.pilot_set), sessions=args.sessions)
     print((args.out / "bench.md").read_text(), end="")
     print(f"written: {args.out / 'bench.json'}, {args.out / 'bench.md'}"
           + (f", figures {', '.join(result.get('figures', []))}" if result.get("figures") else ""))

@@ -33,6 +33,7 @@ import argparse
 import json
 import logging
 import sys
+from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -297,27 +298,65 @@ def report(explanations: list[CollisionExplanation]) -> str:
     return "\n".join(lines)
 
 
+def verdict_kind(c: CollisionExplanation) -> str:
+    """The verdict's kind: "tracking", "seen late" or "unseen"."""
+    return c.verdict.split(":", 1)[0]
+
+
+def summary(explained: dict) -> str:
+    """Over several sessions ({path: explanations}): how many collisions had each verdict,
+    in all and per surface hit ("hit gate6")."""
+    kinds = ("tracking", "seen late", "unseen")
+    by_surface: dict[str, Counter] = {}
+    for explanations in explained.values():
+        for c in explanations:
+            surface = " ".join(c.detail.split(" (")[0].split(":")[0].split()[:2])
+            by_surface.setdefault(surface, Counter())[verdict_kind(c)] += 1
+    total = sum((counts for counts in by_surface.values()), Counter())
+    flights = sum(1 for explanations in explained.values() if explanations)
+    lines = [f"{sum(total.values())} collision(s) in {flights} of {len(explained)} session(s)",
+             f"{'surface':<22}" + "".join(f"{k:>11}" for k in kinds)]
+    for surface, counts in sorted(by_surface.items(), key=lambda item: -sum(item[1].values())):
+        lines.append(f"{surface:<22}" + "".join(f"{counts[k]:>11}" for k in kinds))
+    lines.append(f"{'all':<22}" + "".join(f"{total[k]:>11}" for k in kinds))
+    return "\n".join(lines)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("session", help="MCAP file written by htp record or htp fly --record")
+    p.add_argument("sessions", nargs="+", metavar="session",
+                   help="MCAP file written by htp record, htp fly --record or htp bench paper --sessions; with "
+                        "several, each is explained and a table counts the verdicts")
     p.add_argument("--scenario", default=None, help="scenario name or TOML (default: the recording's metadata)")
     p.add_argument("--window", type=float, default=1.5, help="s before each collision to list (default 1.5)")
-    p.add_argument("--json", dest="json_path", default=None, help="also write the explanations as JSON here")
+    p.add_argument("--json", dest="json_path", default=None,
+                   help="also write the explanations as JSON here (one session: a list of collisions; "
+                        "several: a list of {session, collisions})")
 
 
 def run(args) -> int:
-    try:
-        explanations = explain_session(args.session, args.scenario, args.window)
-    except (OSError, ValueError) as exc:
-        print(f"htp explain: {exc}", file=sys.stderr)
-        return 2
-    except Exception as exc:   # a file that is not an MCAP session
-        print(f"htp explain: cannot read {args.session}: {exc}", file=sys.stderr)
-        return 2
-    print(report(explanations))
-    if args.json_path:
-        rows = [dict(asdict(c), seen_before_s=c.seen_before_s) for c in explanations]
-        Path(args.json_path).write_text(json.dumps(_finite(rows), indent=1, allow_nan=False))
-    return 0
+    explained, failed = {}, 0
+    for path in args.sessions:
+        try:
+            explained[path] = explain_session(path, args.scenario, args.window)
+        except (OSError, ValueError) as exc:
+            print(f"htp explain: {exc}", file=sys.stderr)
+            failed += 1
+        except Exception as exc:   # a file that is not an MCAP session
+            print(f"htp explain: cannot read {path}: {exc}", file=sys.stderr)
+            failed += 1
+    several = len(args.sessions) > 1
+    for path, explanations in explained.items():
+        print(f"== {path}\n{report(explanations)}\n" if several else report(explanations))
+    if several and explained:
+        print(summary(explained))
+    if args.json_path and explained:
+        def rows(explanations):
+            return [dict(asdict(c), seen_before_s=c.seen_before_s) for c in explanations]
+
+        data = ([{"session": path, "collisions": rows(e)} for path, e in explained.items()] if several
+                else rows(next(iter(explained.values()))))
+        Path(args.json_path).write_text(json.dumps(_finite(data), indent=1, allow_nan=False))
+    return 2 if failed else 0
 
 
 def _finite(obj):

@@ -161,8 +161,9 @@ def test_sim_operator_and_pilot_variants_are_passed_to_each_lockstep_and_process
 
     seen = {}
 
-    def fake_lockstep(scenario, mode, pilot, total_time, seed, config):
+    def fake_lockstep(scenario, mode, pilot, total_time, seed, config, session_path=None):
         seen["lockstep"] = (config.sim_settings, config.operator_settings, config.pilot_settings)
+        seen["session_path"] = session_path
         raise RuntimeError("stop here")
 
     def fake_subprocess(cmd, **kwargs):
@@ -181,6 +182,27 @@ def test_sim_operator_and_pilot_variants_are_passed_to_each_lockstep_and_process
     for flag, item in (("--sim-set", "fpv_uptilt_deg=5"), ("--operator-set", "guidance.t_pred=1.5"),
                        ("--pilot-set", "pixel_noise_px=6")):
         assert seen["processes"][seen["processes"].index(flag) + 1] == item
+    assert seen["session_path"] is None and "--record" not in seen["processes"]
+    # --sessions: each run records its session beside its report
+    for processes in (False, True):
+        with pytest.raises(RuntimeError, match="stop here"):
+            bench_paper.run_one(bench_paper.RunSpec("htp", 10.0, 3, processes, session=True),
+                                "short_course_changed", tmp_path)
+    assert seen["session_path"] == tmp_path / "htp_T10_s3.mcap"
+    assert seen["processes"][seen["processes"].index("--record") + 1] == str(tmp_path / "htp_T10_s3.mcap")
+
+
+def test_a_bench_with_sessions_leaves_one_htp_explain_reads_beside_each_report(tmp_path, capsys):
+    from services.cli import main
+
+    bench_paper.bench("short_course_changed", totals=[10.0], runs=1, modes=("htp",), out=tmp_path, simplified_reps=0,
+                      figures=False, progress=False, opt_delay_s=0.004, sessions=True)
+    session = tmp_path / "reports" / "htp_T10_s0.mcap"
+    assert session.exists() and (tmp_path / "reports" / "htp_T10_s0.json").exists()
+    assert main(["explain", str(session)]) == 0
+    report = json.loads((tmp_path / "reports" / "htp_T10_s0.json").read_text())
+    out = capsys.readouterr().out
+    assert ("no collision" in out) == (report["collisions"] == 0)
 
 
 def test_a_fixed_optimizer_delay_reaches_every_lockstep_run_and_the_record(tmp_path, run_specs):

@@ -200,6 +200,32 @@ def test_the_command_prints_writes_json_and_refuses_bad_input(tmp_path, capsys):
     assert "no collision" in capsys.readouterr().out
 
 
+def test_several_sessions_are_each_explained_and_their_verdicts_counted(tmp_path, capsys):
+    late, track, unseen = tmp_path / "late.mcap", tmp_path / "track.mcap", tmp_path / "unseen.mcap"
+    _write(late, Y_GRAZE, Y_GRAZE, tile_t=(0.40, 0.46))
+    _write(track, traj_y=POLE[1] + POLE_R + 0.45, state_y=Y_GRAZE, tile_t=(0.1, 0.12))
+    _write(unseen, Y_GRAZE, Y_GRAZE, tile_t=None)
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(b"not an mcap file")
+    out = tmp_path / "all.json"
+    p = argparse.ArgumentParser()
+    explain.add_arguments(p)
+    args = p.parse_args([str(x) for x in (late, track, garbage, unseen)] + ["--json", str(out)])
+    assert explain.run(args) == 2                      # the bad file is named, the others explained
+    captured = capsys.readouterr()
+    assert "cannot read" in captured.err and "garbage.mcap" in captured.err
+    text = captured.out
+    assert text.count("== ") == 3 and f"== {track}" in text
+    assert "3 collision(s) in 3 of 3 session(s)" in text
+    rows = {line.split()[0] + " " + line.split()[1]: line.split()[2:] for line in text.splitlines()
+            if line.startswith("hit ")}
+    assert rows["hit obstacle0"] == ["1", "1", "1"]     # tracking, seen late, unseen
+    saved = json.loads(out.read_text())
+    assert [r["session"] for r in saved] == [str(late), str(track), str(unseen)]
+    assert [len(r["collisions"]) for r in saved] == [1, 1, 1]
+    assert saved[1]["collisions"][0]["verdict"].startswith("tracking")
+
+
 def test_undecodable_messages_are_skipped_with_a_warning(tmp_path, caplog):
     path = tmp_path / "late.mcap"
     _write(path, Y_GRAZE, Y_GRAZE, tile_t=(0.40, 0.46))
