@@ -21,6 +21,8 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+from deploy.report import surface_hit
+
 __all__ = ["add_arguments", "run", "load_flights", "compare", "wilson", "mcnemar_p", "failure_tags", "METRICS"]
 
 METRICS = {
@@ -88,8 +90,7 @@ def failure_tags(report: dict) -> list[str]:
             continue
         kind, detail = event.get("kind"), str(event.get("detail") or "")
         if kind == "collision":
-            name = detail.removeprefix("hit ").split(" ")[0].split(":")[0]    # "hit obstacle0:cylinder (..."
-            tags.append(f"hit {name}" if name else "collision")
+            tags.append(surface_hit(detail))
         elif kind == "gate_missed":
             tags.append(detail.split(":")[0].strip() or "gate missed")
         elif kind in ("out_of_bounds", "timeout"):

@@ -41,7 +41,7 @@ import numpy as np
 
 from common import messages as msgs
 from common.recording import read_metadata, read_session
-from deploy.report import contact_depths
+from deploy.report import contact_depths, surface_hit
 
 log = logging.getLogger("htp.explain")
 
@@ -310,8 +310,7 @@ def summary(explained: dict) -> str:
     by_surface: dict[str, Counter] = {}
     for explanations in explained.values():
         for c in explanations:
-            surface = " ".join(c.detail.split(" (")[0].split(":")[0].split()[:2])
-            by_surface.setdefault(surface, Counter())[verdict_kind(c)] += 1
+            by_surface.setdefault(surface_hit(c.detail), Counter())[verdict_kind(c)] += 1
     total = sum((counts for counts in by_surface.values()), Counter())
     flights = sum(1 for explanations in explained.values() if explanations)
     lines = [f"{sum(total.values())} collision(s) in {flights} of {len(explained)} session(s)",

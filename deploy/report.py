@@ -118,6 +118,13 @@ class FlightLog:
         return np.array(self._t), np.stack(self._p), np.stack(self._v)
 
 
+def surface_hit(detail: str) -> str:
+    """"hit obstacle0" from a referee collision detail such as "hit obstacle0:cylinder (clearance
+    0.187 m < radius 0.2 m)": the object hit, without its shape or the figures."""
+    name = str(detail).removeprefix("hit ").split(" ")[0].split(":")[0]
+    return f"hit {name}" if name else "collision"
+
+
 def contact_depths(t: np.ndarray, p: np.ndarray, t_collisions, signed_distance, radius: float,
                    hysteresis: float | None = None, longest_s: float = 5.0) -> list[dict]:
     """How deep each collision went, from the flown samples.

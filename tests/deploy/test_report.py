@@ -93,3 +93,12 @@ def test_contact_depths_follow_the_signed_distance_until_the_vehicle_is_free():
     # nothing flown after the event: unknown, not zero
     [u] = contact_depths(t, p, [5.0], lambda q: q[:, 0], radius=0.2)
     assert u["deepest_m"] is None and u["duration_s"] is None
+
+
+def test_the_surface_hit_is_read_from_the_referees_collision_detail():
+    from deploy.report import surface_hit
+
+    assert surface_hit("hit obstacle0:cylinder (clearance 0.187 m < radius 0.2 m)") == "hit obstacle0"
+    assert surface_hit("hit gate6 (clearance 0.196 m < radius 0.2 m)") == "hit gate6"
+    assert surface_hit("hit floor") == "hit floor"
+    assert surface_hit("") == "collision"
