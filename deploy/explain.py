@@ -1,4 +1,4 @@
-"""``htp explain SESSION.mcap``: why did a recorded flight collide?
+"""``htp explain SESSION.mcap [...]``: why did a recorded flight collide?
 
 For each collision event of a recorded session (``htp record`` / ``htp fly --record``) this
 reads back what the system knew and did before it, all from the recording:
@@ -18,9 +18,16 @@ reads back what the system knew and did before it, all from the recording:
   from the recorded states: a graze stays outside, a flight through a box goes inside);
 - **replans** in the window (``planner/log``): reason, status, optimization time and, for
   the failed ones, the planner's own account (why infeasible, why it did not brake);
+- **room to stop**: the vehicle's speed when the surface reached the map, the path it flew from
+  then to the collision, and the path a stop from that speed takes with the planner's brake;
 - a one-line **verdict** from those facts: the plan itself cleared the surface (the vehicle
-  left it: tracking), the surface was never in the map, or it was in the map ``dt`` s before
-  and what the replans after that did.
+  left it: *tracking*), the surface was never in the map (*unseen*), or it was in the map
+  ``dt`` s before -- with more path to go than a stop takes (*seen in time*: the replans had
+  room and did not clear it) or less (*seen late*: too late to stop, a swerve was all that was
+  left) -- and what the replans after that did.
+
+With several sessions (``htp explain a.mcap b.mcap ...``, e.g. a bench's ``--sessions``) each is
+explained and a table counts the verdicts per surface hit.
 
 Times: sim seconds.  A message's sim time of arrival is its recorder receive time mapped
 through the recorded states (receive wall clock -> state ``t``), so it is the recorder's
@@ -93,6 +100,9 @@ class CollisionExplanation:
     #                                           trajectory in force at each state)
     accel_lag_t: float | None = None          # sim s it was largest
     ref_jerk: float | None = None             # m/s^3, the reference's largest jerk in that window
+    seen_speed: float | None = None           # m/s, the vehicle's speed when the surface reached the map
+    seen_path_m: float | None = None          # m flown from then to the collision
+    stop_m: float | None = None               # m a stop from that speed takes (the planner's brake)
     trajectories: list[TrajectoryLook] = field(default_factory=list)
     replans: list[ReplanLook] = field(default_factory=list)
     verdict: str = ""
@@ -145,8 +155,9 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
     st_t = np.array([s.t for _, s in states])
     st_p = np.array([s.p for _, s in states])
     st_a = np.array([s.a for _, s in states])
+    st_v = np.array([s.v for _, s in states])
     order = np.argsort(st_t, kind="stable")
-    st_w, st_t, st_p, st_a = st_w[order], st_t[order], st_p[order], st_a[order]
+    st_w, st_t, st_p, st_a, st_v = st_w[order], st_t[order], st_p[order], st_a[order], st_v[order]
 
     def sim_time(wall_ns: int) -> float:
         return float(np.interp(wall_ns, st_w, st_t))
@@ -202,6 +213,8 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
         c.deepest, c.contact_s = contact["deepest_m"], contact["duration_s"]
         before = [(t, tm) for t, tm in flown if t <= c.t]
         _accel_lag(c, before, st_t, st_a)
+        if c.seen_before_s is not None:
+            _room_to_stop(c, st_t, st_p, st_v, float(scenario.vehicle.get("max_accel", 10.0)))
         if before:
             traj = before[-1][1].trajectory
             c.tracked_seq = int(before[-1][1].seq)
@@ -230,6 +243,25 @@ def _accel_lag(c: CollisionExplanation, flown: list, st_t: np.ndarray, st_a: np.
     if idx.size and np.isfinite(lag.max()):
         n = int(np.argmax(lag))
         c.accel_lag, c.accel_lag_t, c.ref_jerk = float(lag[n]), float(st_t[idx[n]]), float(jerk.max())
+
+
+def _room_to_stop(c: CollisionExplanation, st_t: np.ndarray, st_p: np.ndarray, st_v: np.ndarray,
+                  max_accel: float) -> None:
+    """The vehicle's speed when the surface reached the map, the path it flew from then to the
+    collision, and how far a stop from that speed takes with the planner's brake
+    (``PlannerConfig.brake_decel_fraction`` x ``max_accel`` m/s^2, ``brake_onset_s``): a surface
+    seen with less path to go than that was seen too late to stop for."""
+    from services.planner.config import PlannerConfig
+    from services.planner.core import stop_warp
+
+    k = int(np.clip(np.searchsorted(st_t, c.seen_received_t), 0, st_t.size - 1))
+    c.seen_speed = float(np.linalg.norm(st_v[k]))
+    inside = (st_t >= c.seen_received_t) & (st_t <= c.t)
+    path = np.vstack([st_p[inside], np.asarray(c.position)[None, :]])
+    c.seen_path_m = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+    cfg = PlannerConfig()
+    _, sigma = stop_warp(c.seen_speed, cfg.brake_decel_fraction * max_accel, cfg.brake_onset_s)
+    c.stop_m = c.seen_speed * float(sigma[-1])
 
 
 def _decoded(m):
@@ -266,8 +298,14 @@ def _verdict(c: CollisionExplanation) -> str:
         return "unseen: the surface hit was not in the map before the collision"
     after = [r for r in c.replans if r.t >= c.seen_received_t]
     statuses = ", ".join(f"{r.reason} {r.status}" for r in after) or "none"
-    return (f"seen late: in the map {ahead:.2f} s before the collision (depth frame at t={c.seen_depth_t:.2f} s, "
-            f"received {1e3 * (c.seen_received_t - c.seen_depth_t):.0f} ms later); replans after that: {statuses}")
+    kind, room = "seen late", ""
+    if c.stop_m is not None:
+        in_time = c.seen_path_m >= c.stop_m
+        kind = "seen in time" if in_time else "seen late"
+        room = (f", {c.seen_path_m:.1f} m of path to go: {'more' if in_time else 'less'} than the {c.stop_m:.1f} m "
+                f"a stop from {c.seen_speed:.1f} m/s takes")
+    return (f"{kind}: in the map {ahead:.2f} s before the collision (depth frame at t={c.seen_depth_t:.2f} s, "
+            f"received {1e3 * (c.seen_received_t - c.seen_depth_t):.0f} ms later){room}; replans after that: {statuses}")
 
 
 def report(explanations: list[CollisionExplanation]) -> str:
@@ -299,14 +337,14 @@ def report(explanations: list[CollisionExplanation]) -> str:
 
 
 def verdict_kind(c: CollisionExplanation) -> str:
-    """The verdict's kind: "tracking", "seen late" or "unseen"."""
+    """The verdict's kind: "tracking", "seen in time", "seen late" or "unseen"."""
     return c.verdict.split(":", 1)[0]
 
 
 def summary(explained: dict) -> str:
     """Over several sessions ({path: explanations}): how many collisions had each verdict,
     in all and per surface hit ("hit gate6")."""
-    kinds = ("tracking", "seen late", "unseen")
+    kinds = ("tracking", "seen in time", "seen late", "unseen")
     by_surface: dict[str, Counter] = {}
     for explanations in explained.values():
         for c in explanations:
@@ -314,10 +352,10 @@ def summary(explained: dict) -> str:
     total = sum((counts for counts in by_surface.values()), Counter())
     flights = sum(1 for explanations in explained.values() if explanations)
     lines = [f"{sum(total.values())} collision(s) in {flights} of {len(explained)} session(s)",
-             f"{'surface':<22}" + "".join(f"{k:>11}" for k in kinds)]
+             f"{'surface':<22}" + "".join(f"{k:>14}" for k in kinds)]
     for surface, counts in sorted(by_surface.items(), key=lambda item: -sum(item[1].values())):
-        lines.append(f"{surface:<22}" + "".join(f"{counts[k]:>11}" for k in kinds))
-    lines.append(f"{'all':<22}" + "".join(f"{total[k]:>11}" for k in kinds))
+        lines.append(f"{surface:<22}" + "".join(f"{counts[k]:>14}" for k in kinds))
+    lines.append(f"{'all':<22}" + "".join(f"{total[k]:>14}" for k in kinds))
     return "\n".join(lines)
 
 

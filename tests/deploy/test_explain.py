@@ -16,6 +16,7 @@ from common.bspline import UniformBSpline
 from common.edf import TileLayout, TileUpdate
 from common.recording import SessionWriter
 from deploy import explain
+from services.planner.core import stop_warp
 
 POLE = np.array([17.0, 5.33])
 POLE_R = 0.3
@@ -67,7 +68,7 @@ def _write(path, traj_y: float, state_y: float, tile_t: tuple[float, float] | No
     return tc
 
 
-def test_a_surface_mapped_too_late_is_reported_with_its_lead_time_and_the_replans_after_it(tmp_path):
+def test_a_surface_mapped_before_the_collision_is_reported_with_its_lead_time_and_the_replans_after_it(tmp_path):
     path = tmp_path / "late.mcap"
     tc = _write(path, Y_GRAZE, Y_GRAZE, tile_t=(0.40, 0.46), replans=[(0.3, "guidance", "ok"),
                                                                        (0.5, "obstacle", "infeasible")])
@@ -80,12 +81,25 @@ def test_a_surface_mapped_too_late_is_reported_with_its_lead_time_and_the_replan
     [look] = c.trajectories
     assert look.clearance_true == pytest.approx(0.15, abs=0.01)   # the pole's mesh is a 32-gon
     assert look.map_said == pytest.approx(1.0)                     # nothing in the map when it came
-    assert c.verdict.startswith("seen late")
+    # 0.54 s at 4 m/s: 2.2 m of path to go, more than the 1.2 m the planner's brake needs from 4 m/s
+    assert c.seen_speed == pytest.approx(4.0, abs=0.01)
+    assert c.seen_path_m == pytest.approx(4.0 * (tc - 0.46), abs=0.05)
+    assert c.stop_m == pytest.approx(4.0 * stop_warp(4.0, 9.0, 0.15)[1][-1]) and 1.1 < c.stop_m < 1.3
+    assert c.verdict.startswith("seen in time") and "more than the 1.2 m a stop from 4.0 m/s takes" in c.verdict
     assert "obstacle infeasible" in c.verdict and "guidance ok" not in c.verdict   # only replans after it
     assert [(r.status, r.message) for r in c.replans] == [("ok", "said 0"), ("infeasible", "said 1")]
     assert "said 1" in explain.report([c]) and "said 0" not in explain.report([c])   # failed ones only
     assert c.deepest == pytest.approx(0.15, abs=0.01)          # a graze: the centre stayed outside
     assert 0.0 < c.contact_s < 0.5
+
+
+def test_a_surface_mapped_with_less_path_to_go_than_a_stop_takes_was_seen_late(tmp_path):
+    path = tmp_path / "too_late.mcap"
+    tc = _write(path, Y_GRAZE, Y_GRAZE, tile_t=(0.85, 0.90), replans=[(0.95, "obstacle", "infeasible")])
+    [c] = explain.explain_session(path)
+    assert c.seen_path_m == pytest.approx(4.0 * (tc - 0.90), abs=0.05) and c.seen_path_m < c.stop_m
+    assert c.verdict.startswith("seen late") and "less than the 1.2 m a stop from 4.0 m/s takes" in c.verdict
+    assert explain.verdict_kind(c) == "seen late"
 
 
 def test_a_flight_through_the_pole_is_one_contact_that_went_inside(tmp_path):
@@ -179,7 +193,7 @@ def test_the_command_prints_writes_json_and_refuses_bad_input(tmp_path, capsys):
     out = tmp_path / "x.json"
     assert explain.run(_args(path, json=out)) == 0
     text = capsys.readouterr().out
-    assert "collision 1 at t=" in text and "seen late" in text and "hit obstacle0:cylinder" in text
+    assert "collision 1 at t=" in text and "seen in time" in text and "hit obstacle0:cylinder" in text
     rows = json.loads(out.read_text())
     assert len(rows) == 1 and rows[0]["seen_depth_t"] == pytest.approx(0.40)
 
@@ -219,7 +233,7 @@ def test_several_sessions_are_each_explained_and_their_verdicts_counted(tmp_path
     assert "3 collision(s) in 3 of 3 session(s)" in text
     rows = {line.split()[0] + " " + line.split()[1]: line.split()[2:] for line in text.splitlines()
             if line.startswith("hit ")}
-    assert rows["hit obstacle0"] == ["1", "1", "1"]     # tracking, seen late, unseen
+    assert rows["hit obstacle0"] == ["1", "1", "0", "1"]     # tracking, seen in time, seen late, unseen
     saved = json.loads(out.read_text())
     assert [r["session"] for r in saved] == [str(late), str(track), str(unseen)]
     assert [len(r["collisions"]) for r in saved] == [1, 1, 1]

@@ -205,7 +205,10 @@ def test_a_flight_through_the_pole_is_one_collision_with_its_depth_in_the_report
     [why] = explain_session(session)
     assert why.t == pytest.approx(c["t"]) and why.deepest == pytest.approx(c["deepest_m"], abs=1e-6)
     assert why.seen_before_s is not None and why.seen_before_s < 1.0    # the pole, seen with the map's eyes
-    assert why.tracking_error < 0.05 and why.verdict.startswith("seen late")
+    # the map had the pole with room to stop (2.2 m to go, a stop from 4.8 m/s takes 1.6 m): the
+    # blinded planner, not the sensing, flew into it
+    assert why.tracking_error < 0.05 and why.verdict.startswith("seen in time")
+    assert why.seen_path_m > why.stop_m > 1.0
 
 
 def test_a_map_delay_holds_every_tile_back_that_long(tmp_path):
