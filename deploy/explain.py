@@ -136,7 +136,8 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
             raise ValueError(f"{path}: no scenario in the recording's metadata; pass one")
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario)
-    radius = float(VehicleParams.from_overrides(scenario.vehicle).radius)
+    vehicle = VehicleParams.from_overrides(scenario.vehicle)
+    radius = float(vehicle.radius)
 
     # pass 1: states and events (small); pass 2 streams the rest in receive order (tiles
     # are 64 KiB each: a flight's are not held in memory)
@@ -214,7 +215,7 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
         before = [(t, tm) for t, tm in flown if t <= c.t]
         _accel_lag(c, before, st_t, st_a)
         if c.seen_before_s is not None:
-            _room_to_stop(c, st_t, st_p, st_v, float(scenario.vehicle.get("max_accel", 10.0)))
+            _room_to_stop(c, st_t, st_p, st_v, float(vehicle.max_accel))
         if before:
             traj = before[-1][1].trajectory
             c.tracked_seq = int(before[-1][1].seq)
