@@ -23,7 +23,7 @@ from pathlib import Path
 
 from deploy.report import surface_hit
 
-__all__ = ["add_arguments", "run", "load_flights", "compare", "wilson", "mcnemar_p", "failure_tags", "METRICS"]
+__all__ = ["add_arguments", "run", "load_flights", "flight_outcome", "compare", "wilson", "mcnemar_p", "failure_tags", "METRICS"]
 
 METRICS = {
     "clean": "no collision and all gates",
@@ -74,7 +74,9 @@ def _report_files(directory: Path) -> list[Path]:
     return sorted((reports if reports.is_dir() else directory).glob("*.json"))
 
 
-def _outcome(report: dict) -> dict:
+def flight_outcome(report: dict) -> dict:
+    """A flight report's outcome: ``collision_free``, ``all_gates``, ``clean`` (both) and its
+    ``failures`` (:func:`failure_tags`)."""
     collided = bool(report["collided"]) if "collided" in report else int(report["collisions"]) > 0
     all_gates = (bool(report["all_gates"]) if "all_gates" in report
                  else int(report["gates_passed"]) == int(report["gates_total"]))
@@ -111,7 +113,7 @@ def load_flights(directories, warn=print) -> dict:
             try:
                 report = json.loads(path.read_text())
                 key = (str(report["mode"]), float(report["total_time_s"]), int(report["seed"]))
-                outcome = _outcome(report)
+                outcome = flight_outcome(report)
             except (OSError, ValueError, KeyError, TypeError) as exc:
                 warn(f"warning: {path}: not a flight report ({type(exc).__name__}: {exc}); skipped")
                 continue

@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from common.settings import add_variant_arguments, apply_settings
-from deploy.bench_compare import wilson
+from deploy.bench_compare import flight_outcome, wilson
 from deploy.report import RAN_STATUSES, write_report
 
 log = logging.getLogger("htp.bench.paper")
@@ -234,28 +234,24 @@ def aggregate(results, course_length_m: float | None = None) -> list[dict]:
         elif course_length_m:
             speed = course_length_m / total
 
+        outcomes = [flight_outcome(r) for r in reports]
+
         def rate(pred):
             return None if n == 0 else float(np.mean([bool(pred(r)) for r in reports]))
 
-        def interval(pred):     # Wilson 95 %: ten runs per setting tell rates apart only roughly
-            return None if n == 0 else list(wilson(sum(bool(pred(r)) for r in reports), n))
+        def share(key):
+            return None if n == 0 else float(np.mean([o[key] for o in outcomes]))
 
-        def collision_free(r):
-            return not r["collided"]
-
-        def all_gates(r):
-            return r["gates_passed"] == r["gates_total"]
-
-        def clean(r):
-            return collision_free(r) and all_gates(r)
+        def interval(key):      # Wilson 95 %: ten runs per setting tell rates apart only roughly
+            return None if n == 0 else list(wilson(sum(o[key] for o in outcomes), n))
 
         def fnum(a, f):
             return None if a.size == 0 else float(f(a))
 
         rows.append({
             "mode": mode, "total_time_s": total, "mean_speed_mps": speed, "runs": n,
-            "success_rate": rate(collision_free),
-            "all_gates_rate": rate(all_gates),
+            "success_rate": share("collision_free"),
+            "all_gates_rate": share("all_gates"),
             "opt_ms_mean": fnum(opt, np.mean), "opt_ms_median": fnum(opt, np.median),
             "iterations_mean": fnum(iters, np.mean),
             # extras
@@ -269,10 +265,10 @@ def aggregate(results, course_length_m: float | None = None) -> list[dict]:
             # (radius - least signed distance of the centre; > radius: the centre went inside)
             "overlap_m_median": _median([r.get("max_overlap_m") for r in reports]),
             "finished_rate": rate(lambda r: r["finished"]),
-            "clean_rate": rate(clean),
-            "success_ci95": interval(collision_free),
-            "all_gates_ci95": interval(all_gates),
-            "clean_ci95": interval(clean),
+            "clean_rate": share("clean"),
+            "success_ci95": interval("collision_free"),
+            "all_gates_ci95": interval("all_gates"),
+            "clean_ci95": interval("clean"),
             "click_to_reply_p50_ms": _median_of(reports, "click_to_reply", "p50"),
             "failed_runs": failed.get((mode, total), 0),
         })

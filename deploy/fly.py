@@ -96,10 +96,11 @@ def lens_note(recorded: str | None, sim_settings) -> str | None:
     session predates 24 Dec 2026 and was made with 90 deg) is not this flight's: its clicks
     would be cast as other rays.  None when they match."""
     flown = fpv_hfov_of(sim_settings)
-    if recorded is not None and recorded_lens(recorded) is None:
+    deg = recorded_lens(recorded)
+    if recorded is not None and deg is None:
         return (f"the replayed session's FPV lens {recorded!r} is not a field of view in degrees; its clicks "
                 f"are cast with this flight's {flown:g} deg")
-    recorded = recorded_lens(recorded)
+    recorded = deg
     if recorded is None and not math.isclose(flown, 90.0):
         return (f"the replayed session names no FPV lens (sessions recorded before 24 Dec 2026 were made "
                 f"with 90 deg); its clicks are cast with this flight's {flown:g} deg -- add --sim-set "
