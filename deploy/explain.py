@@ -20,11 +20,14 @@ reads back what the system knew and did before it, all from the recording:
   the failed ones, the planner's own account (why infeasible, why it did not brake);
 - **room to stop**: the vehicle's speed when the surface reached the map, the path it flew from
   then to the collision, and the path a stop from that speed takes with the planner's brake;
+- **guidance** given in the window (``operator/guidance``): each point's true clearance, and that
+  of the straight line to it from where the vehicle was at its click -- did the person's last
+  point lead clear of every surface (the plan did not follow it closely enough) or into one;
 - a one-line **verdict** from those facts: the plan itself cleared the surface (the vehicle
   left it: *tracking*), the surface was never in the map (*unseen*), or it was in the map
   ``dt`` s before -- with more path to go than a stop takes (*seen in time*: the replans had
   room and did not clear it) or less (*seen late*: too late to stop, a swerve was all that was
-  left) -- and what the replans after that did.
+  left) -- and what the replans after that did, and where the last guidance led.
 
 With several sessions (``htp explain a.mcap b.mcap ...``, e.g. a bench's ``--sessions``) each is
 explained and a table counts the verdicts per surface hit.
@@ -72,6 +75,17 @@ class TrajectoryLook:
 
 
 @dataclass
+class GuidanceLook:
+    """One guidance point given before a collision."""
+
+    t: float                   # sim s of its click
+    point: list[float]         # m, world frame
+    clearance_point: float     # m, signed distance of the point to the nearest surface (true geometry)
+    clearance_line: float      # m, least signed distance of the straight line to it from the vehicle's
+    #                            position at the click (would flying straight there have cleared?)
+
+
+@dataclass
 class ReplanLook:
     t: float
     reason: str
@@ -105,6 +119,7 @@ class CollisionExplanation:
     stop_m: float | None = None               # m a stop from that speed takes (the planner's brake)
     trajectories: list[TrajectoryLook] = field(default_factory=list)
     replans: list[ReplanLook] = field(default_factory=list)
+    guidance: list[GuidanceLook] = field(default_factory=list)
     verdict: str = ""
 
     @property
@@ -176,7 +191,7 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
     flown: list[tuple[float, msgs.TrajectoryMsg]] = []   # (sim t received, message)
     for m in read_session(path):
         suffix = m.suffix()
-        if not (suffix.startswith("map/edf") or suffix in ("planner/trajectory", "planner/log")):
+        if not (suffix.startswith("map/edf") or suffix in ("planner/trajectory", "planner/log", "operator/guidance")):
             continue
         msg = _decoded(m)
         if msg is None:
@@ -207,6 +222,10 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
                 if c.t - window_s <= msg.t <= c.t:
                     c.replans.append(ReplanLook(float(msg.t), str(msg.reason), str(msg.status),
                                                 float(msg.opt_ms), msg.message))
+        elif isinstance(msg, msgs.Guidance):
+            for c in out:
+                if c.t - window_s <= msg.t <= c.t:
+                    c.guidance.append(_guidance_look(msg, position(float(msg.t)), world))
     if skipped:
         log.warning("%s: %d recorded messages could not be decoded and were skipped", path, skipped)
     for c in out:
@@ -285,7 +304,40 @@ def _look(traj_msg, t_rx: float, c: CollisionExplanation, world, edf) -> Traject
     return TrajectoryLook(int(traj_msg.seq), traj_msg.reason.value, t_rx, float(true[k]), float(mapped[0]))
 
 
+def _guidance_look(g: msgs.Guidance, start: np.ndarray, world, samples: int = 200) -> GuidanceLook:
+    """The true clearances of guidance ``g``'s point and of the straight line to it from ``start``
+    (3,) m, the vehicle's position at the click."""
+    point = np.asarray(g.p, dtype=float)
+    line = start + np.linspace(0.0, 1.0, samples)[:, None] * (point - start)
+    sd = world.signed_distance(line)
+    return GuidanceLook(float(g.t), point.tolist(), float(sd[-1]), float(sd.min()))
+
+
+def _guidance_clause(c: CollisionExplanation) -> str:
+    """Where the last guidance before the collision led, for the verdict ("" without guidance)."""
+    if not c.guidance:
+        return ""
+    g = c.guidance[-1]
+    if g.clearance_line >= c.radius:
+        return (f"; the last guidance (t={g.t:.2f} s) led clear: a straight line to its point cleared every "
+                f"surface by {g.clearance_line:.2f} m")
+    return (f"; the last guidance (t={g.t:.2f} s) led into a surface: a straight line to its point came within "
+            f"{g.clearance_line:.2f} m of one, less than the {c.radius:.2f} m radius")
+
+
+def guidance_kind(c: CollisionExplanation) -> str | None:
+    """"clear" when a straight line to the last guidance point before the collision cleared
+    every surface by the vehicle's radius, "into" when it did not, None without guidance."""
+    if not c.guidance:
+        return None
+    return "clear" if c.guidance[-1].clearance_line >= c.radius else "into"
+
+
 def _verdict(c: CollisionExplanation) -> str:
+    return _verdict_core(c) + _guidance_clause(c)
+
+
+def _verdict_core(c: CollisionExplanation) -> str:
     tracked = next((tl for tl in reversed(c.trajectories) if tl.seq == c.tracked_seq), None)
     if tracked is not None and np.isfinite(tracked.clearance_true) and tracked.clearance_true >= c.radius:
         err = "" if c.tracking_error is None else f"; the vehicle was {c.tracking_error:.2f} m off it"
@@ -329,6 +381,11 @@ def report(explanations: list[CollisionExplanation]) -> str:
             for tl in c.trajectories:
                 lines.append(f"  {'':22s}{tl.seq:5d}  {tl.reason:9s} {tl.t_received:7.2f}   {tl.clearance_true:16.3f}"
                              f"   {tl.map_said:10.3f}")
+        if c.guidance:
+            lines.append("  guidance given          t s   point                  point clearance m   straight line m")
+            for g in c.guidance:
+                pt = "(" + ", ".join(f"{x:.1f}" for x in g.point) + ")"
+                lines.append(f"  {'':20s}{g.t:7.2f}   {pt:22s}{g.clearance_point:17.2f}   {g.clearance_line:15.2f}")
         if c.replans:
             lines.append("  replans                 t s  reason     status        opt ms")
             for r in c.replans:
@@ -346,17 +403,26 @@ def summary(explained: dict) -> str:
     """Over several sessions ({path: explanations}): how many collisions had each verdict,
     in all and per surface hit ("hit gate6")."""
     kinds = ("tracking", "seen in time", "seen late", "unseen")
+    led = ("clear", "into")
     by_surface: dict[str, Counter] = {}
     for explanations in explained.values():
         for c in explanations:
-            by_surface.setdefault(surface_hit(c.detail), Counter())[verdict_kind(c)] += 1
+            counts = by_surface.setdefault(surface_hit(c.detail), Counter())
+            counts[verdict_kind(c)] += 1
+            counts[guidance_kind(c)] += 1
     total = sum((counts for counts in by_surface.values()), Counter())
     flights = sum(1 for explanations in explained.values() if explanations)
-    lines = [f"{sum(total.values())} collision(s) in {flights} of {len(explained)} session(s)",
-             f"{'surface':<22}" + "".join(f"{k:>14}" for k in kinds)]
-    for surface, counts in sorted(by_surface.items(), key=lambda item: -sum(item[1].values())):
-        lines.append(f"{surface:<22}" + "".join(f"{counts[k]:>14}" for k in kinds))
-    lines.append(f"{'all':<22}" + "".join(f"{total[k]:>14}" for k in kinds))
+    heads = kinds + tuple(f"guided {k}" for k in led)
+    lines = [f"{sum(total[k] for k in kinds)} collision(s) in {flights} of {len(explained)} session(s); "
+             "guided clear / into: the last guidance before it led clear of every surface in a straight line, "
+             "or into one",
+             f"{'surface':<22}" + "".join(f"{k:>14}" for k in heads)]
+
+    def row(name, counts):
+        return f"{name:<22}" + "".join(f"{counts[k]:>14}" for k in kinds + led)
+    for surface, counts in sorted(by_surface.items(), key=lambda item: -sum(item[1][k] for k in kinds)):
+        lines.append(row(surface, counts))
+    lines.append(row("all", total))
     return "\n".join(lines)
 
 

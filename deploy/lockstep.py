@@ -235,8 +235,9 @@ class _PlannerPort:
 class _SessionTap:
     """Writes a lockstep flight into an MCAP session laid out as ``htp record`` writes the bus
     (keys ``htp/lockstep/<suffix>``, msgpack): states, EDF tiles, trajectories (at the time
-    they reach the vehicle), planner logs and referee events -- what ``htp explain`` reads;
-    no clicks, FPV or depth.  The clock is the sim's: every stamp and log time is
+    they reach the vehicle), planner logs, referee events, and the person's clicks and guidance
+    points -- what ``htp explain`` reads and ``replay:PATH`` re-issues; no FPV, depth, or
+    replan requests and replies.  The clock is the sim's: every stamp and log time is
     ``T0_NS + t`` (there is no wall clock to speak of in lockstep)."""
 
     T0_NS = 1_000_000_000_000_000_000
@@ -247,12 +248,16 @@ class _SessionTap:
         self.writer = SessionWriter(path, metadata)
         self.seq: dict[str, int] = {}
 
-    def put(self, msg, t: float) -> None:
+    def put(self, msg, t: float, keep_seq: bool = False) -> None:
+        """Write ``msg`` at sim time ``t``, numbered per stream as a publisher does -- or, with
+        ``keep_seq``, under its own seq (a click's and a guidance point's are their identity:
+        ``Guidance.click_seq`` names the click)."""
         suffix = getattr(msg, "key_suffix", None) or msg.KEY
         stream = "map/edf" if suffix.startswith("map/edf") else suffix
         n = self.seq.get(stream, 0)
         self.seq[stream] = n + 1
-        msg = replace(msg, seq=n)         # numbered per stream, as a publisher does
+        if not keep_seq:
+            msg = replace(msg, seq=n)
         ns = self.T0_NS + int(round(t * 1e9))
         self.writer.write(f"htp/lockstep/{suffix}", msgs.encode(msg, stamp_ns=ns), ns)
 
@@ -384,7 +389,7 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
         tap = _SessionTap(session_path, {"ns": "lockstep", "scenario": sc.name, "mode": mode, "pilot": pilot_name,
                                    "seed": str(seed), "total_time_s": str(sc.total_time_s), "deployment": "lockstep",
                                    "fpv_hfov_deg": str(float(sim.config.fpv_hfov_deg)),
-                                   "excluded": "operator/*,sim/fpv,sim/depth"})
+                                   "excluded": "operator/request,operator/reply,sim/fpv,sim/depth"})
         tap.put(msgs.TrajectoryMsg(t=sim.t, seq=0, trajectory=planner.trajectory,
                                    reason=msgs.TrajectoryReason.INITIAL), sim.t)
 
@@ -454,6 +459,10 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
                 sim.skip_fpv()
             for click in clicks:
                 outcome = operator.click(click)
+                if tap is not None:
+                    for m in (outcome.click, outcome.guidance):
+                        if m is not None:
+                            tap.put(m, t, keep_seq=True)
                 rec = click.to_dict() if hasattr(click, "to_dict") else dict(vars(click))
                 rec["status"] = outcome.status.name.lower()
                 flight.click(rec)

@@ -25,7 +25,7 @@ Y_GRAZE = POLE[1] + POLE_R + 0.15   # 0.15 m from the pole: inside the 0.2 m rad
 
 
 def _line(y: float) -> UniformBSpline:
-    """A straight flight along x at height 1.5 m, 4 m/s, x = 13 at t = 0."""
+    """A straight flight along x at height 1.5 m, 4 m/s, x = 12.5 at t = 0."""
     n, dt = 20, 0.25
     i = np.arange(n) - 2.5                           # the quintic's valid domain starts at t0
     ctrl = np.column_stack([13.0 + 1.0 * i, np.full(n, y), np.full(n, 1.5)])
@@ -42,10 +42,10 @@ def _pole_tile(t: float) -> m.EdfTile:
 
 
 def _write(path, traj_y: float, state_y: float, tile_t: tuple[float, float] | None, replans=(), x_hit=17.0,
-           state_a=(0.0, 0.0, 0.0)):
+           state_a=(0.0, 0.0, 0.0), guidance=()):
     """A session: the trajectory at t = 0, states at 100 Hz (acceleration ``state_a``), the pole's
-    tile (depth frame time, receive time) if given, planner logs (t, reason, status), the
-    collision at x = ``x_hit``."""
+    tile (depth frame time, receive time) if given, planner logs (t, reason, status), guidance
+    points (t, (x, y, z)), the collision at x = ``x_hit``."""
     traj = _line(traj_y)
     ts = np.arange(0.0, 1.5, 0.01)
     tc = float(np.interp(x_hit, traj(ts)[:, 0], ts))
@@ -62,6 +62,8 @@ def _write(path, traj_y: float, state_y: float, tile_t: tuple[float, float] | No
             items.append((tile_t[1], _pole_tile(tile_t[0])))
         items += [(t, m.PlannerLog(t=t, seq=k, reason=r, status=s, opt_ms=9.0, message=f"said {k}"))
                   for k, (t, r, s) in enumerate(replans)]
+        items += [(t, m.Guidance(t=t, seq=k, p=np.asarray(point, float), click_seq=k))
+                  for k, (t, point) in enumerate(guidance)]
         items.append((tc, m.Event(t=tc, kind=m.EventKind.COLLISION, detail="hit obstacle0:cylinder")))
         for t_rx, msg in sorted(items, key=lambda x: x[0]):
             put(w, msg, t_rx)
@@ -233,11 +235,51 @@ def test_several_sessions_are_each_explained_and_their_verdicts_counted(tmp_path
     assert "3 collision(s) in 3 of 3 session(s)" in text
     rows = {line.split()[0] + " " + line.split()[1]: line.split()[2:] for line in text.splitlines()
             if line.startswith("hit ")}
-    assert rows["hit obstacle0"] == ["1", "1", "0", "1"]     # tracking, seen in time, seen late, unseen
+    # tracking, seen in time, seen late, unseen; guided clear / into (no guidance in these)
+    assert rows["hit obstacle0"] == ["1", "1", "0", "1", "0", "0"]
     saved = json.loads(out.read_text())
     assert [r["session"] for r in saved] == [str(late), str(track), str(unseen)]
     assert [len(r["collisions"]) for r in saved] == [1, 1, 1]
     assert saved[1]["collisions"][0]["verdict"].startswith("tracking")
+
+
+def test_the_guidance_before_a_collision_is_judged_by_the_straight_line_to_its_point(tmp_path, capsys):
+    """At t = 0.3 s the vehicle is at x = 13.7 on its line 0.15 m from the pole.  A point beside
+    the pole (y = 6.43) is reached in a straight line 0.59 m clear of it: the person led clear and
+    the plan did not follow; a point behind the pole's centre is reached only through it."""
+    beside, behind = np.array([18.5, 6.43, 1.5]), np.array([18.5, 5.33, 1.5])
+    start = _line(Y_GRAZE)(0.3)[:2]
+    paths = {}
+    for name, point in (("beside", beside), ("behind", behind)):
+        paths[name] = tmp_path / f"{name}.mcap"
+        _write(paths[name], Y_GRAZE, Y_GRAZE, tile_t=(0.85, 0.90), guidance=[(0.1, (15.0, 9.0, 1.5)), (0.3, point)])
+
+    def line_clearance(point):   # from the pole's axis to the straight line, less its radius
+        d, v = point[:2] - start, POLE - start
+        return abs(d[0] * v[1] - d[1] * v[0]) / np.linalg.norm(d) - POLE_R
+
+    [c] = explain.explain_session(paths["beside"])
+    assert [g.t for g in c.guidance] == [0.1, 0.3]
+    g = c.guidance[-1]
+    assert g.point == pytest.approx(beside.tolist())
+    assert g.clearance_line == pytest.approx(line_clearance(beside), abs=0.02) and g.clearance_line > c.radius
+    assert g.clearance_point == pytest.approx(1.5, abs=1e-3)        # the floor, 1.5 m below
+    assert explain.guidance_kind(c) == "clear"
+    assert c.verdict.startswith("seen late") and "the last guidance (t=0.30 s) led clear" in c.verdict
+    assert "guidance given" in explain.report([c])
+
+    [c] = explain.explain_session(paths["behind"])
+    through = c.guidance[-1].clearance_line
+    assert through == pytest.approx(line_clearance(behind), abs=0.02) and through < 0   # inside the pole
+    assert explain.guidance_kind(c) == "into" and "led into a surface" in c.verdict
+    assert explain.verdict_kind(c) == "seen late"
+
+    p = argparse.ArgumentParser()
+    explain.add_arguments(p)
+    assert explain.run(p.parse_args([str(paths["beside"]), str(paths["behind"])])) == 0
+    rows = {line.split()[1]: line.split()[2:] for line in capsys.readouterr().out.splitlines()
+            if line.startswith("hit ")}
+    assert rows["obstacle0"] == ["0", "0", "2", "0", "1", "1"]
 
 
 def test_undecodable_messages_are_skipped_with_a_warning(tmp_path, caplog):

@@ -211,6 +211,33 @@ def test_a_flight_through_the_pole_is_one_collision_with_its_depth_in_the_report
     assert why.seen_path_m > why.stop_m > 1.0
 
 
+def test_a_recorded_lockstep_session_holds_the_clicks_and_replays_to_the_same_flight(tmp_path):
+    """The session of a lockstep flight with the synthetic pilot holds its clicks and guidance
+    points (as the process deployment's recorder does), so ``replay:SESSION`` re-flies it: with the
+    optimizer's delay fixed, sample for sample -- a bench's sessions can be flown again against a
+    planner variant."""
+    from common import messages as msgs
+    from common.recording import read_session
+
+    session = tmp_path / "htp.mcap"
+    cfg = LockstepConfig(opt_delay=0.004, max_time_s=6.0)
+    a = run_lockstep("short_course_changed", "htp", "synthetic", seed=2, config=cfg, session_path=session)
+    clicks = [rec.decode() for rec in read_session(session, ("operator/click",))]
+    guidance = [rec.decode() for rec in read_session(session, ("operator/guidance",))]
+    assert len(clicks) == len(a["click_log"]) >= 3
+    assert [(c.seq, c.t, c.u, c.v, c.frame_seq) for c in clicks] == \
+        [(k["seq"], k["t"], k["u"], k["v"], k["frame_seq"]) for k in a["click_log"]]
+    assert all(isinstance(c, msgs.Click) and isinstance(g, msgs.Guidance) for c, g in zip(clicks, guidance))
+    used = [r["guidance"] for r in a["replan_log"] if r["reason"] == "guidance" and r["status"] != "busy"]
+    by_click = {g.click_seq: g.p for g in guidance}
+    assert set(by_click) == {c.seq for c in clicks}          # every click here became a guidance point
+    assert all(any(np.allclose(u, p) for p in by_click.values()) for u in used)
+
+    b = run_lockstep("short_course_changed", "htp", f"replay:{session}", seed=2, config=cfg)
+    assert b["pilot"].startswith("replay") and b["clicks"] == a["clicks"]
+    assert np.array_equal(np.array(b["flown"]["p"]), np.array(a["flown"]["p"]))
+
+
 def test_a_map_delay_holds_every_tile_back_that_long(tmp_path):
     """``map_delay_s``: the tiles of a depth frame reach the planner (and the recording) that
     many sim seconds after the frame, the process deployment's depth -> planner latency."""
