@@ -581,7 +581,8 @@ def _click_from_record(record, i: int) -> Click:
 
 def load_clicks(path: str | Path) -> list[dict]:
     """Recorded clicks from a file: an MCAP session (messages on ``.../operator/click``,
-    msgpack), a flight report or any JSON with a ``clicks`` list, a JSON list, or JSON lines."""
+    msgpack), a flight report (its ``click_log``), any JSON with a ``clicks`` list, a JSON list,
+    or JSON lines.  Raises ValueError for a JSON map that holds no list of clicks."""
     path = Path(path)
     if path.suffix == ".mcap":
         import msgpack
@@ -597,7 +598,12 @@ def load_clicks(path: str | Path) -> list[dict]:
     if path.suffix == ".jsonl":
         return [json.loads(line) for line in text.splitlines() if line.strip()]
     data = json.loads(text)
-    return data["clicks"] if isinstance(data, dict) else data
+    if not isinstance(data, dict):
+        return data
+    for key in ("click_log", "clicks"):       # a flight report counts its clicks in "clicks"
+        if isinstance(data.get(key), list):
+            return data[key]
+    raise ValueError(f"{path}: no list of clicks in it (a flight report's click_log, or a clicks list)")
 
 
 class ReplayPilot:

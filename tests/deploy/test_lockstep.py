@@ -1,4 +1,5 @@
 """Lockstep flights: every core wired in one process (the integration test of the cores)."""
+import json
 import time
 
 import numpy as np
@@ -236,6 +237,11 @@ def test_a_recorded_lockstep_session_holds_the_clicks_and_replays_to_the_same_fl
     b = run_lockstep("short_course_changed", "htp", f"replay:{session}", seed=2, config=cfg)
     assert b["pilot"].startswith("replay") and b["clicks"] == a["clicks"]
     assert np.array_equal(np.array(b["flown"]["p"]), np.array(a["flown"]["p"]))
+    # the flight report's click log replays the same way
+    report = tmp_path / "htp.json"
+    report.write_text(json.dumps(a))
+    c = run_lockstep("short_course_changed", "htp", f"replay:{report}", seed=2, config=cfg)
+    assert np.array_equal(np.array(c["flown"]["p"]), np.array(a["flown"]["p"]))
 
 
 def test_a_map_delay_holds_every_tile_back_that_long(tmp_path):

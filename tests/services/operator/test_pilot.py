@@ -9,7 +9,7 @@ import pytest
 
 from common.camera import PinholeCamera
 from services.operator.config import PilotConfig
-from services.operator.pilot import ClickIntent, ReplayPilot, SyntheticPilot, gate_aim
+from services.operator.pilot import ClickIntent, ReplayPilot, SyntheticPilot, gate_aim, load_clicks
 
 H, W = 120, 160
 
@@ -167,6 +167,23 @@ def test_replay_casts_each_click_from_the_frame_it_was_decided_on():
     ids = np.zeros((H, W), np.int32)
     got = {c.seq: (k, c.frame_seq) for k in range(40) for c in pilot.observe(Frame(k * 0.1, k, ids))}
     assert got == {0: (9, 4), 1: (15, 15), 2: (20, 20)}
+
+
+def test_replay_reads_a_flight_reports_click_log_and_refuses_files_without_clicks(tmp_path):
+    """A flight report counts its clicks in ``clicks`` and lists them in ``click_log`` (with the
+    pilot's intent and the operator's status): the list is what is replayed.  A JSON map with no
+    list of clicks is refused with a clear error, not a crash."""
+    log = [{"t": 0.5, "u": 0.2, "v": 0.4, "seq": 0, "frame_seq": 5, "intent": "gate", "status": "ok"},
+           {"t": 1.25, "u": 0.7, "v": 0.5, "seq": 1, "frame_seq": 12, "intent": "avoid", "status": "ok"}]
+    report = tmp_path / "flight.json"
+    report.write_text(json.dumps({"scenario": "short_course_changed", "clicks": 2, "click_log": log}))
+    assert load_clicks(report) == log
+    assert len(ReplayPilot(report)) == 2
+    for bad in ({"clicks": 2}, {"scenario": "x"}, {"click_log": "none"}):
+        path = tmp_path / "bad.json"
+        path.write_text(json.dumps(bad))
+        with pytest.raises(ValueError, match="no list of clicks"):
+            ReplayPilot(path)
 
 
 def test_replay_rejects_bad_records():
