@@ -21,13 +21,14 @@ reads back what the system knew and did before it, all from the recording:
 - **room to stop**: the vehicle's speed when the surface reached the map, the path it flew from
   then to the collision, and the path a stop from that speed takes with the planner's brake;
 - **guidance** given in the window (``operator/guidance``): each point's true clearance, and that
-  of the straight line to it from where the vehicle was at its click -- did the person's last
-  point lead clear of every surface (the plan did not follow it closely enough) or into one;
+  of the straight line to it from where the vehicle was at its click; and the same for the point
+  the last successful guidance replan took (its ``planner/log``) -- did the person's point the
+  plan followed lead clear of every surface (the plan did not follow it closely enough) or into one;
 - a one-line **verdict** from those facts: the plan itself cleared the surface (the vehicle
   left it: *tracking*), the surface was never in the map (*unseen*), or it was in the map
   ``dt`` s before -- with more path to go than a stop takes (*seen in time*: the replans had
   room and did not clear it) or less (*seen late*: too late to stop, a swerve was all that was
-  left) -- and what the replans after that did, and where the last guidance led.
+  left) -- and what the replans after that did, and where the guidance followed led.
 
 With several sessions (``htp explain a.mcap b.mcap ...``, e.g. a bench's ``--sessions``) each is
 explained and a table counts the verdicts per surface hit.
@@ -78,11 +79,11 @@ class TrajectoryLook:
 class GuidanceLook:
     """One guidance point given before a collision."""
 
-    t: float                   # sim s of its click
+    t: float                   # sim s of its click (of the replan, for the point a replan took)
     point: list[float]         # m, world frame
     clearance_point: float     # m, signed distance of the point to the nearest surface (true geometry)
     clearance_line: float      # m, least signed distance of the straight line to it from the vehicle's
-    #                            position at the click (would flying straight there have cleared?)
+    #                            position at ``t`` (would flying straight there have cleared?)
 
 
 @dataclass
@@ -119,7 +120,8 @@ class CollisionExplanation:
     stop_m: float | None = None               # m a stop from that speed takes (the planner's brake)
     trajectories: list[TrajectoryLook] = field(default_factory=list)
     replans: list[ReplanLook] = field(default_factory=list)
-    guidance: list[GuidanceLook] = field(default_factory=list)
+    guidance: list[GuidanceLook] = field(default_factory=list)    # given in the window
+    guidance_followed: GuidanceLook | None = None   # the point of the last ok guidance replan in the window
     verdict: str = ""
 
     @property
@@ -222,10 +224,13 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
                 if c.t - window_s <= msg.t <= c.t:
                     c.replans.append(ReplanLook(float(msg.t), str(msg.reason), str(msg.status),
                                                 float(msg.opt_ms), msg.message))
+                    if msg.reason == "guidance" and msg.status == "ok" and msg.guidance is not None:
+                        c.guidance_followed = _guidance_look(float(msg.t), msg.guidance, position(float(msg.t)),
+                                                             world)
         elif isinstance(msg, msgs.Guidance):
             for c in out:
                 if c.t - window_s <= msg.t <= c.t:
-                    c.guidance.append(_guidance_look(msg, position(float(msg.t)), world))
+                    c.guidance.append(_guidance_look(float(msg.t), msg.p, position(float(msg.t)), world))
     if skipped:
         log.warning("%s: %d recorded messages could not be decoded and were skipped", path, skipped)
     for c in out:
@@ -304,33 +309,35 @@ def _look(traj_msg, t_rx: float, c: CollisionExplanation, world, edf) -> Traject
     return TrajectoryLook(int(traj_msg.seq), traj_msg.reason.value, t_rx, float(true[k]), float(mapped[0]))
 
 
-def _guidance_look(g: msgs.Guidance, start: np.ndarray, world, samples: int = 200) -> GuidanceLook:
-    """The true clearances of guidance ``g``'s point and of the straight line to it from ``start``
-    (3,) m, the vehicle's position at the click."""
-    point = np.asarray(g.p, dtype=float)
+def _guidance_look(t: float, point, start: np.ndarray, world, samples: int = 200) -> GuidanceLook:
+    """The true clearances of a guidance ``point`` (3,) m given at sim ``t`` s and of the straight
+    line to it from ``start`` (3,) m, the vehicle's position then."""
+    point = np.asarray(point, dtype=float)
     line = start + np.linspace(0.0, 1.0, samples)[:, None] * (point - start)
     sd = world.signed_distance(line)
-    return GuidanceLook(float(g.t), point.tolist(), float(sd[-1]), float(sd.min()))
+    return GuidanceLook(float(t), point.tolist(), float(sd[-1]), float(sd.min()))
 
 
 def _guidance_clause(c: CollisionExplanation) -> str:
-    """Where the last guidance before the collision led, for the verdict ("" without guidance)."""
-    if not c.guidance:
+    """Where the guidance the plan last followed led, for the verdict ("" without one)."""
+    g = c.guidance_followed
+    if g is None:
         return ""
-    g = c.guidance[-1]
     if g.clearance_line >= c.radius:
-        return (f"; the last guidance (t={g.t:.2f} s) led clear: a straight line to its point cleared every "
-                f"surface by {g.clearance_line:.2f} m")
-    return (f"; the last guidance (t={g.t:.2f} s) led into a surface: a straight line to its point came within "
-            f"{g.clearance_line:.2f} m of one, less than the {c.radius:.2f} m radius")
+        return (f"; the guidance last followed (replan at t={g.t:.2f} s) led clear: a straight line to its point "
+                f"cleared every surface by {g.clearance_line:.2f} m")
+    return (f"; the guidance last followed (replan at t={g.t:.2f} s) led into a surface: a straight line to its "
+            f"point came within {g.clearance_line:.2f} m of one, less than the {c.radius:.2f} m radius")
 
 
 def guidance_kind(c: CollisionExplanation) -> str | None:
-    """"clear" when a straight line to the last guidance point before the collision cleared
-    every surface by the vehicle's radius, "into" when it did not, None without guidance."""
-    if not c.guidance:
+    """"clear" when a straight line to the point of the last ok guidance replan before the
+    collision cleared every surface by the vehicle's radius, "into" when it did not, None
+    when no guidance replan succeeded in the window."""
+    g = c.guidance_followed
+    if g is None:
         return None
-    return "clear" if c.guidance[-1].clearance_line >= c.radius else "into"
+    return "clear" if g.clearance_line >= c.radius else "into"
 
 
 def _verdict(c: CollisionExplanation) -> str:
@@ -381,11 +388,14 @@ def report(explanations: list[CollisionExplanation]) -> str:
             for tl in c.trajectories:
                 lines.append(f"  {'':22s}{tl.seq:5d}  {tl.reason:9s} {tl.t_received:7.2f}   {tl.clearance_true:16.3f}"
                              f"   {tl.map_said:10.3f}")
-        if c.guidance:
-            lines.append("  guidance given          t s   point                  point clearance m   straight line m")
-            for g in c.guidance:
+        if c.guidance or c.guidance_followed:
+            lines.append("  guidance                t s   point                  point clearance m   straight line m")
+            rows = [("given", g) for g in c.guidance]
+            if c.guidance_followed is not None:
+                rows.append(("last followed", c.guidance_followed))
+            for name, g in rows:
                 pt = "(" + ", ".join(f"{x:.1f}" for x in g.point) + ")"
-                lines.append(f"  {'':20s}{g.t:7.2f}   {pt:22s}{g.clearance_point:17.2f}   {g.clearance_line:15.2f}")
+                lines.append(f"  {name:>18s}  {g.t:7.2f}   {pt:22s}{g.clearance_point:17.2f}   {g.clearance_line:15.2f}")
         if c.replans:
             lines.append("  replans                 t s  reason     status        opt ms")
             for r in c.replans:
@@ -414,8 +424,8 @@ def summary(explained: dict) -> str:
     flights = sum(1 for explanations in explained.values() if explanations)
     heads = kinds + tuple(f"guided {k}" for k in led)
     lines = [f"{sum(total[k] for k in kinds)} collision(s) in {flights} of {len(explained)} session(s); "
-             "guided clear / into: the last guidance before it led clear of every surface in a straight line, "
-             "or into one",
+             "guided clear / into: the guidance the plan last followed before it led clear of every surface "
+             "in a straight line, or into one",
              f"{'surface':<22}" + "".join(f"{k:>14}" for k in heads)]
 
     def row(name, counts):

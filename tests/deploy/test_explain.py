@@ -44,8 +44,8 @@ def _pole_tile(t: float) -> m.EdfTile:
 def _write(path, traj_y: float, state_y: float, tile_t: tuple[float, float] | None, replans=(), x_hit=17.0,
            state_a=(0.0, 0.0, 0.0), guidance=()):
     """A session: the trajectory at t = 0, states at 100 Hz (acceleration ``state_a``), the pole's
-    tile (depth frame time, receive time) if given, planner logs (t, reason, status), guidance
-    points (t, (x, y, z)), the collision at x = ``x_hit``."""
+    tile (depth frame time, receive time) if given, planner logs (t, reason, status[, guidance
+    point]), the operator's guidance points (t, (x, y, z)), the collision at x = ``x_hit``."""
     traj = _line(traj_y)
     ts = np.arange(0.0, 1.5, 0.01)
     tc = float(np.interp(x_hit, traj(ts)[:, 0], ts))
@@ -60,8 +60,9 @@ def _write(path, traj_y: float, state_y: float, tile_t: tuple[float, float] | No
                              q=np.array([1.0, 0, 0, 0]), w=np.zeros(3), seq=k)) for k, t in enumerate(ts)]
         if tile_t is not None:
             items.append((tile_t[1], _pole_tile(tile_t[0])))
-        items += [(t, m.PlannerLog(t=t, seq=k, reason=r, status=s, opt_ms=9.0, message=f"said {k}"))
-                  for k, (t, r, s) in enumerate(replans)]
+        items += [(r[0], m.PlannerLog(t=r[0], seq=k, reason=r[1], status=r[2], opt_ms=9.0, message=f"said {k}",
+                                      guidance=None if len(r) < 4 else np.asarray(r[3], float)))
+                  for k, r in enumerate(replans)]
         items += [(t, m.Guidance(t=t, seq=k, p=np.asarray(point, float), click_seq=k))
                   for k, (t, point) in enumerate(guidance)]
         items.append((tc, m.Event(t=tc, kind=m.EventKind.COLLISION, detail="hit obstacle0:cylinder")))
@@ -246,30 +247,38 @@ def test_several_sessions_are_each_explained_and_their_verdicts_counted(tmp_path
 def test_the_guidance_before_a_collision_is_judged_by_the_straight_line_to_its_point(tmp_path, capsys):
     """At t = 0.3 s the vehicle is at x = 13.7 on its line 0.15 m from the pole.  A point beside
     the pole (y = 6.43) is reached in a straight line 0.59 m clear of it: the person led clear and
-    the plan did not follow; a point behind the pole's centre is reached only through it."""
+    the plan did not follow; a point behind the pole's centre is reached only through it.  The
+    verdict judges the point the last ok guidance replan took, not a later click refused."""
     beside, behind = np.array([18.5, 6.43, 1.5]), np.array([18.5, 5.33, 1.5])
     start = _line(Y_GRAZE)(0.3)[:2]
     paths = {}
     for name, point in (("beside", beside), ("behind", behind)):
         paths[name] = tmp_path / f"{name}.mcap"
-        _write(paths[name], Y_GRAZE, Y_GRAZE, tile_t=(0.85, 0.90), guidance=[(0.1, (15.0, 9.0, 1.5)), (0.3, point)])
+        refused = behind if name == "beside" else beside          # a later click the planner could not use
+        _write(paths[name], Y_GRAZE, Y_GRAZE, tile_t=(0.85, 0.90),
+               guidance=[(0.1, (15.0, 9.0, 1.5)), (0.3, point), (0.6, refused)],
+               replans=[(0.1, "guidance", "ok", (15.0, 9.0, 1.5)), (0.3, "guidance", "ok", point),
+                        (0.6, "guidance", "infeasible", refused)])
 
     def line_clearance(point):   # from the pole's axis to the straight line, less its radius
         d, v = point[:2] - start, POLE - start
         return abs(d[0] * v[1] - d[1] * v[0]) / np.linalg.norm(d) - POLE_R
 
     [c] = explain.explain_session(paths["beside"])
-    assert [g.t for g in c.guidance] == [0.1, 0.3]
-    g = c.guidance[-1]
-    assert g.point == pytest.approx(beside.tolist())
+    assert [g.t for g in c.guidance] == [0.1, 0.3, 0.6]                     # every point given
+    assert c.guidance[2].clearance_line < 0                                  # the refused one: through
+    g = c.guidance_followed
+    assert g.t == pytest.approx(0.3) and g.point == pytest.approx(beside.tolist())
     assert g.clearance_line == pytest.approx(line_clearance(beside), abs=0.02) and g.clearance_line > c.radius
     assert g.clearance_point == pytest.approx(1.5, abs=1e-3)        # the floor, 1.5 m below
+    assert c.guidance[1] == g                                        # the replan took it at its click
     assert explain.guidance_kind(c) == "clear"
-    assert c.verdict.startswith("seen late") and "the last guidance (t=0.30 s) led clear" in c.verdict
-    assert "guidance given" in explain.report([c])
+    assert c.verdict.startswith("seen late") and "the guidance last followed (replan at t=0.30 s) led clear" in c.verdict
+    text = explain.report([c])
+    assert text.count(" given ") == 3 and "last followed" in text
 
     [c] = explain.explain_session(paths["behind"])
-    through = c.guidance[-1].clearance_line
+    through = c.guidance_followed.clearance_line
     assert through == pytest.approx(line_clearance(behind), abs=0.02) and through < 0   # inside the pole
     assert explain.guidance_kind(c) == "into" and "led into a surface" in c.verdict
     assert explain.verdict_kind(c) == "seen late"
