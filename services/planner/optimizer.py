@@ -226,6 +226,20 @@ class ReplanConfig:
     #                                  (_ray_targets): ray_samples points between t_s and t_hg, from
     #                                  ray_from of the way on, each towards the ray's point at that
     #                                  share of the way; 0 = off (the paper's L_hg: the point alone)
+    ray_off_map: bool = False        # ... only for a click aimed off the prior map (its ray passes no
+    #                                  prior gate within unmapped_miss: beside an obstacle the map does
+    #                                  not have, at a moved gate), whose line of sight says what the
+    #                                  course does not; a click on a gate of the prior map keeps the
+    #                                  course's approach (on every click, 0.3 took the rotated gate 6's
+    #                                  touches from 5 to 18 in 80 lockstep flights at 6 m/s).  Needs the
+    #                                  prior map's gates (replan(gates=)): without them, no ray approach
+    ray_gate_angle: float = 0.0      # deg, 0 = off: with ray_off_map, also for a click whose ray passes
+    #                                  a prior gate (within unmapped_miss) coming in within this angle of
+    #                                  the course's direction where the course passes nearest the ray
+    #                                  there: a line of sight through a gate as the course enters it
+    #                                  (beside the pole in front of gate 3), not across it (the rotated
+    #                                  gate 6 from the side).  Neither beat the seeds' luck (80 lockstep
+    #                                  flights at 4.3 and at 6 m/s, BENCHMARKS.md, "Flights")
     ray_samples: int = 4             # approach samples on the ray
     ray_from: float = 0.5            # share of the way t_s -> t_hg where they start
     tail_hold_s: float = 0.25        # s after the horizon's end the shift stays whole (the gate a
@@ -352,8 +366,10 @@ class ReplanConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"ReplanConfig.{name} must be a number >= 0 m, got {value!r}")
-        if not (isinstance(self.on_gate_angle, (int, float)) and 0 <= self.on_gate_angle <= 90):
-            raise ValueError(f"ReplanConfig.on_gate_angle must be 0 .. 90 deg, got {self.on_gate_angle!r}")
+        for name in ("on_gate_angle", "ray_gate_angle"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and 0 <= value <= 90):
+                raise ValueError(f"ReplanConfig.{name} must be 0 .. 90 deg, got {value!r}")
         if not (math.isfinite(self.retry_min_gain) and self.retry_min_gain >= 0):
             raise ValueError(f"ReplanConfig.retry_min_gain must be a number >= 0 m, got {self.retry_min_gain!r}")
         if self.hg_time not in ("closest", "arrival"):
@@ -1007,6 +1023,31 @@ def _aims_off_the_map(guidance: np.ndarray, origin: np.ndarray, gates: np.ndarra
         return False
     foot, _, off = misses
     return not bool(np.any((foot > 0.0) & (off < miss)))
+
+
+def _ray_enters_as_the_course(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, origin: np.ndarray,
+                              gates: np.ndarray, config: ReplanConfig) -> bool:
+    """Whether the click's ray (from ``origin`` (3,) m through ``guidance`` (3,) m) passes a gate
+    of the prior map (``gates`` (N, 3) m; within ``config.unmapped_miss``, ahead of the camera)
+    within ``config.ray_gate_angle`` deg of the course's direction where the course from ``t_s``
+    (``lookahead_s`` on) passes nearest the ray there -- the nearest such gate along the ray;
+    False when off (0) or no gate counts."""
+    if config.ray_gate_angle <= 0:
+        return False
+    misses = _ray_gate_misses(guidance, origin, gates)
+    t_last = min(plan.t_s + config.lookahead_s, traj.t_end)
+    if misses is None or t_last <= plan.t_s:
+        return False
+    foot, aim, off = misses
+    near = np.flatnonzero((foot > 0.0) & (off < config.unmapped_miss))
+    if near.size == 0:
+        return False
+    i = near[np.argmin(foot[near])]
+    _, (course, velocity) = _knot_grid_samples(traj, plan.t_s, t_last, 10, (0, 1))
+    k = int(np.argmin(np.linalg.norm(course - aim[i], axis=1)))
+    speed = float(np.linalg.norm(velocity[k]))
+    ray_dir = (guidance - origin) / float(np.linalg.norm(guidance - origin))
+    return speed > 1e-3 and float(ray_dir @ velocity[k]) / speed > math.cos(math.radians(config.ray_gate_angle))
 
 
 def _on_gate_guidance(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, origin: np.ndarray,
@@ -1685,8 +1726,12 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
         hold = config.tail_ray_hold_s if off_map else 0.0
         moved_t = _moved_gate_time(traj, plan, guidance, origin, gates, config) if off_map else None
         traj, ref_shift = _guided_tail(traj, plan, guidance, config, edf.bias, origin, hold, moved_t)
-    problem = _build_problem(traj, reference, plan, mode, guidance, config, weights, ref_shift, given,
-                             guidance_origin)
+    ray_origin = guidance_origin
+    if config.ray_weight > 0 and config.ray_off_map and guidance_origin is not None and not (
+            gates is not None and (_aims_off_the_map(guidance, guidance_origin, gates, config.unmapped_miss)
+                                   or _ray_enters_as_the_course(given, plan, guidance, guidance_origin, gates, config))):
+        ray_origin = None
+    problem = _build_problem(traj, reference, plan, mode, guidance, config, weights, ref_shift, given, ray_origin)
     hint = guidance if (mode is Mode.HTP and guidance is not None) else None
     best = None   # (clearance, trajectory, costs) of the clearest failed attempt
     threshold = config.epsilon + config.check_margin + edf.bias   # m, the hard check

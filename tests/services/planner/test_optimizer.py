@@ -832,7 +832,9 @@ def test_the_ray_approach_crosses_a_gate_before_the_guidance_point_on_the_ray(em
     here, and the point (cut further out on the ray) lies 3 m beyond the gate.  L_hg
     alone bends the course late: it crosses x = 4 m well short of the ray, towards the old
     course.  The ray approach puts the crossing on the ray; the guidance point itself is
-    reached as before, and without the origin the weight changes nothing."""
+    reached as before, and without the origin the weight changes nothing.  The gate stood 2 m
+    further left in the prior map (the click aims off it: ``ray_off_map``); a click on a gate
+    where the prior map has it keeps the plain approach, as does one with no map to tell."""
     traj, _ = _straight_course()
     t_now = 0.05
     origin = traj(t_now)
@@ -844,16 +846,35 @@ def test_the_ray_approach_crosses_a_gate_before_the_guidance_point_on_the_ray(em
         p = res.trajectory(t)
         return p[np.argmin(np.abs(p[:, 0] - gate[0]))]
 
-    plain = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(), guidance_origin=origin)
-    ray = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(ray_weight=0.3), guidance_origin=origin)
-    no_origin = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(ray_weight=0.3))
+    prior = (gate + np.array([0.0, 2.0, 0.0]))[None, :]
+    plain = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(), guidance_origin=origin, gates=prior)
+    ray = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(ray_weight=0.3), guidance_origin=origin,
+                 gates=prior)
+    no_origin = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(ray_weight=0.3), gates=prior)
+    off_map = ReplanConfig(ray_weight=0.3, ray_off_map=True)
+    off = replan(traj, traj, empty_field, t_now, "htp", g, off_map, guidance_origin=origin, gates=prior)
+    np.testing.assert_allclose(off.trajectory.ctrl, ray.trajectory.ctrl)
+    for on_map in (gate[None, :], None):
+        kept = replan(traj, traj, empty_field, t_now, "htp", g, off_map, guidance_origin=origin, gates=on_map)
+        np.testing.assert_allclose(kept.trajectory.ctrl, replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(),
+                                                                guidance_origin=origin, gates=on_map).trajectory.ctrl)
+    everywhere = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(ray_weight=0.3),
+                        guidance_origin=origin, gates=gate[None, :])
+    assert abs(crossing(everywhere)[1] - gate[1]) < 0.15
+    # a prior gate 0.5 m beside the clicked one: the ray (14 deg off the course's +x) passes it
+    # within unmapped_miss, so it is on the map -- followed only with ray_gate_angle above 14 deg
+    beside = (gate + np.array([0.0, 0.5, 0.0]))[None, :]
+    for angle, follows in ((20.0, True), (10.0, False)):
+        res = replan(traj, traj, empty_field, t_now, "htp", g, replace(off_map, ray_gate_angle=angle),
+                     guidance_origin=origin, gates=beside)
+        assert bool(abs(crossing(res)[1] - gate[1]) < 0.15) is follows, angle
     assert plain.ok and ray.ok and no_origin.ok
     miss_plain, miss_ray = (abs(crossing(r)[1] - gate[1]) for r in (plain, ray))
     assert miss_plain > 0.25, miss_plain
     assert miss_ray < min(0.15, 0.4 * miss_plain), (miss_ray, miss_plain)
     for res in (plain, ray):
         assert np.linalg.norm(res.trajectory(res.t_guidance) - g) < 0.3
-    neither = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig())
+    neither = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(), gates=prior)
     np.testing.assert_allclose(no_origin.trajectory.ctrl, neither.trajectory.ctrl)
     assert ray.costs["hg"] > 0.0
 
