@@ -32,11 +32,13 @@ PARTS = ("operator_send", "request_to_planner", "planner_queue", "planner_serve"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", default="services/sim/scenarios/soccer_field_changed.toml")
+    parser.add_argument("--scenario", default="services/sim/scenarios/soccer_field_changed.toml",
+                        help="scenario name or TOML (default: the changed soccer field)")
     parser.add_argument("--total-time", type=float, default=35.0, help="mission time, s (35 s = 4.30 m/s)")
-    parser.add_argument("--mode", choices=("htp", "non_hg"), default="htp")
-    parser.add_argument("--pilot", default="synthetic")
-    parser.add_argument("--runs", type=int, default=1)
+    parser.add_argument("--mode", choices=("htp", "non_hg"), default="htp",
+                        help="htp: guided by the pilot; non_hg: the baseline, no guidance (default htp)")
+    parser.add_argument("--pilot", default="synthetic", help="synthetic | replay:PATH | none (default synthetic)")
+    parser.add_argument("--runs", type=int, default=1, help="flights, one per seed (default 1)")
     parser.add_argument("--seed", type=int, default=0, help="first seed; run i uses seed + i")
     parser.add_argument("--quick", action="store_true", help="short_course_changed at its own mission time")
     parser.add_argument("--out", type=Path, default=Path("out/bench-latency"), help="reports and logs here")

@@ -97,7 +97,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default=SCENARIO, help=f"scenario (default {SCENARIO})")
     parser.add_argument("--times", type=float, nargs="+", default=None,
                         help="total mission times T, s (default 40 35 30 25)")
-    parser.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES))
+    parser.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES),
+                        help="modes to fly (default: both, htp and non_hg)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first run (run k uses seed + k)")
     parser.add_argument("--jobs", type=int, default=1,
                         help="runs in parallel (lockstep only; > 1 shares CPUs and inflates optimizer times)")

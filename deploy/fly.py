@@ -39,10 +39,11 @@ TERMINAL = {"finished", "timeout", "out_of_bounds"}
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", required=True, help="scenario TOML (path or bundled name)")
-    parser.add_argument("--mode", choices=("htp", "non_hg"), default="htp")
+    parser.add_argument("--mode", choices=("htp", "non_hg"), default="htp",
+                        help="htp: guided by the pilot; non_hg: the baseline, clicks logged but not sent (default htp)")
     parser.add_argument("--pilot", default="synthetic", help="synthetic | replay:PATH | console | none")
     parser.add_argument("--total-time", type=float, default=None, help="mission total time, s (default: scenario)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the pilot and the sim (default 0)")
     parser.add_argument("--lockstep", action="store_true", help="run the cores in one process, in lockstep")
     parser.add_argument("--report", type=Path, default=Path("out/flight.json"), help="flight report JSON")
     parser.add_argument("--rtf", type=float, default=1.0, help="sim real-time factor (process deployment)")

@@ -343,10 +343,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="router endpoint (default tcp/127.0.0.1:7447)")
     p.add_argument("--config", default=None, help="zenoh JSON5 config (e.g. a bundle from `htp certs`)")
-    p.add_argument("--ns", default="uav0")
-    p.add_argument("--count", type=int, default=10_000)
+    p.add_argument("--ns", default="uav0", help="namespace of the running system (default uav0)")
+    p.add_argument("--count", type=int, default=10_000, help="malformed messages to send (default 10000)")
     p.add_argument("--rate", type=float, default=2000.0, help="messages per second at most")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the generator (default 0)")
 
 
 def main(argv: list[str] | None = None) -> int:

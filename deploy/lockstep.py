@@ -520,11 +520,11 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
 # ----------------------------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments when run on its own (``htp fly --lockstep`` uses deploy/fly.py's)."""
-    parser.add_argument("--scenario", required=True)
-    parser.add_argument("--mode", choices=("htp", "non_hg"), default="htp")
-    parser.add_argument("--pilot", default="synthetic")
-    parser.add_argument("--total-time", type=float, default=None)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--scenario", required=True, help="scenario name or TOML")
+    parser.add_argument("--mode", choices=("htp", "non_hg"), default="htp", help="htp or non_hg (default htp)")
+    parser.add_argument("--pilot", default="synthetic", help="synthetic | replay:PATH | none")
+    parser.add_argument("--total-time", type=float, default=None, help="mission time T, s (default: the scenario's)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the pilot and the sim")
     parser.add_argument("--report", type=Path, default=Path("out/flight.json"))
     add_variant_arguments(parser)
     parser.add_argument("--record", type=Path, default=None, help="also write the flight as an MCAP session")

@@ -37,11 +37,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="re-run the recorded replan requests against a local planner and compare")
     parser.add_argument("--scenario", default=None, help="scenario (default: the one named in the recording)")
     parser.add_argument("--mode", choices=("htp", "non_hg"), default=None, help="default: the recorded mode")
-    parser.add_argument("--seed", type=int, default=None)
-    parser.add_argument("--total-time", type=float, default=None)
+    parser.add_argument("--seed", type=int, default=None, help="sim seed (default: the recording's)")
+    parser.add_argument("--total-time", type=float, default=None, help="mission time, s (default: the recording's)")
     parser.add_argument("--report", type=Path, default=Path("out/replay.json"), help="flight report / comparison JSON")
-    parser.add_argument("--rtf", type=float, default=1.0)
-    parser.add_argument("--timeout", type=float, default=None)
+    parser.add_argument("--rtf", type=float, default=1.0, help="sim real-time factor (default 1)")
+    parser.add_argument("--timeout", type=float, default=None, help="wall-clock limit, s (default: 3 x total time / rtf + 120)")
     parser.add_argument("--planner-set", action="append", default=[], metavar="FIELD=VALUE",
                         help="replay against a planner variant: PlannerConfig override (repeatable; dotted for "
                              "nested fields), e.g. --planner-set replan.hg_time=arrival")

@@ -233,16 +233,17 @@ def console_args(bind: str, token: str | None, no_token: bool = False) -> list[s
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", default="services/sim/scenarios/soccer_field_changed.toml")
-    parser.add_argument("--mode", choices=("htp", "non_hg"), default="htp")
+    parser.add_argument("--scenario", default="services/sim/scenarios/soccer_field_changed.toml",
+                        help="scenario name or TOML (default: the changed soccer field)")
+    parser.add_argument("--mode", choices=("htp", "non_hg"), default="htp", help="htp or non_hg (default htp)")
     parser.add_argument("--pilot", default="console", help="synthetic | replay:PATH | console | none")
     parser.add_argument("--total-time", type=float, default=None, help="mission total time, s")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the pilot and the sim (default 0)")
     parser.add_argument("--rtf", type=float, default=1.0, help="sim real-time factor")
-    parser.add_argument("--ns", default="uav0")
+    parser.add_argument("--ns", default="uav0", help="key namespace htp/<ns>/... (default uav0)")
     parser.add_argument("--router", default=DEFAULT_ROUTER_ENDPOINT,
                         help=f"router endpoint to listen on and connect to (default {DEFAULT_ROUTER_ENDPOINT})")
-    parser.add_argument("--console-port", type=int, default=8080)
+    parser.add_argument("--console-port", type=int, default=8080, help="port of the browser console (default 8080)")
     parser.add_argument("--console-bind", default="127.0.0.1",
                         help="console HTTP bind address (off loopback a token is generated unless given)")
     parser.add_argument("--console-token", default=None, help="console access token (>= 16 characters)")

@@ -28,9 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="soccer_field", help="course whose reference path is flown")
     parser.add_argument("--total-time", type=float, default=None, help="mission time, s (default: the scenario's)")
     parser.add_argument("--hz", type=float, default=20.0, help="depth frame rate, Hz")
-    parser.add_argument("--width", type=int, default=320)
-    parser.add_argument("--height", type=int, default=240)
-    parser.add_argument("--hfov-deg", type=float, default=90.0)
+    parser.add_argument("--width", type=int, default=320, help="depth image width, px")
+    parser.add_argument("--height", type=int, default=240, help="depth image height, px")
+    parser.add_argument("--hfov-deg", type=float, default=90.0, help="depth camera horizontal field of view, deg")
     parser.add_argument("--pitch-deg", type=float, default=0.0,
                         help="extra nose-down camera pitch, deg (20 keeps the floor in view: a heavier map)")
     parser.add_argument("--max-seconds", type=float, default=None, help="fly only the first S seconds")

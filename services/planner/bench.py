@@ -76,7 +76,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="soccer_field_changed", help="course (default: soccer_field_changed)")
     parser.add_argument("--total-time", type=float, default=None, help="mission time T, s (default: the scenario's)")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per case and mode (default 5)")
-    parser.add_argument("--algorithm", choices=[a.value for a in Algorithm], default="mma")
+    parser.add_argument("--algorithm", choices=[a.value for a in Algorithm], default="mma",
+                        help="NLopt algorithm (default mma, the paper's)")
     parser.add_argument("--refinement", type=int, default=PlannerConfig().knot_refinement,
                         help="planner knot refinement of the reference grid (default: PlannerConfig's)")
 

@@ -30,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fpv-mode", choices=["lod", "exact", "naive"], default="lod",
                         help="FPV renderer: lod (default: 2x2 blocks near the camera), exact (every pixel, "
                              "culled casts), naive (every pixel cast, no culling) -- for comparison")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="sim seed (default 0)")
 
 
 def _size(text: str) -> tuple[int, int]:

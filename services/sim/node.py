@@ -39,7 +39,7 @@ log = logging.getLogger("htp.sim")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", required=True, help="scenario TOML (path or bundled name)")
     parser.add_argument("--total-time", type=float, default=None, help="mission total time, s (default: scenario)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="sim seed: depth noise and wind gusts (default 0)")
     parser.add_argument("--rtf", type=float, default=1.0,
                         help="real-time factor: sim seconds per wall second (0 = as fast as possible)")
     parser.add_argument("--wait-for", default="", metavar="SERVICES",
