@@ -419,7 +419,8 @@ def summary(explained: dict) -> str:
         for c in explanations:
             counts = by_surface.setdefault(surface_hit(c.detail), Counter())
             counts[verdict_kind(c)] += 1
-            counts[guidance_kind(c)] += 1
+            if guidance_kind(c) is not None:
+                counts[guidance_kind(c)] += 1
     total = sum((counts for counts in by_surface.values()), Counter())
     flights = sum(1 for explanations in explained.values() if explanations)
     heads = kinds + tuple(f"guided {k}" for k in led)
