@@ -221,25 +221,35 @@ class ReplanConfig:
     #                                  kept 0.5 m before the rotated gate 6, the course ran into its frame
     #                                  and braked there in 9 of 48 process flights, 4 then missing the
     #                                  gate (with the room: 4 of 32, all recovered)
-    ray_weight: float = 0.0          # x w_hg per sample: with the click's ray origin (guidance_origin),
+    ray_weight: float = 0.3          # x w_hg per sample: with the click's ray origin (guidance_origin),
     #                                  the approach to the guidance point is pulled onto the ray too
     #                                  (_ray_targets): ray_samples points between t_s and t_hg, from
     #                                  ray_from of the way on, each towards the ray's point at that
-    #                                  share of the way; 0 = off (the paper's L_hg: the point alone)
-    ray_off_map: bool = False        # ... only for a click aimed off the prior map (its ray passes no
+    #                                  share of the way; 0 = off (the paper's L_hg: the point alone).
+    #                                  L_hg pulls one point, and the curve to it, coming in with the
+    #                                  vehicle's velocity, cuts across the line of sight: 27 of 38
+    #                                  collisions at 6 m/s came after a point a straight line reached
+    #                                  clear of every surface (htp explain, "guided clear")
+    ray_off_map: bool = True         # ... only for a click aimed off the prior map (its ray passes no
     #                                  prior gate within unmapped_miss: beside an obstacle the map does
     #                                  not have, at a moved gate), whose line of sight says what the
     #                                  course does not; a click on a gate of the prior map keeps the
-    #                                  course's approach (on every click, 0.3 took the rotated gate 6's
-    #                                  touches from 5 to 18 in 80 lockstep flights at 6 m/s).  Needs the
-    #                                  prior map's gates (replan(gates=)): without them, no ray approach
+    #                                  course's approach.  On every click (False), 0.3 took the rotated
+    #                                  gate 6's touches from 5 to 18 in 80 lockstep flights at 6 m/s;
+    #                                  off the map only, the moved gate 9 was missed 14 times instead
+    #                                  of 25 (all gates 53 / 80 against 42 without the ray approach,
+    #                                  p 0.02), with no change at 4.3 m/s, in lockstep nor through the
+    #                                  processes (30 / 32 clean either way; BENCHMARKS.md, "Flights").
+    #                                  Needs the prior map's gates (replan(gates=)): without them, no
+    #                                  ray approach
     ray_gate_angle: float = 0.0      # deg, 0 = off: with ray_off_map, also for a click whose ray passes
     #                                  a prior gate (within unmapped_miss) coming in within this angle of
     #                                  the course's direction where the course passes nearest the ray
     #                                  there: a line of sight through a gate as the course enters it
     #                                  (beside the pole in front of gate 3), not across it (the rotated
-    #                                  gate 6 from the side).  Neither beat the seeds' luck (80 lockstep
-    #                                  flights at 4.3 and at 6 m/s, BENCHMARKS.md, "Flights")
+    #                                  gate 6 from the side).  20 deg took the pole's collisions at 6 m/s
+    #                                  from 29 to 19 of 80 flights, but gates 3 and 6 were touched more
+    #                                  and no rate beat the seeds' luck (BENCHMARKS.md, "Flights")
     ray_samples: int = 4             # approach samples on the ray
     ray_from: float = 0.5            # share of the way t_s -> t_hg where they start
     tail_hold_s: float = 0.25        # s after the horizon's end the shift stays whole (the gate a

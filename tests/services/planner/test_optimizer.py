@@ -847,18 +847,20 @@ def test_the_ray_approach_crosses_a_gate_before_the_guidance_point_on_the_ray(em
         return p[np.argmin(np.abs(p[:, 0] - gate[0]))]
 
     prior = (gate + np.array([0.0, 2.0, 0.0]))[None, :]
-    plain = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(), guidance_origin=origin, gates=prior)
-    ray = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(ray_weight=0.3), guidance_origin=origin,
+    point_only = ReplanConfig(ray_weight=0.0)
+    plain = replan(traj, traj, empty_field, t_now, "htp", g, point_only, guidance_origin=origin, gates=prior)
+    ray = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(ray_off_map=False), guidance_origin=origin,
                  gates=prior)
-    no_origin = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(ray_weight=0.3), gates=prior)
-    off_map = ReplanConfig(ray_weight=0.3, ray_off_map=True)
+    no_origin = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(), gates=prior)
+    off_map = ReplanConfig()                       # the default: 0.3, for clicks aimed off the prior map
+    assert off_map.ray_weight == 0.3 and off_map.ray_off_map
     off = replan(traj, traj, empty_field, t_now, "htp", g, off_map, guidance_origin=origin, gates=prior)
     np.testing.assert_allclose(off.trajectory.ctrl, ray.trajectory.ctrl)
     for on_map in (gate[None, :], None):
         kept = replan(traj, traj, empty_field, t_now, "htp", g, off_map, guidance_origin=origin, gates=on_map)
-        np.testing.assert_allclose(kept.trajectory.ctrl, replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(),
+        np.testing.assert_allclose(kept.trajectory.ctrl, replan(traj, traj, empty_field, t_now, "htp", g, point_only,
                                                                 guidance_origin=origin, gates=on_map).trajectory.ctrl)
-    everywhere = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(ray_weight=0.3),
+    everywhere = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(ray_off_map=False),
                         guidance_origin=origin, gates=gate[None, :])
     assert abs(crossing(everywhere)[1] - gate[1]) < 0.15
     # a prior gate 0.5 m beside the clicked one: the ray (14 deg off the course's +x) passes it
@@ -874,7 +876,7 @@ def test_the_ray_approach_crosses_a_gate_before_the_guidance_point_on_the_ray(em
     assert miss_ray < min(0.15, 0.4 * miss_plain), (miss_ray, miss_plain)
     for res in (plain, ray):
         assert np.linalg.norm(res.trajectory(res.t_guidance) - g) < 0.3
-    neither = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(), gates=prior)
+    neither = replan(traj, traj, empty_field, t_now, "htp", g, point_only, gates=prior)
     np.testing.assert_allclose(no_origin.trajectory.ctrl, neither.trajectory.ctrl)
     assert ray.costs["hg"] > 0.0
 
