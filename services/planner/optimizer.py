@@ -1035,6 +1035,20 @@ def _aims_off_the_map(guidance: np.ndarray, origin: np.ndarray, gates: np.ndarra
     return not bool(np.any((foot > 0.0) & (off < miss)))
 
 
+def _ray_approach_origin(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray | None, origin: np.ndarray | None,
+                         gates: np.ndarray | None, config: ReplanConfig) -> np.ndarray | None:
+    """The click's ray origin (3,) m for the approach on its ray (``_build_problem``), or None
+    where that approach does not act: with ``config.ray_off_map``, only for a click aimed off
+    the prior map (``gates`` (N, 3) m) or, by ``config.ray_gate_angle``, through a prior gate as
+    the course ``traj`` enters it; never without the gates to tell."""
+    if origin is None or guidance is None or config.ray_weight <= 0 or not config.ray_off_map:
+        return origin
+    if gates is not None and (_aims_off_the_map(guidance, origin, gates, config.unmapped_miss)
+                              or _ray_enters_as_the_course(traj, plan, guidance, origin, gates, config)):
+        return origin
+    return None
+
+
 def _ray_enters_as_the_course(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, origin: np.ndarray,
                               gates: np.ndarray, config: ReplanConfig) -> bool:
     """Whether the click's ray (from ``origin`` (3,) m through ``guidance`` (3,) m) passes a gate
@@ -1736,12 +1750,8 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
         hold = config.tail_ray_hold_s if off_map else 0.0
         moved_t = _moved_gate_time(traj, plan, guidance, origin, gates, config) if off_map else None
         traj, ref_shift = _guided_tail(traj, plan, guidance, config, edf.bias, origin, hold, moved_t)
-    ray_origin = guidance_origin
-    if config.ray_weight > 0 and config.ray_off_map and guidance_origin is not None and not (
-            gates is not None and (_aims_off_the_map(guidance, guidance_origin, gates, config.unmapped_miss)
-                                   or _ray_enters_as_the_course(given, plan, guidance, guidance_origin, gates, config))):
-        ray_origin = None
-    problem = _build_problem(traj, reference, plan, mode, guidance, config, weights, ref_shift, given, ray_origin)
+    problem = _build_problem(traj, reference, plan, mode, guidance, config, weights, ref_shift, given,
+                             _ray_approach_origin(given, plan, guidance, guidance_origin, gates, config))
     hint = guidance if (mode is Mode.HTP and guidance is not None) else None
     best = None   # (clearance, trajectory, costs) of the clearest failed attempt
     threshold = config.epsilon + config.check_margin + edf.bias   # m, the hard check
