@@ -221,6 +221,10 @@ def run_offline(args, meta: dict) -> int:
         return offline_core(scenario, args.mode or meta.get("mode", "htp"), getattr(args, "planner_set", None) or ())
 
     rows = offline_comparisons(args.path, factory)
+    if not rows:
+        print(f"htp replay --offline: {args.path} holds no replan request with its reply (operator/request, "
+              "operator/reply): record a process flight (htp fly --record); a lockstep session has none",
+              file=sys.stderr)
     bad = [r for r in rows if r.compared and (not r.same_status or (r.max_deviation_m is not None
                                                                       and r.max_deviation_m > args.tolerance))]
     compared = sum(r.compared for r in rows)

@@ -169,3 +169,20 @@ def test_htp_fly_warns_when_a_replayed_session_had_another_camera(monkeypatch, t
     # a lens in the metadata that is no lens: a warning, the flight's own lens, no crash
     assert "is not a field of view" in fly.lens_note("wide", [])
     assert fly.lens_note("400", ["fpv_hfov_deg=120"]) is not None and fly.recorded_lens("400") is None
+
+
+def test_offline_replay_of_a_session_without_requests_says_so_and_fails(tmp_path, capsys):
+    """A lockstep session holds clicks but no replan requests and replies: --offline has
+    nothing to compare, and says why instead of reporting "0 agree, 0 differ"."""
+    import argparse
+
+    from deploy import replay
+    from deploy.lockstep import LockstepConfig, run_lockstep
+
+    session = tmp_path / "lockstep.mcap"
+    run_lockstep("short_course_changed", "htp", "synthetic", seed=2, session_path=session,
+                 config=LockstepConfig(opt_delay=0.004, max_time_s=2.0))
+    p = argparse.ArgumentParser()
+    replay.add_arguments(p)
+    assert replay.run(p.parse_args([str(session), "--offline", "--report", str(tmp_path / "r.json")])) == 2
+    assert "holds no replan request with its reply" in capsys.readouterr().err
