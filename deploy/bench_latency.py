@@ -42,6 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="first seed; run i uses seed + i")
     parser.add_argument("--quick", action="store_true", help="short_course_changed at its own mission time")
     parser.add_argument("--out", type=Path, default=Path("out/bench-latency"), help="reports and logs here")
+    parser.add_argument("--sessions", action="store_true",
+                        help="also record every flight's session beside its report (OUT/runN.mcap, FPV and "
+                             "depth left out: for htp explain OUT/*.mcap); the recorder is one more subscriber")
     add_variant_arguments(parser)
     parser.add_argument("--transport", action="store_true",
                         help="only the bus: get round trips through a router to a worker-thread queryable")
@@ -179,7 +182,9 @@ def _fly_one(args, i: int, scenario: str, total: float | None) -> dict | None:
 
     fa = argparse.Namespace(scenario=scenario, mode=args.mode, pilot=args.pilot, total_time=total,
                             seed=args.seed + i, lockstep=False, report=args.out / f"run{i}.json", rtf=1.0,
-                            timeout=None, logs=args.out / f"run{i}-logs", record=None, record_exclude=None,
+                            timeout=None, logs=args.out / f"run{i}-logs",
+                            record=args.out / f"run{i}.mcap" if getattr(args, "sessions", False) else None,
+                            record_exclude=None,
                             connect=None, console_port=0, sim_set=list(args.sim_set),
                             planner_set=list(args.planner_set), operator_set=list(args.operator_set),
                             pilot_set=list(args.pilot_set))

@@ -26,10 +26,11 @@ def test_a_bad_variant_is_refused_before_anything_flies(tmp_path, monkeypatch, c
 
 
 def test_the_variant_reaches_every_flight_and_the_parts_are_tabled(tmp_path, monkeypatch, capsys):
-    seen = []
+    seen, recorded = [], []
 
     def fake_fly(a):
         seen.append((a.seed, tuple(a.planner_set), tuple(a.sim_set)))
+        recorded.append(a.record)
         return {"seed": a.seed, "gates_passed": 10, "gates_total": 10, "collisions": 0, "finished": True,
                 "replans": 5, "wall_time_s": 1.0,
                 "latency_samples_ms": {"click_to_reply": [5.0, 7.0], "planner_queue": [0.5], "reply_transport": [1.0]}}
@@ -48,3 +49,8 @@ def test_the_variant_reaches_every_flight_and_the_parts_are_tabled(tmp_path, mon
     assert rows["click_to_reply"][1:3] == ["4", "6.0"]      # n, median over both flights
     assert rows["planner_queue"][1] == "2" and rows["reply_transport"][1] == "2"
     assert rows["operator_send"][1] == "0"                   # a part no flight measured: a dash row
+    assert recorded == [None, None]                          # no session recorded unless asked
+    # --sessions: each flight records its session beside its report (FPV and depth left out)
+    recorded.clear()
+    assert bench_latency.run(_args(tmp_path, "--sessions")) == 0
+    assert recorded == [tmp_path / "run0.mcap", tmp_path / "run1.mcap"]
