@@ -30,8 +30,14 @@ reads back what the system knew and did before it, all from the recording:
   room and did not clear it) or less (*seen late*: too late to stop, a swerve was all that was
   left) -- and what the replans after that did, and where the guidance followed led.
 
+Each **missed gate** (crossed its plane outside the opening) is explained too
+(``explain_misses``): where every trajectory of the window before it, and the one flown, crossed
+the gate's plane, where each guidance point's line from the vehicle met that plane, and the
+replans (a brake and resume before it show) -- verdict *planned outside* (the plan crossed outside
+the opening), *tracking* (it crossed inside, the vehicle did not) or *planned past*.
+
 With several sessions (``htp explain a.mcap b.mcap ...``, e.g. a bench's ``--sessions``) each is
-explained and a table counts the verdicts per surface hit.
+explained and tables count the verdicts per surface hit and per gate missed.
 
 Times: sim seconds.  A message's sim time of arrival is its recorder receive time mapped
 through the recorded states (receive wall clock -> state ``t``), so it is the recorder's
@@ -141,47 +147,20 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
     is needed (no states, or no scenario to be found).
     """
     from common.edf import TiledEdf
-    from common.scenario import Scenario, load_scenario
     from services.sim.vehicle import VehicleParams
     from services.sim.world import World
 
     if not (np.isfinite(window_s) and window_s > 0):
         raise ValueError(f"window must be > 0 s, got {window_s!r}")
-    if scenario is None:
-        scenario = read_metadata(path).get("scenario")
-        if not scenario:
-            raise ValueError(f"{path}: no scenario in the recording's metadata; pass one")
-    if not isinstance(scenario, Scenario):
-        scenario = load_scenario(scenario)
+    scenario = _scenario(path, scenario)
     vehicle = VehicleParams.from_overrides(scenario.vehicle)
     radius = float(vehicle.radius)
 
     # pass 1: states and events (small); pass 2 streams the rest in receive order (tiles
     # are 64 KiB each: a flight's are not held in memory)
-    states, events, skipped = [], [], 0
-    for m in read_session(path, ("sim/state", "sim/event")):
-        msg = _decoded(m)
-        if msg is None:
-            skipped += 1
-        elif isinstance(msg, msgs.State):
-            states.append((m.log_time_ns, msg))
-        else:
-            events.append(msg)
-    if not states:
-        raise ValueError(f"{path}: no sim/state messages recorded")
-    st_w = np.array([w for w, _ in states], dtype=np.float64)
-    st_t = np.array([s.t for _, s in states])
-    st_p = np.array([s.p for _, s in states])
-    st_a = np.array([s.a for _, s in states])
-    st_v = np.array([s.v for _, s in states])
-    order = np.argsort(st_t, kind="stable")
-    st_w, st_t, st_p, st_a, st_v = st_w[order], st_t[order], st_p[order], st_a[order], st_v[order]
-
-    def sim_time(wall_ns: int) -> float:
-        return float(np.interp(wall_ns, st_w, st_t))
-
-    def position(t: float) -> np.ndarray:
-        return np.array([np.interp(t, st_t, st_p[:, i]) for i in range(3)])
+    track, events, skipped = _states_and_events(path)
+    _, st_t, st_p, st_a, st_v = track
+    sim_time, position = _clocks(track)
 
     out = [CollisionExplanation(t=float(e.t), detail=e.detail, position=position(float(e.t)).tolist(), radius=radius)
            for e in sorted(events, key=lambda e: e.t) if e.kind is msgs.EventKind.COLLISION]
@@ -210,12 +189,7 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
                     c.seen_depth_t, c.seen_received_t = float(msg.t), sim_time(m.log_time_ns)
         elif isinstance(msg, msgs.TrajectoryMsg):
             t_rx = sim_time(m.log_time_ns)
-            # in force from its receipt, or from its switch time (a start that keeps only pos .. acc);
-            # like the vehicle (SimCore.set_trajectory), it drops the ones still pending from then on
-            t_force = t_rx if msg.t_apply is None else max(t_rx, float(msg.t_apply))
-            while flown and flown[-1][0] >= t_force:
-                flown.pop()
-            flown.append((t_force, msg))
+            _put_in_force(flown, t_rx, msg)
             for c in out:
                 if c.t - window_s <= t_rx <= c.t:
                     c.trajectories.append(_look(msg, t_rx, c, world, edf))
@@ -247,6 +221,192 @@ def explain_session(path: str | Path, scenario=None, window_s: float = 1.5) -> l
                 c.tracking_error = float(np.linalg.norm(traj(c.t) - np.asarray(c.position)))
         c.verdict = _verdict(c)
     return out
+
+
+def _scenario(path, scenario):
+    """``scenario`` (a Scenario, a name or a path), or the one in the recording's metadata."""
+    from common.scenario import Scenario, load_scenario
+
+    if scenario is None:
+        scenario = read_metadata(path).get("scenario")
+        if not scenario:
+            raise ValueError(f"{path}: no scenario in the recording's metadata; pass one")
+    return scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+
+
+def _put_in_force(flown: list, t_rx: float, msg: msgs.TrajectoryMsg) -> None:
+    """Add trajectory ``msg`` received at sim ``t_rx`` s to ``flown`` ((sim s in force, message),
+    in time order): in force from its receipt, or from its switch time (a start that keeps only
+    pos .. acc); like the vehicle (SimCore.set_trajectory), it drops the ones still pending then."""
+    t_force = t_rx if msg.t_apply is None else max(t_rx, float(msg.t_apply))
+    while flown and flown[-1][0] >= t_force:
+        flown.pop()
+    flown.append((t_force, msg))
+
+
+def _states_and_events(path) -> tuple[tuple[np.ndarray, ...], list, int]:
+    """A session's states as arrays in sim-time order -- (receive wall ns, t s, p m, a m/s^2,
+    v m/s) -- its referee events, and how many of those messages did not decode.  Raises
+    ValueError without states."""
+    states, events, skipped = [], [], 0
+    for m in read_session(path, ("sim/state", "sim/event")):
+        msg = _decoded(m)
+        if msg is None:
+            skipped += 1
+        elif isinstance(msg, msgs.State):
+            states.append((m.log_time_ns, msg))
+        else:
+            events.append(msg)
+    if not states:
+        raise ValueError(f"{path}: no sim/state messages recorded")
+    track = (np.array([w for w, _ in states], dtype=np.float64), np.array([s.t for _, s in states]),
+             np.array([s.p for _, s in states]), np.array([s.a for _, s in states]),
+             np.array([s.v for _, s in states]))
+    order = np.argsort(track[1], kind="stable")
+    return tuple(x[order] for x in track), events, skipped
+
+
+def _clocks(track):
+    """(sim_time(receive wall ns) -> sim s, position(sim s) -> (3,) m) from the states."""
+    st_w, st_t, st_p = track[:3]
+
+    def sim_time(wall_ns: int) -> float:
+        return float(np.interp(wall_ns, st_w, st_t))
+
+    def position(t: float) -> np.ndarray:
+        return np.array([np.interp(t, st_t, st_p[:, i]) for i in range(3)])
+    return sim_time, position
+
+
+@dataclass
+class Crossing:
+    """Where a path crosses a gate's plane (gate frame: lateral, up from its centre, m)."""
+
+    t: float
+    lateral: float
+    up: float
+    inside: bool               # inside the opening
+
+
+@dataclass
+class MissLook:
+    """One trajectory received before a missed gate, and where it crossed the gate's plane."""
+
+    seq: int
+    reason: str
+    t_received: float
+    crossing: Crossing | None  # None: its path does not cross the plane around the miss
+
+
+@dataclass
+class MissExplanation:
+    """What was planned and asked before a gate was missed (``htp explain``)."""
+
+    t: float
+    gate: int                                 # index into the scenario's gates
+    detail: str
+    tracked_seq: int | None = None            # the trajectory flown when the vehicle crossed the plane
+    planned: Crossing | None = None           # where that trajectory crossed it
+    trajectories: list[MissLook] = field(default_factory=list)
+    replans: list[ReplanLook] = field(default_factory=list)
+    guidance: list[tuple[float, list[float], Crossing | None]] = field(default_factory=list)
+    #                                           (t, point, where the line from the vehicle through it
+    #                                           crosses the plane)
+    verdict: str = ""
+
+
+def _plane_crossing(points: np.ndarray, times: np.ndarray, gate) -> Crossing | None:
+    """The first crossing of ``gate``'s plane in its flight direction by the polyline ``points``
+    (N, 3) m at ``times`` (N,) s, or None."""
+    g = gate.to_gate_frame(points)
+    k = np.flatnonzero((g[:-1, 0] < 0) & (g[1:, 0] >= 0))
+    if k.size == 0:
+        return None
+    i = int(k[0])
+    w = -g[i, 0] / (g[i + 1, 0] - g[i, 0])
+    x = points[i] + w * (points[i + 1] - points[i])
+    lat, up = (float(v) for v in gate.to_gate_frame(x)[1:])
+    return Crossing(float(times[i] + w * (times[i + 1] - times[i])), lat, up, bool(gate.in_opening(x)))
+
+
+def _trajectory_crossing(traj, gate, lo: float, hi: float) -> Crossing | None:
+    lo, hi = max(lo, traj.t0), min(hi, traj.t_end)
+    if hi <= lo:
+        return None
+    t = np.linspace(lo, hi, 401)
+    return _plane_crossing(traj(t), t, gate)
+
+
+def explain_misses(path: str | Path, scenario=None, window_s: float = 1.5) -> list[MissExplanation]:
+    """The explanations of every gate missed in the session at ``path`` (crossed its plane
+    outside the opening; not "skipped"), in time order: the trajectories received in the
+    ``window_s`` before and where each crossed the gate's plane, the one flown, the replans, and
+    where each guidance point aimed (the line from the vehicle through it, at the plane).  The
+    verdict: *planned outside* (the trajectory flown crossed outside the opening), *tracking*
+    (it crossed inside, the vehicle did not) or *planned past* (it did not cross the plane)."""
+    if not (np.isfinite(window_s) and window_s > 0):
+        raise ValueError(f"window must be > 0 s, got {window_s!r}")
+    scenario = _scenario(path, scenario)
+    track, events, skipped = _states_and_events(path)
+    sim_time, position = _clocks(track)
+    out = [MissExplanation(float(e.t), int(e.gate), e.detail) for e in sorted(events, key=lambda e: e.t)
+           if e.kind is msgs.EventKind.GATE_MISSED and e.gate is not None and "missed" in e.detail
+           and 0 <= int(e.gate) < len(scenario.gates)]
+    if not out:
+        return []
+    flown: list[tuple[float, msgs.TrajectoryMsg]] = []
+    for m in read_session(path, ("planner/trajectory", "planner/log", "operator/guidance")):
+        msg = _decoded(m)
+        if msg is None:
+            skipped += 1
+            continue
+        for c in out:
+            gate = scenario.gates[c.gate]
+            if isinstance(msg, msgs.TrajectoryMsg):
+                t_rx = sim_time(m.log_time_ns)
+                if c.t - window_s <= t_rx <= c.t:
+                    c.trajectories.append(MissLook(int(msg.seq), msg.reason.value, t_rx,
+                                                   _trajectory_crossing(msg.trajectory, gate, t_rx, c.t + 1.0)))
+            elif c.t - window_s <= msg.t <= c.t:
+                if isinstance(msg, msgs.PlannerLog):
+                    c.replans.append(ReplanLook(float(msg.t), str(msg.reason), str(msg.status), float(msg.opt_ms),
+                                                msg.message))
+                elif isinstance(msg, msgs.Guidance):
+                    start, point = position(float(msg.t)), np.asarray(msg.p, dtype=float)
+                    far = start + 50.0 * (point - start) / max(float(np.linalg.norm(point - start)), 1e-9)
+                    c.guidance.append((float(msg.t), point.tolist(),
+                                       _plane_crossing(np.stack([start, far]), np.array([msg.t, msg.t]), gate)))
+        if isinstance(msg, msgs.TrajectoryMsg):
+            _put_in_force(flown, sim_time(m.log_time_ns), msg)
+    if skipped:
+        log.warning("%s: %d recorded messages could not be decoded and were skipped", path, skipped)
+    for c in out:
+        before = [tm for t, tm in flown if t <= c.t]
+        if before:
+            c.tracked_seq = int(before[-1].seq)
+            c.planned = _trajectory_crossing(before[-1].trajectory, scenario.gates[c.gate], c.t - window_s, c.t + 1.0)
+        c.verdict = _miss_verdict(c)
+    return out
+
+
+def _miss_verdict(c: MissExplanation) -> str:
+    if c.planned is None:
+        kind = (f"planned past: the trajectory flown (seq {c.tracked_seq}) does not cross the gate's plane "
+                "around the miss" if c.tracked_seq is not None else "no trajectory recorded")
+    else:
+        where = f"({c.planned.lateral:+.2f}, {c.planned.up:+.2f}) m from its centre"
+        kind = (f"tracking: the trajectory flown (seq {c.tracked_seq}) crossed the plane inside the opening, at "
+                f"{where}; the vehicle did not" if c.planned.inside else
+                f"planned outside: the trajectory flown (seq {c.tracked_seq}) crossed the plane at {where}, outside "
+                "the opening")
+    stops = [r for r in c.replans if r.reason in ("brake", "resume")]
+    if stops:
+        kind += "; " + ", ".join(f"{r.reason} at t={r.t:.2f} s ({r.status})" for r in stops) + " before it"
+    if c.guidance:
+        t, _, aim = c.guidance[-1]
+        kind += (f"; the last guidance (t={t:.2f} s) aimed " + ("past the plane" if aim is None else
+                 f"{'inside' if aim.inside else 'outside'} the opening, at ({aim.lateral:+.2f}, {aim.up:+.2f}) m"))
+    return kind
 
 
 def _accel_lag(c: CollisionExplanation, flown: list, st_t: np.ndarray, st_a: np.ndarray) -> None:
@@ -409,6 +569,34 @@ def verdict_kind(c: CollisionExplanation) -> str:
     return c.verdict.split(":", 1)[0]
 
 
+def report_misses(misses: list[MissExplanation]) -> str:
+    """The missed gates as text, one block each ("" when none)."""
+    lines = []
+    for i, c in enumerate(misses, 1):
+        lines.append(f"missed gate {i} at t={c.t:.2f} s: {c.detail}")
+        lines.append(f"  verdict: {c.verdict}")
+        if c.trajectories:
+            lines.append("  trajectories received   seq  reason     at t s   crosses the plane at (lateral, up) m")
+            for tl in c.trajectories:
+                x = tl.crossing
+                where = "-" if x is None else f"({x.lateral:+.2f}, {x.up:+.2f}) {'inside' if x.inside else 'outside'}"
+                lines.append(f"  {'':22s}{tl.seq:5d}  {tl.reason:9s} {tl.t_received:7.2f}   {where}")
+        if c.guidance:
+            lines.append("  guidance given          t s   aims at the plane (lateral, up) m")
+            for t, _, x in c.guidance:
+                where = "past it" if x is None else f"({x.lateral:+.2f}, {x.up:+.2f}) {'inside' if x.inside else 'outside'}"
+                lines.append(f"  {'':20s}{t:7.2f}   {where}")
+        if c.replans:
+            lines.append("  replans                 t s  reason     status        opt ms")
+            lines += [f"  {'':20s}{r.t:7.2f}  {r.reason:9s}  {r.status:12s} {r.opt_ms:7.1f}" for r in c.replans]
+    return "\n".join(lines)
+
+
+def miss_kind(c: MissExplanation) -> str:
+    """The missed gate's verdict kind: "planned outside", "tracking" or "planned past"."""
+    return c.verdict.split(":", 1)[0]
+
+
 def summary(explained: dict) -> str:
     """Over several sessions ({path: explanations}): how many collisions had each verdict,
     in all and per surface hit ("hit gate6")."""
@@ -445,14 +633,34 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--window", type=float, default=1.5, help="s before each collision to list (default 1.5)")
     p.add_argument("--json", dest="json_path", default=None,
                    help="also write the explanations as JSON here (one session: a list of collisions; "
-                        "several: a list of {session, collisions})")
+                        "several: a list of {session, collisions, misses})")
+
+
+def summary_misses(missed: dict) -> str:
+    """Over several sessions ({path: miss explanations}): the missed gates per gate and verdict
+    ("" when none)."""
+    kinds = ("planned outside", "tracking", "planned past")
+    by_gate: dict[str, Counter] = {}
+    for misses in missed.values():
+        for c in misses:
+            by_gate.setdefault(c.detail.split(" ")[0], Counter())[miss_kind(c)] += 1
+    if not by_gate:
+        return ""
+    total = sum(by_gate.values(), Counter())
+    lines = [f"{sum(total.values())} gate(s) missed in {sum(1 for m in missed.values() if m)} of {len(missed)} "
+             "session(s)", f"{'gate':<22}" + "".join(f"{k:>17}" for k in kinds)]
+    for gate, counts in sorted(by_gate.items(), key=lambda item: -sum(item[1].values())):
+        lines.append(f"{gate:<22}" + "".join(f"{counts[k]:>17}" for k in kinds))
+    lines.append(f"{'all':<22}" + "".join(f"{total[k]:>17}" for k in kinds))
+    return "\n".join(lines)
 
 
 def run(args) -> int:
-    explained, failed = {}, 0
+    explained, missed, failed = {}, {}, 0
     for path in args.sessions:
         try:
             explained[path] = explain_session(path, args.scenario, args.window)
+            missed[path] = explain_misses(path, args.scenario, args.window)
         except (OSError, ValueError) as exc:
             print(f"htp explain: {exc}", file=sys.stderr)
             failed += 1
@@ -461,15 +669,18 @@ def run(args) -> int:
             failed += 1
     several = len(args.sessions) > 1
     for path, explanations in explained.items():
-        print(f"== {path}\n{report(explanations)}\n" if several else report(explanations))
+        text = report(explanations) + ("\n" + report_misses(missed[path]) if missed[path] else "")
+        print(f"== {path}\n{text}\n" if several else text)
     if several and explained:
         print(summary(explained))
+        if summary_misses(missed):
+            print("\n" + summary_misses(missed))
     if args.json_path and explained:
         def rows(explanations):
             return [dict(asdict(c), seen_before_s=c.seen_before_s) for c in explanations]
 
-        data = ([{"session": path, "collisions": rows(e)} for path, e in explained.items()] if several
-                else rows(next(iter(explained.values()))))
+        data = ([{"session": path, "collisions": rows(e), "misses": [asdict(c) for c in missed[path]]}
+                 for path, e in explained.items()] if several else rows(next(iter(explained.values()))))
         Path(args.json_path).write_text(json.dumps(_finite(data), indent=1, allow_nan=False))
     return 2 if failed else 0
 

@@ -308,3 +308,70 @@ def test_undecodable_messages_are_skipped_with_a_warning(tmp_path, caplog):
         [c] = explain.explain_session(bad)
     assert c.verdict == good.verdict and c.seen_depth_t == good.seen_depth_t
     assert "3 recorded messages could not be decoded" in caplog.text
+
+
+def _miss_session(path, plan_offset: float, click_offset: float, brake: bool = False) -> float:
+    """A flight at 4 m/s along gate 2's normal of short_course_changed (index 1), planned to cross
+    its plane ``plan_offset`` m beside the centre, a click 0.5 s before whose ray meets the plane
+    ``click_offset`` m beside it, [a brake and resume], and the referee's miss; returns its time."""
+    from common.scenario import load_scenario
+
+    gate = load_scenario("short_course_changed").gates[1]
+    n, lat = np.asarray(gate.normal), np.asarray(gate.lateral)
+    i = np.arange(20) - 2.5
+    ctrl = gate.center + plan_offset * lat + np.outer(i - 8.0, n)           # 1 m per 0.25 s knot
+    traj = UniformBSpline(0.0, 0.25, ctrl)
+    ts = np.arange(0.0, 3.0, 0.01)
+    t_cross = float(ts[np.argmin(np.abs(gate.to_gate_frame(traj(ts))[:, 0]))])
+    start = traj(t_cross - 0.5)
+    point = start + 0.5 * ((gate.center + click_offset * lat) - start)     # half way to the plane, on the ray
+
+    def put(w, msg, t_rx):
+        w.write(f"htp/ex/{msg.KEY}", m.encode(msg), WALL0 + int(round(t_rx * 1e9)))
+
+    with SessionWriter(path, {"scenario": "short_course_changed"}) as w:
+        put(w, m.TrajectoryMsg(t=0.0, seq=0, trajectory=traj, reason=m.TrajectoryReason.INITIAL), 0.0)
+        items = [(t, m.State(t=t, p=traj(t), v=traj(t, 1), a=np.zeros(3), q=np.array([1.0, 0, 0, 0]), w=np.zeros(3),
+                             seq=k)) for k, t in enumerate(ts)]
+        items.append((t_cross - 0.5, m.Guidance(t=t_cross - 0.5, seq=0, p=point, click_seq=0)))
+        if brake:
+            items += [(t_cross - 0.9, m.PlannerLog(t=t_cross - 0.9, seq=0, reason="brake", status="infeasible")),
+                      (t_cross - 0.4, m.PlannerLog(t=t_cross - 0.4, seq=1, reason="resume", status="ok"))]
+        items.append((t_cross, m.Event(t=t_cross, kind=m.EventKind.GATE_MISSED, gate=1,
+                                       detail=f"gate2 missed: crossed its plane outside the opening at "
+                                              f"({plan_offset:+.2f}, +0.00) m from its centre")))
+        for t_rx, msg in sorted(items, key=lambda x: x[0]):
+            put(w, msg, t_rx)
+    return t_cross
+
+
+def test_a_missed_gate_is_explained_by_where_the_plan_and_the_click_crossed_its_plane(tmp_path, capsys):
+    """Planned 1.5 m beside the centre (the opening's half-width is 0.8 m), after a brake and a
+    click aimed 1.4 m beside: *planned outside*; planned through the centre: *tracking*."""
+    outside = tmp_path / "outside.mcap"
+    t_miss = _miss_session(outside, plan_offset=1.5, click_offset=1.4, brake=True)
+    [c] = explain.explain_misses(outside)
+    assert c.t == pytest.approx(t_miss) and c.gate == 1 and c.tracked_seq == 0
+    assert c.planned.lateral == pytest.approx(1.5, abs=0.01) and not c.planned.inside
+    [(t_click, _, aim)] = c.guidance
+    assert t_click == pytest.approx(t_miss - 0.5) and aim.lateral == pytest.approx(1.4, abs=0.01) and not aim.inside
+    assert explain.miss_kind(c) == "planned outside"
+    assert "brake at t=" in c.verdict and "resume at t=" in c.verdict and "aimed outside the opening" in c.verdict
+
+    inside = tmp_path / "inside.mcap"
+    _miss_session(inside, plan_offset=0.0, click_offset=0.2)
+    [c] = explain.explain_misses(inside)
+    assert c.planned.inside and explain.miss_kind(c) == "tracking" and c.guidance[0][2].inside
+    assert explain.explain_session(inside) == []              # a miss is not a collision
+
+    p = argparse.ArgumentParser()
+    explain.add_arguments(p)
+    out = tmp_path / "all.json"
+    assert explain.run(p.parse_args([str(outside), str(inside), "--json", str(out)])) == 0
+    text = capsys.readouterr().out
+    assert "missed gate 1 at t=" in text and "2 gate(s) missed in 2 of 2 session(s)" in text
+    assert [line.split()[1:] for line in text.splitlines() if line.startswith("gate2 ")] == [["1", "1", "0"]]
+    saved = json.loads(out.read_text())
+    assert [len(r["misses"]) for r in saved] == [1, 1]
+    with pytest.raises(ValueError, match="window"):
+        explain.explain_misses(outside, window_s=0.0)
