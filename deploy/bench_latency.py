@@ -183,7 +183,7 @@ def _fly_one(args, i: int, scenario: str, total: float | None) -> dict | None:
     fa = argparse.Namespace(scenario=scenario, mode=args.mode, pilot=args.pilot, total_time=total,
                             seed=args.seed + i, lockstep=False, report=args.out / f"run{i}.json", rtf=1.0,
                             timeout=None, logs=args.out / f"run{i}-logs",
-                            record=args.out / f"run{i}.mcap" if getattr(args, "sessions", False) else None,
+                            record=args.out / f"run{i}.mcap" if args.sessions else None,
                             record_exclude=None,
                             connect=None, console_port=0, sim_set=list(args.sim_set),
                             planner_set=list(args.planner_set), operator_set=list(args.operator_set),

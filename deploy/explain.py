@@ -360,10 +360,10 @@ def explain_misses(path: str | Path, scenario=None, window_s: float = 1.5) -> li
         if msg is None:
             skipped += 1
             continue
+        t_rx = sim_time(m.log_time_ns) if isinstance(msg, msgs.TrajectoryMsg) else None
         for c in out:
             gate = scenario.gates[c.gate]
-            if isinstance(msg, msgs.TrajectoryMsg):
-                t_rx = sim_time(m.log_time_ns)
+            if t_rx is not None:
                 if c.t - window_s <= t_rx <= c.t:
                     c.trajectories.append(MissLook(int(msg.seq), msg.reason.value, t_rx,
                                                    _trajectory_crossing(msg.trajectory, gate, t_rx, c.t + 1.0)))
@@ -376,8 +376,8 @@ def explain_misses(path: str | Path, scenario=None, window_s: float = 1.5) -> li
                     far = start + 50.0 * (point - start) / max(float(np.linalg.norm(point - start)), 1e-9)
                     c.guidance.append((float(msg.t), point.tolist(),
                                        _plane_crossing(np.stack([start, far]), np.array([msg.t, msg.t]), gate)))
-        if isinstance(msg, msgs.TrajectoryMsg):
-            _put_in_force(flown, sim_time(m.log_time_ns), msg)
+        if t_rx is not None:
+            _put_in_force(flown, t_rx, msg)
     if skipped:
         log.warning("%s: %d recorded messages could not be decoded and were skipped", path, skipped)
     for c in out:
@@ -556,12 +556,19 @@ def report(explanations: list[CollisionExplanation]) -> str:
             for name, g in rows:
                 pt = "(" + ", ".join(f"{x:.1f}" for x in g.point) + ")"
                 lines.append(f"  {name:>18s}  {g.t:7.2f}   {pt:22s}{g.clearance_point:17.2f}   {g.clearance_line:15.2f}")
-        if c.replans:
-            lines.append("  replans                 t s  reason     status        opt ms")
-            for r in c.replans:
-                said = f"  {r.message[:160]}" if r.message and r.status != "ok" else ""
-                lines.append(f"  {'':20s}{r.t:7.2f}  {r.reason:9s}  {r.status:12s} {r.opt_ms:7.1f}{said}")
+        lines += _replan_lines(c.replans)
     return "\n".join(lines)
+
+
+def _replan_lines(replans: list[ReplanLook]) -> list[str]:
+    """The replans of a window as table lines, with the planner's account of the failed ones."""
+    if not replans:
+        return []
+    lines = ["  replans                 t s  reason     status        opt ms"]
+    for r in replans:
+        said = f"  {r.message[:160]}" if r.message and r.status != "ok" else ""
+        lines.append(f"  {'':20s}{r.t:7.2f}  {r.reason:9s}  {r.status:12s} {r.opt_ms:7.1f}{said}")
+    return lines
 
 
 def verdict_kind(c: CollisionExplanation) -> str:
@@ -586,9 +593,7 @@ def report_misses(misses: list[MissExplanation]) -> str:
             for t, _, x in c.guidance:
                 where = "past it" if x is None else f"({x.lateral:+.2f}, {x.up:+.2f}) {'inside' if x.inside else 'outside'}"
                 lines.append(f"  {'':20s}{t:7.2f}   {where}")
-        if c.replans:
-            lines.append("  replans                 t s  reason     status        opt ms")
-            lines += [f"  {'':20s}{r.t:7.2f}  {r.reason:9s}  {r.status:12s} {r.opt_ms:7.1f}" for r in c.replans]
+        lines += _replan_lines(c.replans)
     return "\n".join(lines)
 
 
