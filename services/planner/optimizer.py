@@ -287,6 +287,24 @@ class ReplanConfig:
     #                                  gate cut by the image's edge misses its centre by 1-1.6 m, and read
     #                                  as moved it led the course into gate 9's frame (BENCHMARKS.md, "Flights")
     moved_gate_shift: float = 2.5    # m, the largest shift such a click makes
+    pass_gate_s: float = 0.0         # s, 0 = off: a click made as the course is about to pass a prior
+    #                                  gate -- passing within pass_gate_reach of its centre within this
+    #                                  time of t_now -- whose ray passes that centre more than
+    #                                  pass_gate_miss off looks past the gate, at the next one: a person
+    #                                  looks on when a gate is near, and the click lands after the
+    #                                  reaction delay, 0.1-0.3 s before the gate.  The replan then starts
+    #                                  pass_gate_after_s after the course's nearest approach to the gate
+    #                                  (_past_the_gate), so the passage stays as planned -- turned
+    #                                  towards the next gate at once, the course cleared the rotated
+    #                                  gate 6's frame but asked a tilt the vehicle could not follow
+    #                                  (touched, 4.3 m/s).  Not when the held part comes within the
+    #                                  check's threshold of a surface.  Measured on the synthetic pilot's
+    #                                  clicks (soccer_field_changed, seeds 0-39, 4.3 and 6 m/s): 0.35 s
+    #                                  and 0.6 m catch 136 / 181 and 168 / 193 clicks on the next gate,
+    #                                  every one at gate 6, and 0 / 427 and 9 / 516 on the gate passed
+    pass_gate_reach: float = 1.2     # m
+    pass_gate_miss: float = 0.6      # m
+    pass_gate_after_s: float = 0.1   # s
     moved_gate_depth: float = 4.0    # m: ... for a gate this far along the ray or more: from nearer, a
     #                                  click on the next gate passes the one being passed 1.2-2 m off
     tail_max_shift: float = 1.0      # m, largest shift per replan: a larger one (1.5 m) followed
@@ -372,10 +390,11 @@ class ReplanConfig:
             raise ValueError(f"ReplanConfig: ray_weight >= 0, ray_samples >= 1 and 0 <= ray_from < 1 required, got "
                              f"{self.ray_weight!r}, {self.ray_samples!r}, {self.ray_from!r}")
         for name in ("on_gate", "on_gate_keep", "on_gate_room", "moved_gate", "moved_gate_shift",
-                     "moved_gate_depth"):
+                     "moved_gate_depth", "pass_gate_s", "pass_gate_reach", "pass_gate_miss", "pass_gate_after_s"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"ReplanConfig.{name} must be a number >= 0 m, got {value!r}")
+                raise ValueError(f"ReplanConfig.{name} must be a number >= 0 {'s' if name.endswith('_s') else 'm'}, "
+                                 f"got {value!r}")
         for name in ("on_gate_angle", "ray_gate_angle"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and 0 <= value <= 90):
@@ -444,6 +463,8 @@ class ReplanResult:
     t_apply: float | None = None   # s: the vehicle must switch to ``trajectory`` exactly then (t_start),
     #                                not before -- its curve before t_start differs from the input's
     #                                (ReplanConfig.start_continuity < 4); None: any time before t_start
+    passed_gate: int | None = None   # the prior gate (index) the replan let the course pass before it
+    #                                  started: a click aimed past it (ReplanConfig.pass_gate_s)
 
     @property
     def ok(self) -> bool:
@@ -1072,6 +1093,45 @@ def _ray_enters_as_the_course(traj: UniformBSpline, plan: _Plan, guidance: np.nd
     speed = float(np.linalg.norm(velocity[k]))
     ray_dir = (guidance - origin) / float(np.linalg.norm(guidance - origin))
     return speed > 1e-3 and float(ray_dir @ velocity[k]) / speed > math.cos(math.radians(config.ray_gate_angle))
+
+
+def _past_the_gate(traj: UniformBSpline, field, t_now: float, guidance: np.ndarray | None,
+                   origin: np.ndarray | None, gates: np.ndarray | None, config: ReplanConfig,
+                   threshold: float) -> tuple[float, int | None]:
+    """Where a replan for a click aimed past the gate being passed starts: (t s, gate index),
+    else (``t_now``, None).
+
+    ``origin`` (3,) m: the camera the ray through ``guidance`` (3,) m was cast from; ``gates``
+    (N, 3) m: the prior map's gate centres.  The gate is the first one the course ``traj`` comes
+    nearest, within ``config.pass_gate_reach`` m of its centre, between ``t_now`` and
+    ``t_now + pass_gate_s``; the click looks past it when its ray passes that centre more than
+    ``pass_gate_miss`` m off.  The start is then ``pass_gate_after_s`` after that nearest
+    approach, provided the course up to it stays ``threshold`` m or more from every surface in
+    ``field`` and leaves room for a replan before the trajectory's end."""
+    if config.pass_gate_s <= 0 or guidance is None or origin is None or gates is None or not len(gates):
+        return t_now, None
+    t_last = min(t_now + config.pass_gate_s + config.pass_gate_after_s + traj.dt, traj.t_end)
+    misses = _ray_gate_misses(guidance, origin, gates)
+    if misses is None or t_last <= t_now:
+        return t_now, None
+    times, (course,) = _knot_grid_samples(traj, t_now, t_last, 16, (0,))
+    gap = np.linalg.norm(course[:, None, :] - gates[None, :, :], axis=2)          # (T, N) m
+    k = np.argmin(gap, axis=0)                                                      # (N,)
+    t_near = times[k]
+    passing = ((gap[k, np.arange(len(gates))] < config.pass_gate_reach) & (t_near > t_now)
+               & (t_near <= t_now + config.pass_gate_s) & (k < len(times) - 1))
+    if not passing.any():
+        return t_now, None
+    i = int(np.flatnonzero(passing)[np.argmin(t_near[passing])])
+    if misses[2][i] <= config.pass_gate_miss:
+        return t_now, None               # aimed through the gate being passed
+    t_start = float(t_near[i]) + config.pass_gate_after_s
+    held = course[(times >= t_now) & (times <= t_start)]
+    s = _first_knot_at_or_after(traj, t_start)
+    room = s + min(config.start_continuity, traj.degree - 1) + config.min_free <= traj.n_ctrl - 1
+    if not room or (held.size and float(np.min(field(held)[0])) < threshold):
+        return t_now, None
+    return t_start, i
 
 
 def _on_gate_guidance(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray, origin: np.ndarray,
@@ -1733,6 +1793,9 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     clearance = -math.inf
     candidate = traj
     status = ReplanStatus.INFEASIBLE
+    # a click aimed past the gate being passed: the passage stays, the replan starts after it
+    t_now, passed_gate = _past_the_gate(traj, edf, t_now, guidance, guidance_origin, gates, config,
+                                        config.epsilon + config.check_margin + edf.bias)
     plan = _plan_horizon(traj, edf, t_now, guidance, config)
     if guidance is not None and guidance_origin is not None and gates is not None and config.on_gate > 0:
         on_gate = _on_gate_guidance(traj, plan, guidance, guidance_origin, gates, config)
@@ -1827,4 +1890,5 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
                         solve_ms=solve_s * 1e3, costs=costs, attempts=attempts, min_clearance=clearance,
                         t_start=t_s, t_guidance=t_hg, t_end=t_e, message=message, fallback=fallback,
                         prior_clearance=prior, improving_steps=improving, interrupted=interrupted,
-                        guidance=guidance, t_apply=t_s if config.start_continuity < traj.degree - 1 else None)
+                        guidance=guidance, t_apply=t_s if config.start_continuity < traj.degree - 1 else None,
+                        passed_gate=passed_gate)
