@@ -297,8 +297,8 @@ class ReplanConfig:
     #                                  (_past_the_gate), so the passage stays as planned -- turned
     #                                  towards the next gate at once, the course cleared the rotated
     #                                  gate 6's frame but asked a tilt the vehicle could not follow
-    #                                  (touched, 4.3 m/s).  Not when the held part comes within the
-    #                                  check's threshold of a surface.  Measured on the synthetic pilot's
+    #                                  (touched, 4.3 m/s).  Not when the course comes near a surface
+    #                                  within lookahead_s (a replan to avoid it).  On the synthetic pilot's
     #                                  clicks (soccer_field_changed, seeds 0-39, 4.3 and 6 m/s): 0.35 s
     #                                  and 0.6 m catch 136 / 181 and 168 / 193 clicks on the next gate,
     #                                  every one at gate 6, and 0 / 427 and 9 / 516 on the gate passed
@@ -1095,9 +1095,8 @@ def _ray_enters_as_the_course(traj: UniformBSpline, plan: _Plan, guidance: np.nd
     return speed > 1e-3 and float(ray_dir @ velocity[k]) / speed > math.cos(math.radians(config.ray_gate_angle))
 
 
-def _past_the_gate(traj: UniformBSpline, field, t_now: float, guidance: np.ndarray | None,
-                   origin: np.ndarray | None, gates: np.ndarray | None, config: ReplanConfig,
-                   threshold: float) -> tuple[float, int | None]:
+def _past_the_gate(traj: UniformBSpline, t_now: float, guidance: np.ndarray | None, origin: np.ndarray | None,
+                   gates: np.ndarray | None, config: ReplanConfig) -> tuple[float, int | None]:
     """Where a replan for a click aimed past the gate being passed starts: (t s, gate index),
     else (``t_now``, None).
 
@@ -1106,8 +1105,8 @@ def _past_the_gate(traj: UniformBSpline, field, t_now: float, guidance: np.ndarr
     nearest, within ``config.pass_gate_reach`` m of its centre, between ``t_now`` and
     ``t_now + pass_gate_s``; the click looks past it when its ray passes that centre more than
     ``pass_gate_miss`` m off.  The start is then ``pass_gate_after_s`` after that nearest
-    approach, provided the course up to it stays ``threshold`` m or more from every surface in
-    ``field`` and leaves room for a replan before the trajectory's end."""
+    approach, provided that leaves room for a replan before the trajectory's end.  (The
+    caller asks this only of a course with nothing to avoid ahead: see ``replan``.)"""
     if config.pass_gate_s <= 0 or guidance is None or origin is None or gates is None or not len(gates):
         return t_now, None
     t_last = min(t_now + config.pass_gate_s + config.pass_gate_after_s + traj.dt, traj.t_end)
@@ -1126,11 +1125,9 @@ def _past_the_gate(traj: UniformBSpline, field, t_now: float, guidance: np.ndarr
     if misses[2][i] <= config.pass_gate_miss:
         return t_now, None               # aimed through the gate being passed
     t_start = float(t_near[i]) + config.pass_gate_after_s
-    held = course[(times >= t_now) & (times <= t_start)]
     s = _first_knot_at_or_after(traj, t_start)
-    room = s + min(config.start_continuity, traj.degree - 1) + config.min_free <= traj.n_ctrl - 1
-    if not room or (held.size and float(np.min(field(held)[0])) < threshold):
-        return t_now, None
+    if s + min(config.start_continuity, traj.degree - 1) + config.min_free > traj.n_ctrl - 1:
+        return t_now, None               # no room left to replan after the gate
     return t_start, i
 
 
@@ -1793,10 +1790,16 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     clearance = -math.inf
     candidate = traj
     status = ReplanStatus.INFEASIBLE
-    # a click aimed past the gate being passed: the passage stays, the replan starts after it
-    t_now, passed_gate = _past_the_gate(traj, edf, t_now, guidance, guidance_origin, gates, config,
-                                        config.epsilon + config.check_margin + edf.bias)
     plan = _plan_horizon(traj, edf, t_now, guidance, config)
+    passed_gate = None
+    if not plan.collides:
+        # a click aimed past the gate being passed: the passage stays, the replan starts after it
+        # (not when the course has something to avoid: an obstacle replan deferred past a rotated
+        # gate left its far bar in the way)
+        t_after, passed_gate = _past_the_gate(traj, t_now, guidance, guidance_origin, gates, config)
+        if passed_gate is not None:
+            t_now = t_after
+            plan = _plan_horizon(traj, edf, t_now, guidance, config)
     if guidance is not None and guidance_origin is not None and gates is not None and config.on_gate > 0:
         on_gate = _on_gate_guidance(traj, plan, guidance, guidance_origin, gates, config)
         if on_gate is not None:

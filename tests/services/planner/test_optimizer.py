@@ -10,7 +10,7 @@ from common.reference import build_reference
 from common.scenario import load_scenario
 from common.bspline import UniformBSpline
 from services.planner.optimizer import (Algorithm, Fallback, Mode, ReplanConfig, ReplanStatus, _build_problem, _FieldQuery,
-                                        _Objective, _Plan, _on_gate_guidance, _plan_horizon, _ray_targets,
+                                        _Objective, _Plan, _on_gate_guidance, _past_the_gate, _plan_horizon, _ray_targets,
                                         _smoothstep, _tail_offsets, replan)
 
 EPS = 0.25
@@ -879,6 +879,89 @@ def test_the_ray_approach_crosses_a_gate_before_the_guidance_point_on_the_ray(em
     neither = replan(traj, traj, empty_field, t_now, "htp", g, point_only, gates=prior)
     np.testing.assert_allclose(no_origin.trajectory.ctrl, neither.trajectory.ctrl)
     assert ray.costs["hg"] > 0.0
+
+
+@pytest.mark.parametrize("gate_x, aim_y, cfg, passed", [
+    (2.8, 2.5, {}, True),             # 0.25 s to the gate; the ray passes it 1 m off: aimed past it
+    (2.8, 0.3, {}, False),            # the ray through the gate's opening: aimed at it
+    (4.0, 2.5, {}, False),            # 0.55 s to the gate: time to turn before it
+    (2.8, 2.5, {"pass_gate_s": 0.0}, False),       # off
+    (2.8, 2.5, {"pass_gate_miss": 1.5}, False),     # the ray within the (wider) miss
+])
+def test_a_click_aimed_past_the_gate_being_passed_replans_after_it(gate_x, aim_y, cfg, passed):
+    """``_past_the_gate``: the course (+x at 4 m/s, at x = 1.8 m at t_now = 0.45 s) passes a
+    prior gate on its line; the click was made on the frame of 0.4 s before (the camera at
+    x = 0.2 m), at a point 6 m ahead of it and ``aim_y`` m to the side.  Aimed past a gate
+    0.25 s away, the replan starts 0.1 s after the course passes its centre; aimed through it,
+    with the gate further ahead, or with the check off, at t_now."""
+    traj, _ = _straight_course()
+    t_now = 0.45
+    origin = traj(0.05)
+    gates = np.array([[gate_x, 0.0, 1.5], [12.0, 4.0, 1.5]])
+    g = origin + np.array([6.0, aim_y, 0.0])
+    config = replace(ReplanConfig(pass_gate_s=0.35), **cfg)
+    t_start, gate = _past_the_gate(traj, t_now, g, origin, gates, config)
+    if passed:
+        assert gate == 0
+        assert t_start == pytest.approx(gate_x / 4.0 + 0.1, abs=0.01)
+    else:
+        assert (t_start, gate) == (t_now, None)
+
+
+def test_a_click_aimed_past_the_gate_replans_at_once_without_room_after_it():
+    """No replan fits after the gate before the trajectory's end: the replan starts at t_now."""
+    traj, _ = _straight_course()
+    config = ReplanConfig(pass_gate_s=0.35)
+    last_s = traj.n_ctrl - 1 - min(config.start_continuity, traj.degree - 1) - config.min_free
+    late = traj.t0 + (last_s - 0.5) * traj.dt      # the last knot a replan may start at is just ahead
+    p, back = traj(late), traj(late - 0.4)
+    gate = p[None, :] + [1.0, 0.0, 0.0]             # 0.25 s ahead
+    assert _past_the_gate(traj, late, back + [6.0, 2.5, 0.0], back, gate, config) == (late, None)
+    early = traj.t0 + 4.5 * traj.dt
+    p, back = traj(early), traj(early - 0.4)
+    assert _past_the_gate(traj, early, back + [6.0, 2.5, 0.0], back, p[None, :] + [1.0, 0.0, 0.0], config)[1] == 0
+
+
+def test_the_replan_for_a_click_past_the_gate_leaves_the_passage_as_it_was(empty_field):
+    """Through ``replan``: the course passes a gate 0.25 s ahead and the click aims past it.
+    With ``pass_gate_s`` the trajectory is the old one until after the gate (the result says
+    which gate it waited for) and turns towards the point after it; without, it leaves the
+    course before the gate."""
+    traj, _ = _straight_course()
+    t_now = 0.45
+    origin = traj(0.05)
+    gates = np.array([[2.8, 0.0, 1.5]])
+    g = origin + np.array([6.0, 2.5, 0.0])
+    at_once = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(), guidance_origin=origin, gates=gates)
+    after = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(pass_gate_s=0.35),
+                   guidance_origin=origin, gates=gates)
+    assert at_once.ok and after.ok and at_once.passed_gate is None and after.passed_gate == 0
+    t_pass = 0.7
+    assert after.t_start >= t_pass + 0.1 > at_once.t_start
+    before = np.linspace(t_now, t_pass + 0.1, 50)
+    np.testing.assert_allclose(after.trajectory(before), traj(before), atol=1e-9)
+    assert abs(float(at_once.trajectory(t_pass + 0.2)[1])) > 0.02 > abs(float(after.trajectory(t_pass + 0.2)[1]))
+    # both turn towards the point, 2.5 m to the side 1.1 s on: about 1 m of the way (1.47 m at once)
+    assert float(after.trajectory(after.t_guidance)[1]) > 0.9
+    assert float(at_once.trajectory(at_once.t_guidance)[1]) > float(after.trajectory(after.t_guidance)[1])
+
+
+
+def test_a_replan_past_the_gate_does_not_wait_when_the_course_has_something_to_avoid(pole_field):
+    """A pole 1 m after the gate, 0.1 m beside the course: the replan (an obstacle replan with
+    the click's guidance still in force, or the click's own) starts at once -- deferred, the
+    window after the gate had no room to clear it."""
+    from types import SimpleNamespace
+
+    traj, _ = _straight_course()
+    t_now = 0.45
+    origin = traj(0.05)
+    gates = np.array([[2.8, 0.0, 1.5]])
+    g = origin + np.array([6.0, 2.5, 0.0])
+    pole = SimpleNamespace(center=np.array([3.8, 0.35, 1.5]), radius=0.25)
+    res = replan(traj, traj, pole_field(pole), t_now, "htp", g, ReplanConfig(pass_gate_s=0.35),
+                 guidance_origin=origin, gates=gates)
+    assert res.passed_gate is None and res.t_start < 0.7
 
 
 def test_a_replan_that_starts_inside_the_margin_must_come_no_closer_than_its_start(pole_field):
