@@ -1888,6 +1888,10 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
         else:
             out, clearance = given, prior
             message += ": fallback none, no attempt clears it better; the current trajectory stays"
+    if passed_gate is not None:
+        waited = (f"the click aims past prior gate {passed_gate + 1}, which the course passes first: "
+                  f"replanned from t={t_s:.2f} s")
+        message = f"{waited}; {message}" if message else waited
     return ReplanResult(status=status, trajectory=out, segment=segment, iterations=iterations,
                         evaluations=evaluations, opt_ms=(time.perf_counter() - t_wall) * 1e3,
                         solve_ms=solve_s * 1e3, costs=costs, attempts=attempts, min_clearance=clearance,

@@ -936,6 +936,7 @@ def test_the_replan_for_a_click_past_the_gate_leaves_the_passage_as_it_was(empty
     after = replan(traj, traj, empty_field, t_now, "htp", g, ReplanConfig(pass_gate_s=0.35),
                    guidance_origin=origin, gates=gates)
     assert at_once.ok and after.ok and at_once.passed_gate is None and after.passed_gate == 0
+    assert after.message.startswith("the click aims past prior gate 1") and at_once.message == ""
     t_pass = 0.7
     assert after.t_start >= t_pass + 0.1 > at_once.t_start
     before = np.linspace(t_now, t_pass + 0.1, 50)
