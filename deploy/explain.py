@@ -561,12 +561,13 @@ def report(explanations: list[CollisionExplanation]) -> str:
 
 
 def _replan_lines(replans: list[ReplanLook]) -> list[str]:
-    """The replans of a window as table lines, with the planner's account of the failed ones."""
+    """The replans of a window as table lines, with the planner's account of each (a failed one's
+    reason, a fallback or a brake; an ok one that waited for the gate being passed)."""
     if not replans:
         return []
     lines = ["  replans                 t s  reason     status        opt ms"]
     for r in replans:
-        said = f"  {r.message[:160]}" if r.message and r.status != "ok" else ""
+        said = f"  {r.message[:160]}" if r.message else ""
         lines.append(f"  {'':20s}{r.t:7.2f}  {r.reason:9s}  {r.status:12s} {r.opt_ms:7.1f}{said}")
     return lines
 

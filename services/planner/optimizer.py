@@ -287,6 +287,8 @@ class ReplanConfig:
     #                                  gate cut by the image's edge misses its centre by 1-1.6 m, and read
     #                                  as moved it led the course into gate 9's frame (BENCHMARKS.md, "Flights")
     moved_gate_shift: float = 2.5    # m, the largest shift such a click makes
+    moved_gate_depth: float = 4.0    # m: ... for a gate this far along the ray or more: from nearer, a
+    #                                  click on the next gate passes the one being passed 1.2-2 m off
     pass_gate_s: float = 0.0         # s, 0 = off: a click made as the course is about to pass a prior
     #                                  gate -- passing within pass_gate_reach of its centre within this
     #                                  time of t_now -- whose ray passes that centre more than
@@ -297,16 +299,16 @@ class ReplanConfig:
     #                                  (_past_the_gate), so the passage stays as planned -- turned
     #                                  towards the next gate at once, the course cleared the rotated
     #                                  gate 6's frame but asked a tilt the vehicle could not follow
-    #                                  (touched, 4.3 m/s).  Not when the course comes near a surface
-    #                                  within lookahead_s (a replan to avoid it).  On the synthetic pilot's
+    #                                  (touched, 4.3 m/s).  Not when the course up to pass_gate_s
+    #                                  after that start comes within the replan's hard check of a
+    #                                  surface (deferred past a rotated gate, an obstacle replan left
+    #                                  the far bar in the way).  On the synthetic pilot's
     #                                  clicks (soccer_field_changed, seeds 0-39, 4.3 and 6 m/s): 0.35 s
     #                                  and 0.6 m catch 136 / 181 and 168 / 193 clicks on the next gate,
     #                                  every one at gate 6, and 0 / 427 and 9 / 516 on the gate passed
     pass_gate_reach: float = 1.2     # m
     pass_gate_miss: float = 0.6      # m
     pass_gate_after_s: float = 0.1   # s
-    moved_gate_depth: float = 4.0    # m: ... for a gate this far along the ray or more: from nearer, a
-    #                                  click on the next gate passes the one being passed 1.2-2 m off
     tail_max_shift: float = 1.0      # m, largest shift per replan: a larger one (1.5 m) followed
     #                                  clicks made on rotated gates from the side (their point lies
     #                                  off the opening, short of it) past the gate and moved the course
@@ -1095,8 +1097,9 @@ def _ray_enters_as_the_course(traj: UniformBSpline, plan: _Plan, guidance: np.nd
     return speed > 1e-3 and float(ray_dir @ velocity[k]) / speed > math.cos(math.radians(config.ray_gate_angle))
 
 
-def _past_the_gate(traj: UniformBSpline, t_now: float, guidance: np.ndarray | None, origin: np.ndarray | None,
-                   gates: np.ndarray | None, config: ReplanConfig) -> tuple[float, int | None]:
+def _past_the_gate(traj: UniformBSpline, field, t_now: float, guidance: np.ndarray | None,
+                   origin: np.ndarray | None, gates: np.ndarray | None, config: ReplanConfig,
+                   threshold: float) -> tuple[float, int | None]:
     """Where a replan for a click aimed past the gate being passed starts: (t s, gate index),
     else (``t_now``, None).
 
@@ -1105,20 +1108,22 @@ def _past_the_gate(traj: UniformBSpline, t_now: float, guidance: np.ndarray | No
     nearest, within ``config.pass_gate_reach`` m of its centre, between ``t_now`` and
     ``t_now + pass_gate_s``; the click looks past it when its ray passes that centre more than
     ``pass_gate_miss`` m off.  The start is then ``pass_gate_after_s`` after that nearest
-    approach, provided that leaves room for a replan before the trajectory's end.  (The
-    caller asks this only of a course with nothing to avoid ahead: see ``replan``.)"""
+    approach -- provided the course from ``t_now`` to ``pass_gate_s`` after that start stays
+    ``threshold`` m (the replan's hard check) or more from every surface in ``field``, and a
+    replan still fits before the trajectory's end."""
     if config.pass_gate_s <= 0 or guidance is None or origin is None or gates is None or not len(gates):
         return t_now, None
-    t_last = min(t_now + config.pass_gate_s + config.pass_gate_after_s + traj.dt, traj.t_end)
+    t_last = min(t_now + 2.0 * config.pass_gate_s + config.pass_gate_after_s, traj.t_end)
     misses = _ray_gate_misses(guidance, origin, gates)
     if misses is None or t_last <= t_now:
         return t_now, None
     times, (course,) = _knot_grid_samples(traj, t_now, t_last, 16, (0,))
-    gap = np.linalg.norm(course[:, None, :] - gates[None, :, :], axis=2)          # (T, N) m
-    k = np.argmin(gap, axis=0)                                                      # (N,)
+    soon = times <= t_now + config.pass_gate_s + config.pass_gate_after_s
+    gap = np.linalg.norm(course[soon, None, :] - gates[None, :, :], axis=2)     # (T, N) m
+    k = np.argmin(gap, axis=0)                                                  # (N,)
     t_near = times[k]
     passing = ((gap[k, np.arange(len(gates))] < config.pass_gate_reach) & (t_near > t_now)
-               & (t_near <= t_now + config.pass_gate_s) & (k < len(times) - 1))
+               & (t_near <= t_now + config.pass_gate_s) & (k < int(soon.sum()) - 1))
     if not passing.any():
         return t_now, None
     i = int(np.flatnonzero(passing)[np.argmin(t_near[passing])])
@@ -1128,6 +1133,9 @@ def _past_the_gate(traj: UniformBSpline, t_now: float, guidance: np.ndarray | No
     s = _first_knot_at_or_after(traj, t_start)
     if s + min(config.start_continuity, traj.degree - 1) + config.min_free > traj.n_ctrl - 1:
         return t_now, None               # no room left to replan after the gate
+    held = course[(times >= t_now) & (times <= t_start + config.pass_gate_s)]
+    if held.size and float(np.min(field(held)[0])) < threshold:
+        return t_now, None               # something to avoid at the gate or just after it
     return t_start, i
 
 
@@ -1790,16 +1798,10 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     clearance = -math.inf
     candidate = traj
     status = ReplanStatus.INFEASIBLE
+    # a click aimed past the gate being passed: the passage stays, the replan starts after it
+    t_now, passed_gate = _past_the_gate(traj, edf, t_now, guidance, guidance_origin, gates, config,
+                                        config.epsilon + config.check_margin + edf.bias)
     plan = _plan_horizon(traj, edf, t_now, guidance, config)
-    passed_gate = None
-    if not plan.collides:
-        # a click aimed past the gate being passed: the passage stays, the replan starts after it
-        # (not when the course has something to avoid: an obstacle replan deferred past a rotated
-        # gate left its far bar in the way)
-        t_after, passed_gate = _past_the_gate(traj, t_now, guidance, guidance_origin, gates, config)
-        if passed_gate is not None:
-            t_now = t_after
-            plan = _plan_horizon(traj, edf, t_now, guidance, config)
     if guidance is not None and guidance_origin is not None and gates is not None and config.on_gate > 0:
         on_gate = _on_gate_guidance(traj, plan, guidance, guidance_origin, gates, config)
         if on_gate is not None:

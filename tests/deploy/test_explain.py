@@ -91,7 +91,7 @@ def test_a_surface_mapped_before_the_collision_is_reported_with_its_lead_time_an
     assert c.verdict.startswith("seen in time") and "more than the 1.2 m a stop from 4.0 m/s takes" in c.verdict
     assert "obstacle infeasible" in c.verdict and "guidance ok" not in c.verdict   # only replans after it
     assert [(r.status, r.message) for r in c.replans] == [("ok", "said 0"), ("infeasible", "said 1")]
-    assert "said 1" in explain.report([c]) and "said 0" not in explain.report([c])   # failed ones only
+    assert "said 1" in explain.report([c]) and "said 0" in explain.report([c])   # each with its account
     assert c.deepest == pytest.approx(0.15, abs=0.01)          # a graze: the centre stayed outside
     assert 0.0 < c.contact_s < 0.5
 

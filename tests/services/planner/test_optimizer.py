@@ -881,6 +881,11 @@ def test_the_ray_approach_crosses_a_gate_before_the_guidance_point_on_the_ray(em
     assert ray.costs["hg"] > 0.0
 
 
+def _clear(points):
+    """A field with every surface 5 m away."""
+    return np.full(len(points), 5.0), np.zeros((len(points), 3))
+
+
 @pytest.mark.parametrize("gate_x, aim_y, cfg, passed", [
     (2.8, 2.5, {}, True),             # 0.25 s to the gate; the ray passes it 1 m off: aimed past it
     (2.8, 0.3, {}, False),            # the ray through the gate's opening: aimed at it
@@ -900,12 +905,29 @@ def test_a_click_aimed_past_the_gate_being_passed_replans_after_it(gate_x, aim_y
     gates = np.array([[gate_x, 0.0, 1.5], [12.0, 4.0, 1.5]])
     g = origin + np.array([6.0, aim_y, 0.0])
     config = replace(ReplanConfig(pass_gate_s=0.35), **cfg)
-    t_start, gate = _past_the_gate(traj, t_now, g, origin, gates, config)
+    t_start, gate = _past_the_gate(traj, _clear, t_now, g, origin, gates, config, 0.35)
     if passed:
         assert gate == 0
         assert t_start == pytest.approx(gate_x / 4.0 + 0.1, abs=0.01)
     else:
         assert (t_start, gate) == (t_now, None)
+
+
+@pytest.mark.parametrize("surface_x, waits", [(2.0, False), (3.5, False), (5.0, True)])
+def test_a_click_aimed_past_the_gate_waits_only_while_the_course_is_clear(surface_x, waits):
+    """Surfaces within the hard check's 0.35 m of the course from x = ``surface_x`` on: before
+    the gate, or just after it (within pass_gate_s of the deferred start at x = 3.2 m: a rotated
+    gate's far bar), the replan starts at once; 2.2 m past the gate, it still waits."""
+    traj, _ = _straight_course()
+    origin = traj(0.05)
+    gates = np.array([[2.8, 0.0, 1.5]])
+    g = origin + np.array([6.0, 2.5, 0.0])
+
+    def field(points):
+        return np.where(points[:, 0] >= surface_x, 0.2, 5.0), np.zeros((len(points), 3))
+
+    got = _past_the_gate(traj, field, 0.45, g, origin, gates, ReplanConfig(pass_gate_s=0.35), 0.35)
+    assert (got[1] == 0) is waits, got
 
 
 def test_a_click_aimed_past_the_gate_replans_at_once_without_room_after_it():
@@ -916,10 +938,11 @@ def test_a_click_aimed_past_the_gate_replans_at_once_without_room_after_it():
     late = traj.t0 + (last_s - 0.5) * traj.dt      # the last knot a replan may start at is just ahead
     p, back = traj(late), traj(late - 0.4)
     gate = p[None, :] + [1.0, 0.0, 0.0]             # 0.25 s ahead
-    assert _past_the_gate(traj, late, back + [6.0, 2.5, 0.0], back, gate, config) == (late, None)
+    assert _past_the_gate(traj, _clear, late, back + [6.0, 2.5, 0.0], back, gate, config, 0.35) == (late, None)
     early = traj.t0 + 4.5 * traj.dt
     p, back = traj(early), traj(early - 0.4)
-    assert _past_the_gate(traj, early, back + [6.0, 2.5, 0.0], back, p[None, :] + [1.0, 0.0, 0.0], config)[1] == 0
+    assert _past_the_gate(traj, _clear, early, back + [6.0, 2.5, 0.0], back, p[None, :] + [1.0, 0.0, 0.0], config,
+                          0.35)[1] == 0
 
 
 def test_the_replan_for_a_click_past_the_gate_leaves_the_passage_as_it_was(empty_field):
