@@ -306,9 +306,12 @@ class ReplanConfig:
     #                                  clicks (soccer_field_changed, seeds 0-39, 4.3 and 6 m/s): 0.35 s
     #                                  and 0.6 m catch 136 / 181 and 168 / 193 clicks on the next gate,
     #                                  every one at gate 6, and 0 / 427 and 9 / 516 on the gate passed
-    pass_gate_reach: float = 1.2     # m
-    pass_gate_miss: float = 0.6      # m
-    pass_gate_after_s: float = 0.1   # s
+    pass_gate_reach: float = 1.2     # m: ... a course this near a gate's centre is passing it (the
+    #                                  clicks past a gate came on courses 0.05-0.64 m from its centre)
+    pass_gate_miss: float = 0.6      # m: ... a ray passing the centre further off looks past the gate
+    #                                  (the clicks on the gate passed: 0.05-0.64 m, 10th-90th percentile)
+    pass_gate_after_s: float = 0.1   # s after the nearest approach the replan starts (0 measured: all
+    #                                  gates at 6 m/s in 41 of 80 lockstep flights, against 56)
     tail_max_shift: float = 1.0      # m, largest shift per replan: a larger one (1.5 m) followed
     #                                  clicks made on rotated gates from the side (their point lies
     #                                  off the opening, short of it) past the gate and moved the course
@@ -1769,7 +1772,9 @@ def replan(traj: UniformBSpline, reference: UniformBSpline, edf, t_now: float, m
     point or None; ``guidance_origin``: (3,) m, the camera the click's ray was cast from
     (the guidance point lies on that ray), or None -- the guided tail follows the ray beyond
     the point when it is given (``_tail_offsets``); ``gates``: (N, 3) m, the prior map's
-    gate centres, for ``config.on_gate`` (``_on_gate_guidance``).  Raises ValueError on bad input (NaN
+    gate centres, for ``config.on_gate`` (``_on_gate_guidance``) and ``config.pass_gate_s`` (a click
+    aimed past the gate being passed replans after it: ``_past_the_gate``, ``passed_gate`` in the
+    result).  Raises ValueError on bad input (NaN
     guidance or origin, missing field, t outside the trajectory, trajectory and reference on
     different knots).
 
