@@ -304,8 +304,9 @@ class ReplanConfig:
     #                                  surface (deferred past a rotated gate, an obstacle replan left
     #                                  the far bar in the way).  On the synthetic pilot's
     #                                  clicks (soccer_field_changed, seeds 0-39, 4.3 and 6 m/s): 0.35 s
-    #                                  and 0.6 m catch 136 / 181 and 168 / 193 clicks on the next gate,
-    #                                  every one at gate 6, and 0 / 427 and 9 / 516 on the gate passed
+    #                                  and 0.6 m catch 136 / 181 and 168 / 193 clicks on the next gate
+    #                                  (all of those made passing gate 6), and 0 / 427 and 9 / 516 on
+    #                                  the gate being passed
     pass_gate_reach: float = 1.2     # m: ... a course this near a gate's centre is passing it (the
     #                                  clicks past a gate came on courses 0.05-0.64 m from its centre)
     pass_gate_miss: float = 0.6      # m: ... a ray passing the centre further off looks past the gate
