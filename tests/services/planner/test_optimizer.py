@@ -970,11 +970,10 @@ def test_the_replan_for_a_click_past_the_gate_leaves_the_passage_as_it_was(empty
     assert float(at_once.trajectory(at_once.t_guidance)[1]) > float(after.trajectory(after.t_guidance)[1])
 
 
-
 def test_a_replan_past_the_gate_does_not_wait_when_the_course_has_something_to_avoid(pole_field):
-    """A pole 1 m after the gate, 0.1 m beside the course: the replan (an obstacle replan with
-    the click's guidance still in force, or the click's own) starts at once -- deferred, the
-    window after the gate had no room to clear it."""
+    """A pole 1 m after the gate, 0.1 m beside the course -- within pass_gate_s of the start the
+    deferral would take: the replan (an obstacle replan with the click's guidance still in
+    force, or the click's own) starts at once, to clear it."""
     from types import SimpleNamespace
 
     traj, _ = _straight_course()
