@@ -222,7 +222,7 @@ class Collector:
             for pl in sorted(self.planner_logs, key=lambda p: (p.t, p.seq)):
                 applied = None if pl.trajectory_seq is None else self.applied.get(pl.trajectory_seq)
                 self.log.replan(pl.t, pl.reason, pl.status, pl.opt_ms, pl.iterations, pl.evaluations, pl.segment,
-                                pl.costs, applied, None if pl.guidance is None else pl.guidance.tolist())
+                                pl.costs, applied, None if pl.guidance is None else pl.guidance.tolist(), pl.message)
             self.log.count("trajectories_published", self.trajectories)
 
 

@@ -352,8 +352,10 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
             flight.latency("replan_to_applied", delay * 1e3)
         segment = getattr(result, "segment", None)
         segment = None if segment is None else tuple(int(i) for i in segment)
+        message = str(getattr(result, "message", "") or "")
         flight.replan(t, reason, status, opt_ms, int(result.iterations), int(result.evaluations), segment,
-                      _costs(result), applied, None if guidance is None else np.asarray(guidance, dtype=float))
+                      _costs(result), applied, None if guidance is None else np.asarray(guidance, dtype=float),
+                      message)
         if tap is not None:
             if applied is not None:
                 why = msgs.TrajectoryReason.GUIDANCE if reason == "guidance" else msgs.TrajectoryReason.OBSTACLE
@@ -362,7 +364,7 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
                                     iterations=int(result.iterations), evaluations=int(result.evaluations),
                                     segment=segment, costs=_costs(result),
                                     guidance=None if guidance is None else np.asarray(guidance, dtype=float),
-                                    message=str(getattr(result, "message", "") or "")), t)
+                                    message=message), t)
         if req is not None:
             reply = msgs.ReplanReply(seq=req.seq, status=msgs.ReplanStatus(status), segment=segment,
                                      iterations=int(result.iterations), evaluations=int(result.evaluations),
@@ -470,7 +472,8 @@ def run_lockstep(scenario: str | Path | Scenario, mode: str = "htp", pilot="synt
                     flight.count("clicks_rejected")
                     continue
                 if queued is not None:   # a newer click replaces the one waiting for the planner
-                    flight.replan(t, "guidance", "busy", guidance=queued.request.guidance)
+                    flight.replan(t, "guidance", "busy", guidance=queued.request.guidance,
+                                  message="replaced by a newer click before the planner took it")
                     operator.on_reply(msgs.ReplanReply(seq=queued.request.seq, status=msgs.ReplanStatus.BUSY),
                                       received_ns=queued.request.click_stamp_ns, t=t)
                 queued = _Job(outcome.request, t)

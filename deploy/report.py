@@ -45,7 +45,9 @@ class EventRecord:
 class ReplanRecord:
     """One replan: sim time ``t`` (s) it was asked at; ``reason`` ("guidance", "obstacle",
     ...); optimizer figures; ``applied_t`` sim time the vehicle started flying it (None:
-    never applied); ``segment`` (first, last) control point indices."""
+    never applied); ``segment`` (first, last) control point indices; ``message`` the
+    planner's account (why it failed, a fallback or a brake, a wait for the gate being
+    passed; "" for a plain ok)."""
 
     t: float
     reason: str
@@ -57,6 +59,7 @@ class ReplanRecord:
     costs: dict = field(default_factory=dict)
     applied_t: float | None = None
     guidance: tuple[float, float, float] | None = None
+    message: str = ""
 
     @property
     def ran(self) -> bool:
@@ -83,12 +86,12 @@ class FlightLog:
 
     def replan(self, t: float, reason, status, opt_ms: float = 0.0, iterations: int = 0, evaluations: int = 0,
                segment=None, costs: dict | None = None, applied_t: float | None = None,
-               guidance=None) -> ReplanRecord:
+               guidance=None, message: str = "") -> ReplanRecord:
         rec = ReplanRecord(float(t), _name(reason), _name(status), float(opt_ms), int(iterations), int(evaluations),
                            None if segment is None else (int(segment[0]), int(segment[1])),
                            {k: float(v) for k, v in (costs or {}).items()},
                            None if applied_t is None else float(applied_t),
-                           None if guidance is None else tuple(float(x) for x in guidance))
+                           None if guidance is None else tuple(float(x) for x in guidance), str(message or ""))
         self.replans.append(rec)
         return rec
 
@@ -259,7 +262,8 @@ def build_report(log: FlightLog, *, scenario: str, mode: str, pilot: str, seed: 
         "replan_log": [{"t": r.t, "reason": r.reason, "status": r.status, "opt_ms": r.opt_ms,
                         "iterations": r.iterations, "evaluations": r.evaluations,
                         "segment": None if r.segment is None else list(r.segment), "applied_t": r.applied_t,
-                        "guidance": None if r.guidance is None else list(r.guidance), "costs": r.costs}
+                        "guidance": None if r.guidance is None else list(r.guidance), "costs": r.costs,
+                        "message": r.message}
                        for r in log.replans],
         "click_log": log.clicks,
     }

@@ -50,6 +50,9 @@ def test_the_planners_safety_stops_are_logged_and_counted(htp_flight):
     assert counters.get("resumes", 0) == sum(x["reason"] == "resume" for x in log) <= len(brakes)
     # a brake is an infeasible replan that still hands the vehicle a (braking) trajectory
     assert all(x["status"] == "infeasible" and x["applied_t"] is not None for x in brakes)
+    # each says why, as the planner's log does
+    assert all("brake:" in x["message"] for x in brakes)
+    assert all(x["message"] for x in log if x["status"] == "infeasible")
 
 
 def test_clicks_are_cast_from_the_frames_they_were_made_on(htp_flight):

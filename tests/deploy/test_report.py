@@ -66,11 +66,13 @@ def test_bad_deployment_is_refused():
 def test_written_json_reads_back_with_nulls(tmp_path):
     log = FlightLog()
     log.replan(0.0, "obstacle", "ok", opt_ms=float("nan"), costs={"total": float("inf")})
+    log.replan(0.5, "obstacle", "infeasible", message="no collision-free span")
     r = report_of(log, extras={"note": np.float32(1.5), "mode": "overridden?"})
     path = write_report(r, tmp_path / "sub" / "flight.json")
     back = json.loads(path.read_text())
     assert back["mode"] == "htp" and back["note"] == 1.5
     assert back["replan_log"][0]["costs"]["total"] is None
+    assert [x["message"] for x in back["replan_log"]] == ["", "no collision-free span"]
     assert CONTRACT_KEYS <= set(back)
     assert "gates 0/3" in summary_line(back)
 
