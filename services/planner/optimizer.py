@@ -981,13 +981,20 @@ class _Plan:
     collides: bool = False    # the current trajectory comes near an obstacle within the lookahead
 
 
+def _first_free(traj: UniformBSpline, t: float, config: ReplanConfig) -> tuple[int, int, bool]:
+    """A replan acting from ``t`` s: its start knot s, its first free control point a, and
+    whether ``config.min_free`` free points still fit before the trajectory's end."""
+    s = _first_knot_at_or_after(traj, t)
+    a = s + min(config.start_continuity, traj.degree - 1) + 1
+    return s, a, a + config.min_free - 1 <= traj.n_ctrl - 1
+
+
 def _plan_horizon(traj: UniformBSpline, field, t_now: float, guidance: np.ndarray | None,
                   config: ReplanConfig) -> _Plan:
     k = traj.degree
-    s = _first_knot_at_or_after(traj, t_now)
-    a = s + min(config.start_continuity, k - 1) + 1
+    s, a, fits = _first_free(traj, t_now, config)
     n = traj.n_ctrl
-    if a + config.min_free - 1 > n - 1:
+    if not fits:
         raise ValueError(f"replan: time {t_now:.6g} s is too close to the trajectory's end "
                          f"({traj.t_end:.6g} s) to free {config.min_free} control points")
     t_s = traj.t0 + s * traj.dt
@@ -1134,8 +1141,7 @@ def _past_the_gate(traj: UniformBSpline, field, t_now: float, guidance: np.ndarr
     if misses[2][i] <= config.pass_gate_miss:
         return t_now, None               # aimed through the gate being passed
     t_start = float(t_near[i]) + config.pass_gate_after_s
-    s = _first_knot_at_or_after(traj, t_start)
-    if s + min(config.start_continuity, traj.degree - 1) + config.min_free > traj.n_ctrl - 1:
+    if not _first_free(traj, t_start, config)[2]:
         return t_now, None               # no room left to replan after the gate
     held = course[(times >= t_now) & (times <= t_start + config.pass_gate_s)]
     if held.size and float(np.min(field(held)[0])) < threshold:
