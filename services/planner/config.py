@@ -88,6 +88,13 @@ class PlannerConfig:
     #                                   finds no collision-free way waits, holding (the map fills in),
     #                                   before it goes on with the best it has
     resume_hold_s: float = 0.3        # s the resume holds position before it ramps up (retime)
+    resume_gate_reach: float = 0.0    # m (0 = off): a vehicle stopped this near a prior gate's centre,
+    #                                   short of the plane of the frame mapped there and more than
+    #                                   resume_gate_lateral beside its axis, resumes back onto the
+    #                                   course resume_gate_back_m before that gate, not on along the
+    #                                   path it braked on (PlannerCore._gate_beside)
+    resume_gate_lateral: float = 0.4  # m
+    resume_gate_back_m: float = 2.0   # m of the course before the gate
     max_brakes_per_site: int = 2      # brakes whose stops lie within brake_site_radius of each other;
     #                                   beyond, it flies on (a loop guard); each resume there ramps up
     #                                   1.5x slower than the one before
@@ -100,7 +107,7 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig.knot_refinement must be an integer >= 1, got {self.knot_refinement!r}")
         for name in ("sensing_range", "check_spacing", "latency_safety", "guidance_ttl_s", "brake_clearance",
                      "brake_decel_fraction", "resume_speed", "brake_site_radius", "brake_emergency_factor",
-                     "brake_contact"):
+                     "brake_contact", "resume_gate_back_m"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"PlannerConfig.{name} must be a positive number, got {v!r}")
@@ -113,7 +120,8 @@ class PlannerConfig:
                              f"got {self.max_brakes_per_site!r}")
         for name in ("min_latency_s", "auto_replan_interval_s", "request_budget_ms", "brake_onset_s", "brake_emergency_onset_s",
                      "brake_margin_s", "brake_backoff_m",
-                     "resume_timeout_s", "resume_hold_s", "resume_patience_s"):
+                     "resume_timeout_s", "resume_hold_s", "resume_patience_s", "resume_gate_reach",
+                     "resume_gate_lateral"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"PlannerConfig.{name} must be a number >= 0, got {v!r}")

@@ -73,6 +73,7 @@ from common.messages import WORLD_MARGIN_M
 from common.reference import build_reference
 from common.scenario import Scenario
 from services.planner.config import PlannerConfig
+from services.planner.gates import mapped_gate_normal, time_before
 from services.planner.optimizer import Mode, ReplanResult, ReplanStatus, field_bias, replan
 
 log = logging.getLogger("htp.planner")
@@ -209,7 +210,8 @@ class PlannerCore:
         self.config = config.for_scenario(scenario)
         # the prior map's gates (the reference runs through them; where they are now, the planner
         # learns from its sensing only)
-        self._gate_centres = np.array([g.center for g in scenario.prior().gates], dtype=float).reshape(-1, 3)
+        self._prior_gates = tuple(scenario.prior().gates)
+        self._gate_centres = np.array([g.center for g in self._prior_gates], dtype=float).reshape(-1, 3)
         budget = self.config.request_budget_ms
         # the replan settings of a request (a person waits for it): the request budget, unless a
         # budget for every replan is set already
@@ -620,9 +622,18 @@ class PlannerCore:
         try:
             w0 = time.perf_counter()
             scale = 1.5 ** max(0, brake.site_brakes - 1)
-            # onto the path it braked on (with the detour the last replans found), from the stop
-            ramp, shifted, t_up = self._ramp_from(float(state.t), state.p, state.v, cfg.resume_hold_s,
-                                                  self._braked_from, brake.sigma_stop, scale)
+            beside = self._gate_beside(state.p)
+            if beside is None:
+                # onto the path it braked on (with the detour the last replans found), from the stop
+                ramp, shifted, t_up = self._ramp_from(float(state.t), state.p, state.v, cfg.resume_hold_s,
+                                                      self._braked_from, brake.sigma_stop, scale)
+                how = ""
+            else:
+                # stopped beside a gate's frame, short of its plane: back onto the course before it
+                ramp, shifted, t_up = self._ramp_from(float(state.t), state.p, state.v, cfg.resume_hold_s,
+                                                      None, beside[1], scale)
+                how = (f", back onto the course {cfg.resume_gate_back_m:g} m before prior gate {beside[0] + 1} "
+                       f"(stopped beside its mapped frame)")
             if bad := unflyable(ramp, self.scenario):
                 log.warning("resume at t=%.2f s: ramp discarded (%s); holding", float(state.t), bad)
                 return None
@@ -635,7 +646,7 @@ class PlannerCore:
             if not (_has_map(self._edf) and self.check_obstacle(t_now)):
                 out = ReplanOutcome(ReplanStatus.OK, ramp, None, 0, 0, retime_ms, dict(EMPTY_COSTS), float(state.t),
                                     self._version, self.config.mode, "resume",
-                                    f"resumed after the brake (ramp scale {scale:.2f}); the way ahead is clear")
+                                    f"resumed after the brake (ramp scale {scale:.2f}{how}); the way ahead is clear")
                 return self._resumed(out, t_now, t_up)
             # no guidance from standstill: its depth (speed x t_pred) means nothing there
             inner = self._replan_locked(self.config.mode, None, None, "resume")
@@ -654,13 +665,40 @@ class PlannerCore:
                     self._trajectory = ramp
             out = ReplanOutcome(inner.status, traj, inner.segment, inner.iterations, inner.evaluations,
                                 (time.perf_counter() - w0) * 1e3, inner.costs, inner.t_start, self._version,
-                                inner.mode, "resume", f"resumed after the brake (ramp scale {scale:.2f}); "
+                                inner.mode, "resume", f"resumed after the brake (ramp scale {scale:.2f}{how}); "
                                 f"obstacle replan from standstill: {inner.status.value} {inner.message}".rstrip(),
                                 inner.result, fallback=inner.fallback)
             del self.history[saved[3]:]
             return self._resumed(out, t_now, t_up)
         finally:
             self._lock.release()
+
+    def _gate_beside(self, p: np.ndarray) -> tuple[int, float] | None:
+        """(prior gate index, reference time s to ramp onto) when a vehicle stopped at ``p``
+        (3,) m stands within ``resume_gate_reach`` of a prior gate's centre, short of the plane
+        of the frame the field holds there and more than ``resume_gate_lateral`` beside its
+        axis; None otherwise (or when off, or the field shows no frame there).
+
+        Why: a brake before a turned gate stops the vehicle beside its frame, flying nearly
+        along its plane (the prior map's gate faced 40 deg the other way).  The path it braked
+        on leads on through the plane beside the opening, and the replan from standstill found
+        its way round the frame, outside it: the gate was missed (BENCHMARKS.md, "Flights")."""
+        cfg = self.config
+        if cfg.resume_gate_reach <= 0 or not _has_map(self._edf) or not len(self._gate_centres):
+            return None
+        p = np.asarray(p, dtype=float)
+        j = int(np.argmin(np.linalg.norm(self._gate_centres - p, axis=1)))
+        centre = self._gate_centres[j]
+        if np.linalg.norm(centre - p) > cfg.resume_gate_reach:
+            return None
+        normal = mapped_gate_normal(self._edf, centre, self._prior_gates[j].normal)
+        if normal is None:
+            return None
+        off = p - centre
+        lateral = abs(off[0] * -normal[1] + off[1] * normal[0])
+        if off @ normal >= 0.0 or lateral <= cfg.resume_gate_lateral:
+            return None
+        return j, time_before(self.reference, centre, cfg.resume_gate_back_m)
 
     def _resumed(self, out: ReplanOutcome, t_now: float, t_up: float) -> ReplanOutcome:
         """Book a resume: the brake is over; guidance is taken again from ``t_up`` s."""
