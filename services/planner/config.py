@@ -88,11 +88,14 @@ class PlannerConfig:
     #                                   finds no collision-free way waits, holding (the map fills in),
     #                                   before it goes on with the best it has
     resume_hold_s: float = 0.3        # s the resume holds position before it ramps up (retime)
-    resume_gate_reach: float = 0.0    # m (0 = off): a vehicle stopped this near a prior gate's centre,
+    resume_gate_reach: float = 2.0    # m (0 = off): a vehicle stopped this near a prior gate's centre,
     #                                   short of the plane of the frame mapped there and more than
     #                                   resume_gate_lateral beside its axis, resumes back onto the
     #                                   course resume_gate_back_m before that gate, not on along the
-    #                                   path it braked on (PlannerCore._gate_beside)
+    #                                   path it braked on (PlannerCore._gate_beside): lockstep at 4.3
+    #                                   m/s gate 6 missed 0 times in 80 instead of 2, nothing changed
+    #                                   at 6 m/s; 4 of 4 such resumes in 32 process flights clean
+    #                                   (BENCHMARKS.md, "A resume beside a gate's frame")
     resume_gate_lateral: float = 0.4  # m
     resume_gate_back_m: float = 2.0   # m of the course before the gate
     max_brakes_per_site: int = 2      # brakes whose stops lie within brake_site_radius of each other;

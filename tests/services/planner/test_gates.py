@@ -1,0 +1,153 @@
+"""The prior map's gates as the field sees them (services/planner/gates.py), and the resume
+after a brake beside a turned gate's frame (PlannerCore._gate_beside)."""
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from common.bspline import UniformBSpline
+from common.edf import TiledEdf
+from common.scenario import load_scenario
+from services.planner.config import PlannerConfig
+from services.planner.core import BrakeInfo, PlannerCore
+from services.planner.gates import mapped_gate_normal, time_before
+from services.sim.world import World
+
+GATE6 = 5   # soccer_field_changed's gate 6: turned 40 deg from the prior map's, centre kept
+
+
+@pytest.fixture(scope="module")
+def soccer():
+    return load_scenario("soccer_field_changed")
+
+
+def world_field(world, centre, half=(3.0, 3.0, 1.4), resolution=0.05, keep=None) -> TiledEdf:
+    """The world's true distance field in a box around ``centre`` (3,) m; ``keep(points) ->
+    bool mask`` leaves only the surfaces near the points it keeps (the rest reads free)."""
+    lo = np.asarray(centre, float) - half
+    shape = np.ceil(2 * np.asarray(half) / resolution).astype(int)
+    axes = [lo[i] + (np.arange(shape[i]) + 0.5) * resolution for i in range(3)]
+    points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    d = np.clip(world.distance(points), 0.0, 1.0)
+    if keep is not None:
+        d[~keep(points)] = 1.0
+    return TiledEdf.from_dense(d.reshape(shape).astype(np.float32), origin=lo, resolution=resolution, d_max=1.0)
+
+
+@pytest.fixture(scope="module")
+def gate6_field(soccer):
+    return world_field(World(soccer, nthreads=1), soccer.gates[GATE6].center)
+
+
+def yaw_deg(v) -> float:
+    return math.degrees(math.atan2(v[1], v[0])) % 360.0
+
+
+def test_a_turned_gate_s_plane_is_read_from_the_field(soccer, gate6_field):
+    gate, prior = soccer.gates[GATE6], soccer.prior().gates[GATE6]
+    assert abs(yaw_deg(gate.normal) - yaw_deg(prior.normal)) > 30        # turned
+    n = mapped_gate_normal(gate6_field, prior.center, prior.normal)
+    assert n is not None and n @ gate.normal > math.cos(math.radians(2.0))
+    # the sign follows the prior map's flight direction, whichever way round it is given
+    assert mapped_gate_normal(gate6_field, prior.center, -prior.normal) @ gate.normal < -0.99
+
+
+def test_half_a_frame_is_enough_but_a_single_bar_or_nothing_is_not(soccer):
+    gate = soccer.gates[GATE6]
+    world = World(soccer, nthreads=1)
+    # the near half (as seen from beside it, the depth camera's 2.5 m): one side bar, half the top and bottom
+    near = world_field(world, gate.center, keep=lambda p: (p - gate.center) @ gate.lateral > 0.0)
+    n = mapped_gate_normal(near, gate.center, gate.normal)
+    assert n is not None and n @ gate.normal > math.cos(math.radians(3.0))
+    # one side bar alone is a post, not a plane
+    bar = world_field(world, gate.center, keep=lambda p: (p - gate.center) @ gate.lateral > 0.85)
+    assert mapped_gate_normal(bar, gate.center, gate.normal) is None
+    empty = world_field(world, gate.center + [0.0, 0.0, 30.0])
+    assert mapped_gate_normal(empty, gate.center, gate.normal) is None
+
+
+def test_time_before_counts_path_back_from_the_nearest_approach():
+    # a straight line along x at 2 m/s from t = 0 to 10 s (x = 0 .. 20 m)
+    ctrl = np.array([[2.0 * (i - 2.5) * 0.5, 0.0, 1.0] for i in range(26)])
+    line = UniformBSpline(0.0, 0.5, ctrl, 5)
+    t_near = 6.0
+    point = line(t_near) + [0.0, 1.0, 0.0]
+    assert time_before(line, point, 3.0) == pytest.approx(t_near - 1.5, abs=0.01)
+    assert time_before(line, point, 50.0) == line.t0
+
+
+@pytest.fixture(scope="module")
+def core_beside(soccer, gate6_field):
+    """A planner on the soccer course with gate 6's true field (the resume rule is on by default)."""
+    core = PlannerCore(soccer)                   # the default: on, 2 m
+    assert core.config.resume_gate_reach == 2.0
+    core.warm_up()
+    core.set_edf(gate6_field)
+    return core
+
+
+def in_gate(gate, along, lateral, up=0.0):
+    return gate.center + along * gate.normal + lateral * gate.lateral + [0.0, 0.0, up]
+
+
+def test_a_stop_beside_the_frame_short_of_its_plane_goes_back_before_the_gate(soccer, core_beside):
+    gate = soccer.gates[GATE6]
+    core = core_beside
+    beside = core._gate_beside(in_gate(gate, -0.1, 1.45, -0.55))      # as a flight stopped (seed 66)
+    assert beside is not None and beside[0] == GATE6
+    ref = core.reference
+    ts = np.linspace(ref.t0, ref.t_end, 20001)
+    t_gate = ts[np.argmin(np.linalg.norm(ref(ts) - gate.center, axis=1))]
+    back = ts[(ts >= beside[1]) & (ts <= t_gate)]
+    length = np.sum(np.linalg.norm(np.diff(ref(back), axis=0), axis=1))
+    assert length == pytest.approx(core.config.resume_gate_back_m, abs=0.05)
+    for p in (in_gate(gate, -0.6, 0.2),          # in front of the opening: straight on through it
+              in_gate(gate, 0.4, 1.45),          # past the plane
+              in_gate(gate, -1.0, 2.5)):         # farther than resume_gate_reach from the centre
+        assert core._gate_beside(p) is None, p
+    off = PlannerCore(soccer, replace(PlannerConfig(), resume_gate_reach=0.0))
+    off.set_edf(core.edf)
+    assert off._gate_beside(in_gate(gate, -0.1, 1.45, -0.55)) is None
+
+
+def crossing(gate, traj, t0):
+    """(lateral, up) m where ``traj`` crosses the gate's plane after ``t0`` s, or None."""
+    t = np.linspace(t0, min(traj.t_end, t0 + 6.0), 3000)
+    along = (traj(t) - gate.center) @ gate.normal
+    k = np.flatnonzero((along[:-1] < 0) & (along[1:] >= 0))
+    if not k.size:
+        return None
+    off = traj(t[k[0]]) - gate.center
+    return float(off @ gate.lateral), float(off[2])
+
+
+@pytest.mark.parametrize("reach", [2.0, 0.0])
+def test_the_resume_beside_the_turned_gate_goes_through_its_opening(soccer, gate6_field, reach):
+    # The vehicle stopped beside gate 6's frame, short of its plane, after a brake on the course.
+    # With the rule it ramps back onto the course before the gate and through the opening; without
+    # it the resume went on beside the opening (the flights' misses of gate 6).
+    gate = soccer.gates[GATE6]
+    core = PlannerCore(soccer, replace(PlannerConfig(), resume_gate_reach=reach))
+    core.warm_up()
+    core.set_edf(gate6_field)
+    ref = core.reference
+    ts = np.linspace(ref.t0, ref.t_end, 20001)
+    t_gate = float(ts[np.argmin(np.linalg.norm(ref(ts) - gate.center, axis=1))])
+    p_stop = in_gate(gate, -0.1, 1.45, -0.55)
+    core._braked_from = ref
+    core._brake = BrakeInfo(t_switch=t_gate - 1.0, t_stop=t_gate - 0.3, p_stop=p_stop, sigma_stop=t_gate,
+                            v0=4.0, decel=9.0, peak_accel=9.0, stop_m=2.0, contact_m=2.5, clearance=0.4,
+                            late=False, site_brakes=1)
+    t = t_gate - 0.2
+    core.set_state(t, p_stop, np.zeros(3))
+    out = core.auto_replan(t)
+    assert out is not None and out.trigger == "resume" and out.trajectory is not None, out
+    through = crossing(gate, out.trajectory, t)
+    inside = through is not None and abs(through[0]) < 0.6 and abs(through[1]) < 0.6
+    if reach:
+        assert "back onto the course 2 m before prior gate 6" in out.message
+        assert inside, through
+    else:
+        assert "back onto the course" not in out.message
+        assert not inside, through
