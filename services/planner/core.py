@@ -50,7 +50,10 @@ may fit; they rejoin the stop and never brake again).  Once the vehicle is slowe
 ``resume_speed`` (or ``resume_timeout_s`` after the planned stop) it resumes: it holds,
 then ramps up (as :meth:`retime`) onto the path it braked on, from the stop point, with
 the reference shifted by the time lost, and runs the obstacle replan at once from
-standstill, where a detour has room (``trigger`` "resume").  If that finds no
+standstill, where a detour has room (``trigger`` "resume").  A stop beside a gate's frame,
+short of its plane (the plane read from the map: :meth:`_gate_beside`), ramps instead back
+onto the course ``resume_gate_back_m`` before that gate: on along the braked path it would
+cross the plane beside the opening.  If the replan from standstill finds no
 collision-free way, it keeps holding and tries again at the next check, for up to
 ``resume_patience_s``.  Until the ramp is back up to speed requests are answered
 ``busy`` and guidance is not used: the operator cuts its ray at speed x t_pred (at least
