@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from scipy.integrate import cumulative_trapezoid
 
 MAX_DERIVATIVE = 4  # highest time derivative evaluated (snap)
 
@@ -319,8 +320,13 @@ class UniformBSpline:
     def length(self, samples_per_segment: int = 32) -> float:
         """Arc length, m (trapezoid on the speed)."""
         t = np.linspace(self.t0, self.t_end, self.n_segments * samples_per_segment + 1)
-        speed = np.linalg.norm(self(t, 1), axis=-1)
-        return float(np.sum((speed[1:] + speed[:-1]) * 0.5 * np.diff(t)))
+        return float(self.path_length(t)[-1])
+
+    def path_length(self, t) -> np.ndarray:
+        """Path length (m) from ``t[0]`` to each of the ascending times ``t`` (N,) s in the
+        domain, (N,): the trapezoid rule on the speed at those samples."""
+        t = np.asarray(t, dtype=float)
+        return cumulative_trapezoid(np.linalg.norm(self(t, 1), axis=-1), t, initial=0.0)
 
 
 def collocation_matrix(times: np.ndarray, t0: float, dt: float, n_ctrl: int, degree: int = 5,

@@ -560,8 +560,7 @@ class PlannerCore:
         reach = v0 * v0 / (2.0 * a_nom) + v0 * (cfg.brake_onset_s + cfg.brake_margin_s) + cfg.brake_backoff_m + 0.5
         t_hi = min(traj.t_end, t_switch + max(3.0 * float(sigma_rel[-1]), 1.0))
         t = np.linspace(t_switch, t_hi, max(50, int(math.ceil(reach / (0.5 * lim.check_spacing)))))
-        speed = np.linalg.norm(traj(t, 1), axis=1)
-        length = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(t))])
+        length = traj.path_length(t)
         inside = length <= reach
         dist, _ = edf.query(traj(t[inside]))
         dist = np.asarray(dist, dtype=float) - bias
@@ -729,9 +728,7 @@ class PlannerCore:
             return False
         # time window covering the sensing range at the slowest plausible speed, then cut by length
         t = np.linspace(t_now, min(traj.t_end, t_now + 4.0), 161)
-        speed = np.linalg.norm(traj(t, 1), axis=1)
-        length = np.concatenate([[0.0], np.cumsum((speed[1:] + speed[:-1]) * 0.5 * np.diff(t))])
-        t_far = float(t[min(int(np.searchsorted(length, self.config.sensing_range)), t.size - 1)])
+        t_far = float(t[min(int(np.searchsorted(traj.path_length(t), self.config.sensing_range)), t.size - 1)])
         n = int(math.ceil(self.config.sensing_range / self.config.check_spacing)) + 1
         d, _ = edf.query(traj(np.linspace(t_now, t_far, n)))
         bias = field_bias(edf) if self.config.replan.voxel_bias else 0.0   # m, as the hard check

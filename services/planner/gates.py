@@ -42,8 +42,7 @@ def time_before(traj, point, distance: float, step_s: float = 0.005) -> float:
     """The time (s) at which ``traj`` (a UniformBSpline) is ``distance`` m of path before it
     passes nearest ``point`` (3,) m; its start time when it has less path than that before."""
     t = np.linspace(traj.t0, traj.t_end, max(2, int(traj.duration / step_s) + 1))
-    p = traj(t)
-    k = int(np.argmin(np.linalg.norm(p - np.asarray(point, dtype=float), axis=1)))
-    to_go = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p[:k + 1], axis=0), axis=1))])
+    k = int(np.argmin(np.linalg.norm(traj(t) - np.asarray(point, dtype=float), axis=1)))
+    to_go = traj.path_length(t[:k + 1])
     to_go = to_go[-1] - to_go                               # m of path from each sample to the nearest
     return float(t[int(np.flatnonzero(to_go >= distance)[-1])]) if to_go[0] >= distance else float(traj.t0)

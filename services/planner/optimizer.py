@@ -80,6 +80,7 @@ from functools import lru_cache
 
 import nlopt
 import numpy as np
+from scipy.integrate import cumulative_trapezoid
 
 from common.bspline import UniformBSpline, collocation_matrix, segment_weights, smoothness_matrix
 from common.geometry import GRAVITY
@@ -853,8 +854,7 @@ def _scan_ahead(traj: UniformBSpline, field, t_now: float, t_s: float, t_limit: 
         d2[t < t_s] = np.inf
         t_arrive = float(t[int(np.argmin(d2))])
     elif guidance_distance is not None:
-        speed = np.sqrt(np.sum(vel * vel, axis=1))
-        length = np.concatenate([[0.0], np.cumsum((speed[1:] + speed[:-1]) * (0.5 * np.diff(t)))])
+        length = cumulative_trapezoid(np.linalg.norm(vel, axis=1), t, initial=0.0)
         t_arrive = float(t[min(int(np.searchsorted(length, guidance_distance)), n - 1)])
     scan = (t >= t_s) & (t <= t_s + lookahead_s)
     t_col = None
