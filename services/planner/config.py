@@ -94,7 +94,7 @@ class PlannerConfig:
     #                                   course resume_gate_back_m before that gate, not on along the
     #                                   path it braked on (PlannerCore._gate_beside): lockstep at 4.3
     #                                   m/s gate 6 missed 0 times in 80 instead of 2, nothing changed
-    #                                   at 6 m/s; in 64 process flights 8 such resumes, all through
+    #                                   at 6 m/s; in 96 process flights 11 such resumes, all through
     #                                   (BENCHMARKS.md, "A resume beside a gate's frame")
     resume_gate_lateral: float = 0.4  # m
     resume_gate_back_m: float = 2.0   # m of the course before the gate
