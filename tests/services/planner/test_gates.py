@@ -9,6 +9,7 @@ import pytest
 from common.bspline import UniformBSpline
 from common.edf import TiledEdf
 from common.scenario import load_scenario
+from deploy.explain import _trajectory_crossing
 from services.planner.config import PlannerConfig
 from services.planner.core import BrakeInfo, PlannerCore
 from services.planner.gates import mapped_gate_normal, time_before
@@ -111,17 +112,6 @@ def test_a_stop_beside_the_frame_short_of_its_plane_goes_back_before_the_gate(so
     assert off._gate_beside(in_gate(gate, -0.1, 1.45, -0.55)) is None
 
 
-def crossing(gate, traj, t0):
-    """(lateral, up) m where ``traj`` crosses the gate's plane after ``t0`` s, or None."""
-    t = np.linspace(t0, min(traj.t_end, t0 + 6.0), 3000)
-    along = (traj(t) - gate.center) @ gate.normal
-    k = np.flatnonzero((along[:-1] < 0) & (along[1:] >= 0))
-    if not k.size:
-        return None
-    off = traj(t[k[0]]) - gate.center
-    return float(off @ gate.lateral), float(off[2])
-
-
 @pytest.mark.parametrize("reach", [2.0, 0.0])
 def test_the_resume_beside_the_turned_gate_goes_through_its_opening(soccer, gate6_field, reach):
     # The vehicle stopped beside gate 6's frame, short of its plane, after a brake on the course.
@@ -143,8 +133,8 @@ def test_the_resume_beside_the_turned_gate_goes_through_its_opening(soccer, gate
     core.set_state(t, p_stop, np.zeros(3))
     out = core.auto_replan(t)
     assert out is not None and out.trigger == "resume" and out.trajectory is not None, out
-    through = crossing(gate, out.trajectory, t)
-    inside = through is not None and abs(through[0]) < 0.6 and abs(through[1]) < 0.6
+    through = _trajectory_crossing(out.trajectory, gate, t, t + 6.0)   # as htp explain reads a miss
+    inside = through is not None and abs(through.lateral) < 0.6 and abs(through.up) < 0.6
     if reach:
         assert "back onto the course 2 m before prior gate 6" in out.message
         assert inside, through
