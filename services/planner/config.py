@@ -98,6 +98,12 @@ class PlannerConfig:
     #                                   (BENCHMARKS.md, "A resume beside a gate's frame")
     resume_gate_lateral: float = 0.4  # m
     resume_gate_back_m: float = 2.0   # m of the course before the gate
+    resume_gate_moved_max: float = 3.0  # m: a frame the map places this near a prior gate's centre
+    #                                   is that gate, moved (soccer_field_changed moves gates 8 and 9
+    #                                   by 1.75 and 2.5 m; its gates stand 12 m apart and more)
+    resume_gate_moved_min: float = 0.3  # m: a mapped centre nearer the prior one than this is the
+    #                                   prior gate where it was (a frame seen in part reads off by
+    #                                   up to a sample or two); the course is not moved
     max_brakes_per_site: int = 2      # brakes whose stops lie within brake_site_radius of each other;
     #                                   beyond, it flies on (a loop guard); each resume there ramps up
     #                                   1.5x slower than the one before
@@ -110,7 +116,7 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig.knot_refinement must be an integer >= 1, got {self.knot_refinement!r}")
         for name in ("sensing_range", "check_spacing", "latency_safety", "guidance_ttl_s", "brake_clearance",
                      "brake_decel_fraction", "resume_speed", "brake_site_radius", "brake_emergency_factor",
-                     "brake_contact", "resume_gate_back_m"):
+                     "brake_contact", "resume_gate_back_m", "resume_gate_moved_max"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"PlannerConfig.{name} must be a positive number, got {v!r}")
@@ -124,7 +130,7 @@ class PlannerConfig:
         for name in ("min_latency_s", "auto_replan_interval_s", "request_budget_ms", "brake_onset_s", "brake_emergency_onset_s",
                      "brake_margin_s", "brake_backoff_m",
                      "resume_timeout_s", "resume_hold_s", "resume_patience_s", "resume_gate_reach",
-                     "resume_gate_lateral"):
+                     "resume_gate_lateral", "resume_gate_moved_min"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"PlannerConfig.{name} must be a number >= 0, got {v!r}")

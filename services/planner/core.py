@@ -51,9 +51,10 @@ may fit; they rejoin the stop and never brake again).  Once the vehicle is slowe
 then ramps up (as :meth:`retime`) onto the path it braked on, from the stop point, with
 the reference shifted by the time lost, and runs the obstacle replan at once from
 standstill, where a detour has room (``trigger`` "resume").  A stop beside a gate's frame,
-short of its plane (the plane read from the map: :meth:`_gate_beside`), ramps instead back
-onto the course ``resume_gate_back_m`` before that gate: on along the braked path it would
-cross the plane beside the opening.  If the replan from standstill finds no
+short of its plane (the frame's centre and plane read from the map: :meth:`_gate_beside`),
+ramps instead back onto the course ``resume_gate_back_m`` before that gate -- the course
+moved with the gate where the map shows it moved: on along the braked path it would cross
+the plane beside the opening.  If the replan from standstill finds no
 collision-free way, it keeps holding and tries again at the next check, for up to
 ``resume_patience_s``.  Until the ramp is back up to speed requests are answered
 ``busy`` and guidance is not used: the operator cuts its ray at speed x t_pred (at least
@@ -76,7 +77,7 @@ from common.messages import WORLD_MARGIN_M
 from common.reference import build_reference
 from common.scenario import Scenario
 from services.planner.config import PlannerConfig
-from services.planner.gates import mapped_gate_normal, time_before
+from services.planner.gates import mapped_gate, mapped_gate_normal, shifted_course, time_before
 from services.planner.optimizer import Mode, ReplanResult, ReplanStatus, field_bias, replan
 
 log = logging.getLogger("htp.planner")
@@ -93,6 +94,19 @@ BRAKE_FREE_PHASE = 0.3
 INSIDE_MARGIN_SLACK = 0.01
 
 EMPTY_COSTS = {"hg": 0.0, "col": 0.0, "ref": 0.0, "smooth": 0.0, "fea": 0.0, "total": 0.0}
+
+
+@dataclass(frozen=True, eq=False)
+class GateResume:
+    """Where a resume beside a gate's frame goes (:meth:`PlannerCore._gate_beside`): prior
+    gate ``gate`` (index), onto ``course`` (a UniformBSpline on the reference's knot grid;
+    None: the reference) from its time ``tau`` s; ``shift`` (3,) m, how far the map shows
+    the gate moved (zeros: where the prior map has it)."""
+
+    gate: int
+    tau: float
+    course: UniformBSpline | None
+    shift: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -633,9 +647,11 @@ class PlannerCore:
             else:
                 # stopped beside a gate's frame, short of its plane: back onto the course before it
                 ramp, shifted, t_up = self._ramp_from(float(state.t), state.p, state.v, cfg.resume_hold_s,
-                                                      None, beside[1], scale)
-                how = (f", back onto the course {cfg.resume_gate_back_m:g} m before prior gate {beside[0] + 1} "
-                       f"(stopped beside its mapped frame)")
+                                                      beside.course, beside.tau, scale)
+                moved = float(np.linalg.norm(beside.shift))
+                how = (f", back onto the course {cfg.resume_gate_back_m:g} m before prior gate {beside.gate + 1}"
+                       + (f", moved {moved:.2f} m as mapped" if moved else "")
+                       + " (stopped beside its mapped frame)")
             if bad := unflyable(ramp, self.scenario):
                 log.warning("resume at t=%.2f s: ramp discarded (%s); holding", float(state.t), bad)
                 return None
@@ -675,32 +691,57 @@ class PlannerCore:
         finally:
             self._lock.release()
 
-    def _gate_beside(self, p: np.ndarray) -> tuple[int, float] | None:
-        """(prior gate index, reference time s to ramp onto) when a vehicle stopped at ``p``
-        (3,) m stands within ``resume_gate_reach`` of a prior gate's centre, short of the plane
-        of the frame the field holds there and more than ``resume_gate_lateral`` beside its
-        axis; None otherwise (or when off, or the field shows no frame there).
+    def _gate_beside(self, p: np.ndarray) -> GateResume | None:
+        """Where a vehicle stopped at ``p`` (3,) m resumes to when it stands beside a gate's
+        frame: within ``resume_gate_reach`` of the gate's centre, short of the frame's plane
+        and more than ``resume_gate_lateral`` beside its axis; None otherwise (or when off, or
+        the field shows no frame there).
+
+        The frame is read from the field around the stop (:func:`mapped_gate`: its centre
+        and plane, the prior map's frame fitted to it) and taken for the prior gate nearest
+        it, within ``resume_gate_moved_max``.  Moved by more than ``resume_gate_moved_min``,
+        the course resumed onto is the reference moved with it (:func:`shifted_course`).
+        Where the field does not place a whole frame yet, the prior gate within reach with
+        the plane the field shows there (:func:`mapped_gate_normal`) is used.
 
         Why: a brake before a turned gate stops the vehicle beside its frame, flying nearly
-        along its plane (the prior map's gate faced 40 deg the other way).  The path it braked
-        on leads on through the plane beside the opening, and the replan from standstill found
-        its way round the frame, outside it: the gate was missed (BENCHMARKS.md, "Flights")."""
+        along its plane (the prior map's gate faced 40 deg the other way), and one before a
+        moved gate beside the bar the prior course runs into.  The path it braked on leads on
+        through the plane beside the opening, and the replan from standstill found its way
+        round the frame, outside it: the gate was missed (BENCHMARKS.md, "Flights")."""
         cfg = self.config
         if cfg.resume_gate_reach <= 0 or not _has_map(self._edf) or not len(self._gate_centres):
             return None
         p = np.asarray(p, dtype=float)
-        j = int(np.argmin(np.linalg.norm(self._gate_centres - p, axis=1)))
-        centre = self._gate_centres[j]
-        if np.linalg.norm(centre - p) > cfg.resume_gate_reach:
-            return None
-        normal = mapped_gate_normal(self._edf, centre, self._prior_gates[j].normal)
-        if normal is None:
-            return None
+        nearest = int(np.argmin(np.linalg.norm(self._gate_centres - p, axis=1)))
+        prior = self._prior_gates[nearest]
+        seen = mapped_gate(self._edf, p, prior.normal, prior.inner, prior.frame,
+                           half_width=cfg.resume_gate_reach + 0.5 * max(prior.inner) + prior.frame)
+        j, centre, normal = nearest, None, None
+        if seen is not None:
+            j = int(np.argmin(np.linalg.norm(self._gate_centres - seen.centre, axis=1)))
+            if (np.linalg.norm(self._gate_centres[j] - seen.centre) <= cfg.resume_gate_moved_max
+                    and np.linalg.norm(seen.centre - p) <= cfg.resume_gate_reach):
+                centre = seen.centre
+                normal = seen.normal if seen.normal @ self._prior_gates[j].normal >= 0.0 else -seen.normal
+        if centre is None:
+            j, centre = nearest, self._gate_centres[nearest]
+            if np.linalg.norm(centre - p) > cfg.resume_gate_reach:
+                return None
+            normal = mapped_gate_normal(self._edf, centre, prior.normal)
+            if normal is None:
+                return None
         off = p - centre
         lateral = abs(off[0] * -normal[1] + off[1] * normal[0])
         if off @ normal >= 0.0 or lateral <= cfg.resume_gate_lateral:
             return None
-        return j, time_before(self.reference, centre, cfg.resume_gate_back_m)
+        shift = centre - self._gate_centres[j]
+        if np.linalg.norm(shift) <= cfg.resume_gate_moved_min:
+            return GateResume(j, time_before(self.reference, self._gate_centres[j], cfg.resume_gate_back_m),
+                              None, np.zeros(3))
+        t_gate = time_before(self.reference, self._gate_centres[j], 0.0)
+        course = shifted_course(self.reference, shift, t_gate)
+        return GateResume(j, time_before(course, centre, cfg.resume_gate_back_m), course, shift)
 
     def _resumed(self, out: ReplanOutcome, t_now: float, t_up: float) -> ReplanOutcome:
         """Book a resume: the brake is over; guidance is taken again from ``t_up`` s."""

@@ -1,5 +1,5 @@
 """The prior map's gates as the field sees them (services/planner/gates.py), and the resume
-after a brake beside a turned gate's frame (PlannerCore._gate_beside)."""
+after a brake beside a turned or moved gate's frame (PlannerCore._gate_beside)."""
 import math
 from dataclasses import replace
 
@@ -12,10 +12,11 @@ from common.scenario import load_scenario
 from deploy.explain import _trajectory_crossing
 from services.planner.config import PlannerConfig
 from services.planner.core import BrakeInfo, PlannerCore
-from services.planner.gates import mapped_gate_normal, time_before
+from services.planner.gates import mapped_gate, mapped_gate_normal, shifted_course, time_before
 from services.sim.world import World
 
 GATE6 = 5   # soccer_field_changed's gate 6: turned 40 deg from the prior map's, centre kept
+GATE9 = 8   # its gate 9: moved 2.5 m, not turned
 
 
 @pytest.fixture(scope="module")
@@ -96,11 +97,12 @@ def test_a_stop_beside_the_frame_short_of_its_plane_goes_back_before_the_gate(so
     gate = soccer.gates[GATE6]
     core = core_beside
     beside = core._gate_beside(in_gate(gate, -0.1, 1.45, -0.55))      # as a flight stopped (seed 66)
-    assert beside is not None and beside[0] == GATE6
+    assert beside is not None and beside.gate == GATE6
+    assert beside.course is None and not beside.shift.any()      # the map shows it where the prior map has it
     ref = core.reference
     ts = np.linspace(ref.t0, ref.t_end, 20001)
     t_gate = ts[np.argmin(np.linalg.norm(ref(ts) - gate.center, axis=1))]
-    back = ts[(ts >= beside[1]) & (ts <= t_gate)]
+    back = ts[(ts >= beside.tau) & (ts <= t_gate)]
     length = np.sum(np.linalg.norm(np.diff(ref(back), axis=0), axis=1))
     assert length == pytest.approx(core.config.resume_gate_back_m, abs=0.05)
     for p in (in_gate(gate, -0.6, 0.2),          # in front of the opening: straight on through it
@@ -141,3 +143,84 @@ def test_the_resume_beside_the_turned_gate_goes_through_its_opening(soccer, gate
     else:
         assert "back onto the course" not in out.message
         assert not inside, through
+
+
+@pytest.fixture(scope="module")
+def gate9_field(soccer):
+    return world_field(World(soccer, nthreads=1), soccer.gates[GATE9].center, half=(3.5, 3.5, 1.6))
+
+
+def test_a_moved_gate_s_centre_is_read_from_the_field(soccer, gate9_field):
+    gate, prior = soccer.gates[GATE9], soccer.prior().gates[GATE9]
+    assert np.linalg.norm(gate.center - prior.center) > 2.0                 # moved
+    stop = in_gate(gate, -0.75, 1.16, -0.24)                                # as a flight stopped (seed 36)
+    seen = mapped_gate(gate9_field, stop, prior.normal, prior.inner, prior.frame)
+    assert seen is not None and np.linalg.norm(seen.centre - gate.center) < 0.1, seen
+    assert seen.normal @ gate.normal > math.cos(math.radians(2.0)) and seen.fit > 0.9
+    # as the depth camera saw it from there: the far bar's inner face only
+    world = World(soccer, nthreads=1)
+    near = world_field(world, gate.center, half=(3.5, 3.5, 1.6),
+                       keep=lambda p: (p - gate.center) @ gate.lateral > -0.85)
+    seen = mapped_gate(near, stop, prior.normal, prior.inner, prior.frame)
+    assert seen is not None and np.linalg.norm(seen.centre - gate.center) < 0.15, seen
+    # one side bar could be either side of the opening; nothing is nothing
+    bar = world_field(world, gate.center, half=(3.5, 3.5, 1.6), keep=lambda p: (p - gate.center) @ gate.lateral > 0.75)
+    assert mapped_gate(bar, stop, prior.normal, prior.inner, prior.frame) is None
+    assert mapped_gate(world_field(world, gate.center + [0.0, 0.0, 30.0]), stop, prior.normal) is None
+
+
+def test_the_pole_in_front_of_gate_3_is_not_taken_for_its_frame(soccer):
+    gate = soccer.gates[2]
+    field = world_field(World(soccer, nthreads=1), gate.center - 1.2 * gate.normal, half=(3.5, 3.5, 1.6))
+    stop = in_gate(gate, -0.8, 1.2)                      # the pole 1.6 m behind, inside the box searched
+    assert np.linalg.norm((stop - soccer.obstacles[0].center)[:2]) < 2.5
+    seen = mapped_gate(field, stop, gate.normal, gate.inner, gate.frame)
+    assert seen is not None and np.linalg.norm(seen.centre - gate.center) < 0.1, seen
+
+
+def test_the_shifted_course_moves_by_the_shift_at_the_gate_and_back_after_it(soccer):
+    core = PlannerCore(soccer)
+    ref = core.reference
+    prior = soccer.prior().gates[GATE9]
+    t_gate = time_before(ref, prior.center, 0.0)
+    shift = np.array([2.0, -1.5, 0.0])
+    course = shifted_course(ref, shift, t_gate, hold_s=0.25, fade_s=1.5)
+    assert course.n_ctrl == ref.n_ctrl and course.t0 == ref.t0 and course.dt == ref.dt
+    assert np.allclose(course(t_gate - 2.0) - ref(t_gate - 2.0), shift, atol=1e-9)
+    assert np.allclose(course(t_gate) - ref(t_gate), shift, atol=0.02)        # the gate: whole, less the fade's start
+    assert np.allclose(course(t_gate + 2.5), ref(t_gate + 2.5), atol=1e-9)    # back on the course
+    assert np.linalg.norm(course(t_gate + 0.9) - ref(t_gate + 0.9)) < np.linalg.norm(shift)
+
+
+@pytest.mark.parametrize("reach", [2.0, 0.0])
+def test_the_resume_beside_the_moved_gate_goes_through_its_opening(soccer, gate9_field, reach):
+    # Stopped beside gate 9's frame, 2.5 m from where the prior map has it (seed 36 at 4.3 m/s):
+    # the resume ramps onto the course moved with the gate, through the opening.
+    gate = soccer.gates[GATE9]
+    core = PlannerCore(soccer, replace(PlannerConfig(), resume_gate_reach=reach))
+    core.warm_up()
+    core.set_edf(gate9_field)
+    ref = core.reference
+    prior = soccer.prior().gates[GATE9]
+    t_gate = time_before(ref, prior.center, 0.0)
+    p_stop = in_gate(gate, -0.75, 1.16, -0.24)
+    if reach:
+        beside = core._gate_beside(p_stop)
+        assert beside is not None and beside.gate == GATE9
+        assert np.allclose(beside.shift, gate.center - prior.center, atol=0.1)
+    core._braked_from = ref
+    core._brake = BrakeInfo(t_switch=t_gate - 1.0, t_stop=t_gate - 0.3, p_stop=p_stop, sigma_stop=t_gate - 0.3,
+                            v0=4.0, decel=9.0, peak_accel=9.0, stop_m=2.0, contact_m=2.5, clearance=0.4,
+                            late=False, site_brakes=1)
+    t = t_gate - 0.2
+    core.set_state(t, p_stop, np.zeros(3))
+    out = core.auto_replan(t)
+    assert out is not None and out.trigger == "resume" and out.trajectory is not None, out
+    through = _trajectory_crossing(out.trajectory, gate, t, t + 6.0)
+    inside = through is not None and abs(through.lateral) < 0.6 and abs(through.up) < 0.6
+    if reach:
+        assert "back onto the course 2 m before prior gate 9, moved 2.5" in out.message, out.message
+        assert inside, through
+    else:
+        assert "back onto the course" not in out.message
+        assert not inside, through             # on along the braked path: 1.7 m beside (the flights' miss)
