@@ -88,14 +88,16 @@ class PlannerConfig:
     #                                   finds no collision-free way waits, holding (the map fills in),
     #                                   before it goes on with the best it has
     resume_hold_s: float = 0.3        # s the resume holds position before it ramps up (retime)
-    resume_gate_reach: float = 2.0    # m (0 = off): a vehicle stopped this near a prior gate's centre,
-    #                                   short of the plane of the frame mapped there and more than
-    #                                   resume_gate_lateral beside its axis, resumes back onto the
-    #                                   course resume_gate_back_m before that gate, not on along the
-    #                                   path it braked on (PlannerCore._gate_beside): lockstep at 4.3
-    #                                   m/s gate 6 missed 0 times in 80 instead of 2, nothing changed
-    #                                   at 6 m/s; in 96 process flights 11 such resumes, all through
-    #                                   (BENCHMARKS.md, "A resume beside a gate's frame")
+    resume_gate_reach: float = 2.0    # m (0 = off): a vehicle stopped this near a gate's centre (as the
+    #                                   map places its frame, else as the prior map has it), short of
+    #                                   the frame's plane and more than resume_gate_lateral beside its
+    #                                   axis, resumes back onto the course resume_gate_back_m before
+    #                                   that gate -- moved with the gate where the map shows it moved --
+    #                                   not on along the path it braked on (PlannerCore._gate_beside):
+    #                                   lockstep at 4.3 m/s gate 6 missed 0 times in 80 instead of 2,
+    #                                   and with the moved gates 146 -> 148 of 160 flights clean, none
+    #                                   worse; nothing changed at 6 m/s; in 96 process flights 11 such
+    #                                   resumes, all through (BENCHMARKS.md, "A resume beside a gate's frame")
     resume_gate_lateral: float = 0.4  # m
     resume_gate_back_m: float = 2.0   # m of the course before the gate
     resume_gate_moved_max: float = 3.0  # m: a frame the map places this near a prior gate's centre
