@@ -416,7 +416,10 @@ class PlannerCore:
         tau = min(max(float(tau), base.t0), base.t_end)
         offset = p - base(tau)
         t_a = t + hold_s
-        v_ref = float(np.max(np.linalg.norm(ref(np.linspace(ref.t0, ref.t_end, 2001), 1), axis=1)))
+        # the course's top speed from tau on: the reference's past, since an earlier resume made it
+        # a ramp, holds control points nobody flies (fitted only from t_cover on), whose speed once
+        # stretched a resume's ramp to 10 s of requests answered busy (a gate missed)
+        v_ref = float(np.max(np.linalg.norm(base(np.linspace(tau, base.t_end, 2001), 1), axis=1)))
         ramp = max(1.0, 2.0 * v_ref / cfg.max_accel) * ramp_scale
         ahead = np.linspace(tau, min(base.t_end, tau + 4.0), 200)
         v_lim = max(0.9 * cfg.max_speed, 1.02 * float(np.max(np.linalg.norm(base(ahead, 1), axis=1))))

@@ -224,3 +224,35 @@ def test_the_resume_beside_the_moved_gate_goes_through_its_opening(soccer, gate9
     else:
         assert "back onto the course" not in out.message
         assert not inside, through             # on along the braked path: 1.7 m beside (the flights' miss)
+
+
+def _brake_and_resume(core, soccer, world, gi, along, lateral, up):
+    """Brake the core's current trajectory to a stop beside gate ``gi`` (as the flights did) and
+    resume from there: (outcome, s until requests are taken again)."""
+    gate, prior = soccer.gates[gi], soccer.prior().gates[gi]
+    core.set_edf(world_field(world, gate.center, half=(3.5, 3.5, 1.6)))
+    traj = core.trajectory
+    t_gate = time_before(traj, prior.center, 0.0)
+    p_stop = in_gate(gate, along, lateral, up)
+    core._braked_from = traj
+    core._brake = BrakeInfo(t_switch=t_gate - 1.0, t_stop=t_gate - 0.3, p_stop=p_stop, sigma_stop=t_gate - 0.3,
+                            v0=4.0, decel=9.0, peak_accel=9.0, stop_m=2.0, contact_m=2.5, clearance=0.4,
+                            late=False, site_brakes=1)
+    t = t_gate - 0.2
+    core.set_state(t, p_stop, np.zeros(3))
+    out = core.auto_replan(t)
+    assert out is not None and out.trigger == "resume", out
+    return out, core._resume_until - t
+
+
+def test_a_second_resume_ramps_up_as_fast_as_the_first(soccer):
+    # After a resume the reference is the ramp, whose past holds control points nobody flies; the
+    # next resume took its top speed for the course's and stretched its ramp to 10 s of requests
+    # answered busy (a process flight: the moved gate 9 passed on the prior course, 2.5 m beside).
+    world = World(soccer, nthreads=1)
+    core = PlannerCore(soccer)
+    core.warm_up()
+    _, first = _brake_and_resume(core, soccer, world, GATE6, -0.1, 1.45, -0.55)
+    out, second = _brake_and_resume(core, soccer, world, 7, -0.39, 0.42, 0.08)     # gate 8, moved 1.75 m
+    assert "prior gate 8, moved 1.7" in out.message
+    assert first < 2.5 and second < 2.5, (first, second)
