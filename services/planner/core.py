@@ -237,6 +237,11 @@ class PlannerCore:
         coarse = build_reference(scenario, total_time_s, self.config.reference)
         self.reference_coarse = coarse
         self.reference = coarse.refine(self.config.knot_refinement)
+        # m/s, the course's top speed (a resume's ramp is at least 2 x this / max_accel long): of
+        # the reference as built -- once a resume has made the reference its ramp, the reference's
+        # past holds control points nobody flies, whose speed stretched the next ramp to 10 s
+        self._top_speed = float(np.max(np.linalg.norm(
+            self.reference(np.linspace(self.reference.t0, self.reference.t_end, 2001), 1), axis=1)))
         self._trajectory = self.reference
         self._version = 0
         self._state: PlannerState | None = None
@@ -416,11 +421,7 @@ class PlannerCore:
         tau = min(max(float(tau), base.t0), base.t_end)
         offset = p - base(tau)
         t_a = t + hold_s
-        # the course's top speed from tau on: the reference's past, since an earlier resume made it
-        # a ramp, holds control points nobody flies (fitted only from t_cover on), whose speed once
-        # stretched a resume's ramp to 10 s of requests answered busy (a gate missed)
-        v_ref = float(np.max(np.linalg.norm(base(np.linspace(tau, base.t_end, 2001), 1), axis=1)))
-        ramp = max(1.0, 2.0 * v_ref / cfg.max_accel) * ramp_scale
+        ramp = max(1.0, 2.0 * self._top_speed / cfg.max_accel) * ramp_scale
         ahead = np.linspace(tau, min(base.t_end, tau + 4.0), 200)
         v_lim = max(0.9 * cfg.max_speed, 1.02 * float(np.max(np.linalg.norm(base(ahead, 1), axis=1))))
         a_lim = max(0.9 * cfg.max_accel, 1.02 * float(np.max(np.linalg.norm(base(ahead, 2), axis=1))))
