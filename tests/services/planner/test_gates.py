@@ -114,6 +114,27 @@ def test_a_stop_beside_the_frame_short_of_its_plane_goes_back_before_the_gate(so
     assert off._gate_beside(in_gate(gate, -0.1, 1.45, -0.55)) is None
 
 
+def _brake_and_resume(core, soccer, field, gi, along, lateral, up):
+    """Brake the core's current trajectory to a stop at (``along``, ``lateral``, ``up``) m in
+    gate ``gi``'s frame, as the flights did, with ``field`` mapped, and resume from there:
+    (outcome, its time s, s until requests are taken again).  Flying a brake that stops exactly
+    there takes a whole flight, so the brake's state is set directly."""
+    gate, prior = soccer.gates[gi], soccer.prior().gates[gi]
+    core.set_edf(field)
+    traj = core.trajectory
+    t_gate = time_before(traj, prior.center, 0.0)
+    p_stop = in_gate(gate, along, lateral, up)
+    core._braked_from = traj
+    core._brake = BrakeInfo(t_switch=t_gate - 1.0, t_stop=t_gate - 0.3, p_stop=p_stop, sigma_stop=t_gate - 0.3,
+                            v0=4.0, decel=9.0, peak_accel=9.0, stop_m=2.0, contact_m=2.5, clearance=0.4,
+                            late=False, site_brakes=1)
+    t = t_gate - 0.2
+    core.set_state(t, p_stop, np.zeros(3))
+    out = core.auto_replan(t)
+    assert out is not None and out.trigger == "resume" and out.trajectory is not None, out
+    return out, t, core._resume_until - t
+
+
 @pytest.mark.parametrize("reach", [2.0, 0.0])
 def test_the_resume_beside_the_turned_gate_goes_through_its_opening(soccer, gate6_field, reach):
     # The vehicle stopped beside gate 6's frame, short of its plane, after a brake on the course.
@@ -122,19 +143,7 @@ def test_the_resume_beside_the_turned_gate_goes_through_its_opening(soccer, gate
     gate = soccer.gates[GATE6]
     core = PlannerCore(soccer, replace(PlannerConfig(), resume_gate_reach=reach))
     core.warm_up()
-    core.set_edf(gate6_field)
-    ref = core.reference
-    ts = np.linspace(ref.t0, ref.t_end, 20001)
-    t_gate = float(ts[np.argmin(np.linalg.norm(ref(ts) - gate.center, axis=1))])
-    p_stop = in_gate(gate, -0.1, 1.45, -0.55)
-    core._braked_from = ref
-    core._brake = BrakeInfo(t_switch=t_gate - 1.0, t_stop=t_gate - 0.3, p_stop=p_stop, sigma_stop=t_gate,
-                            v0=4.0, decel=9.0, peak_accel=9.0, stop_m=2.0, contact_m=2.5, clearance=0.4,
-                            late=False, site_brakes=1)
-    t = t_gate - 0.2
-    core.set_state(t, p_stop, np.zeros(3))
-    out = core.auto_replan(t)
-    assert out is not None and out.trigger == "resume" and out.trajectory is not None, out
+    out, t, _ = _brake_and_resume(core, soccer, gate6_field, GATE6, -0.1, 1.45, -0.55)
     through = _trajectory_crossing(out.trajectory, gate, t, t + 6.0)   # as htp explain reads a miss
     inside = through is not None and abs(through.lateral) < 0.6 and abs(through.up) < 0.6
     if reach:
@@ -196,26 +205,15 @@ def test_the_shifted_course_moves_by_the_shift_at_the_gate_and_back_after_it(soc
 def test_the_resume_beside_the_moved_gate_goes_through_its_opening(soccer, gate9_field, reach):
     # Stopped beside gate 9's frame, 2.5 m from where the prior map has it (seed 36 at 4.3 m/s):
     # the resume ramps onto the course moved with the gate, through the opening.
-    gate = soccer.gates[GATE9]
+    gate, prior = soccer.gates[GATE9], soccer.prior().gates[GATE9]
     core = PlannerCore(soccer, replace(PlannerConfig(), resume_gate_reach=reach))
     core.warm_up()
-    core.set_edf(gate9_field)
-    ref = core.reference
-    prior = soccer.prior().gates[GATE9]
-    t_gate = time_before(ref, prior.center, 0.0)
-    p_stop = in_gate(gate, -0.75, 1.16, -0.24)
     if reach:
-        beside = core._gate_beside(p_stop)
+        core.set_edf(gate9_field)
+        beside = core._gate_beside(in_gate(gate, -0.75, 1.16, -0.24))
         assert beside is not None and beside.gate == GATE9
         assert np.allclose(beside.shift, gate.center - prior.center, atol=0.1)
-    core._braked_from = ref
-    core._brake = BrakeInfo(t_switch=t_gate - 1.0, t_stop=t_gate - 0.3, p_stop=p_stop, sigma_stop=t_gate - 0.3,
-                            v0=4.0, decel=9.0, peak_accel=9.0, stop_m=2.0, contact_m=2.5, clearance=0.4,
-                            late=False, site_brakes=1)
-    t = t_gate - 0.2
-    core.set_state(t, p_stop, np.zeros(3))
-    out = core.auto_replan(t)
-    assert out is not None and out.trigger == "resume" and out.trajectory is not None, out
+    out, t, _ = _brake_and_resume(core, soccer, gate9_field, GATE9, -0.75, 1.16, -0.24)
     through = _trajectory_crossing(out.trajectory, gate, t, t + 6.0)
     inside = through is not None and abs(through.lateral) < 0.6 and abs(through.up) < 0.6
     if reach:
@@ -226,25 +224,6 @@ def test_the_resume_beside_the_moved_gate_goes_through_its_opening(soccer, gate9
         assert not inside, through             # on along the braked path: 1.7 m beside (the flights' miss)
 
 
-def _brake_and_resume(core, soccer, world, gi, along, lateral, up):
-    """Brake the core's current trajectory to a stop beside gate ``gi`` (as the flights did) and
-    resume from there: (outcome, s until requests are taken again)."""
-    gate, prior = soccer.gates[gi], soccer.prior().gates[gi]
-    core.set_edf(world_field(world, gate.center, half=(3.5, 3.5, 1.6)))
-    traj = core.trajectory
-    t_gate = time_before(traj, prior.center, 0.0)
-    p_stop = in_gate(gate, along, lateral, up)
-    core._braked_from = traj
-    core._brake = BrakeInfo(t_switch=t_gate - 1.0, t_stop=t_gate - 0.3, p_stop=p_stop, sigma_stop=t_gate - 0.3,
-                            v0=4.0, decel=9.0, peak_accel=9.0, stop_m=2.0, contact_m=2.5, clearance=0.4,
-                            late=False, site_brakes=1)
-    t = t_gate - 0.2
-    core.set_state(t, p_stop, np.zeros(3))
-    out = core.auto_replan(t)
-    assert out is not None and out.trigger == "resume", out
-    return out, core._resume_until - t
-
-
 def test_a_second_resume_ramps_up_as_fast_as_the_first(soccer):
     # After a resume the reference is the ramp, whose past holds control points nobody flies; the
     # next resume took its top speed for the course's and stretched its ramp to 10 s of requests
@@ -252,7 +231,9 @@ def test_a_second_resume_ramps_up_as_fast_as_the_first(soccer):
     world = World(soccer, nthreads=1)
     core = PlannerCore(soccer)
     core.warm_up()
-    _, first = _brake_and_resume(core, soccer, world, GATE6, -0.1, 1.45, -0.55)
-    out, second = _brake_and_resume(core, soccer, world, 7, -0.39, 0.42, 0.08)     # gate 8, moved 1.75 m
+    _, _, first = _brake_and_resume(core, soccer, world_field(world, soccer.gates[GATE6].center, half=(3.5, 3.5, 1.6)),
+                                    GATE6, -0.1, 1.45, -0.55)
+    out, _, second = _brake_and_resume(core, soccer, world_field(world, soccer.gates[7].center, half=(3.5, 3.5, 1.6)),
+                                       7, -0.39, 0.42, 0.08)                       # gate 8, moved 1.75 m
     assert "prior gate 8, moved 1.7" in out.message
     assert first < 2.5 and second < 2.5, (first, second)
