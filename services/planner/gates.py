@@ -107,7 +107,9 @@ def mapped_gate(edf, around, prior_normal, inner=(1.6, 1.6), frame: float = 0.2,
 def _fit_ring(points: np.ndarray, normal: np.ndarray, inner, frame: float, step: float,
               min_fit: float, min_span: float) -> MappedGate | None:
     """The ring of :func:`mapped_gate` fitted to a flat piece ``points`` (N, 3) m whose plane
-    has the horizontal ``normal`` (3,)."""
+    has the horizontal ``normal`` (3,): every candidate centre on a half-step grid scored at
+    once (a template match of our own: open3d's plane segmentation finds a plane, not where in
+    it a ring of known size sits; a few hundred samples by a few thousand candidates)."""
     along = np.array([-normal[1], normal[0], 0.0])
     mean = points.mean(axis=0)
     u = (points - mean) @ along
