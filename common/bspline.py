@@ -329,6 +329,14 @@ class UniformBSpline:
         return cumulative_trapezoid(np.linalg.norm(self(t, 1), axis=-1), t, initial=0.0)
 
 
+def smoothstep(u) -> np.ndarray:
+    """Quintic smoothstep S(u) = u^3 (10 - 15 u + 6 u^2) on [0, 1], clamped outside: 0 -> 1 with
+    S' = S'' = 0 at both ends (a shift faded in or out with it keeps a quintic spline's
+    acceleration continuous)."""
+    u = np.clip(u, 0.0, 1.0)
+    return u ** 3 * (10.0 - 15.0 * u + 6.0 * u ** 2)
+
+
 def collocation_matrix(times: np.ndarray, t0: float, dt: float, n_ctrl: int, degree: int = 5,
                        nu: int = 0) -> np.ndarray:
     """Dense (M, n_ctrl) matrix B with ``B @ ctrl`` = nu-th time derivative at ``times`` (M,) s

@@ -72,7 +72,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from common.bspline import UniformBSpline, collocation_matrix
+from common.bspline import UniformBSpline, collocation_matrix, smoothstep
 from common.messages import WORLD_MARGIN_M
 from common.reference import build_reference
 from common.scenario import Scenario
@@ -863,12 +863,6 @@ class PlannerCore:
         return (time.perf_counter() - w0) * 1e3
 
 
-def _smoothstep(u: np.ndarray) -> np.ndarray:
-    """Quintic smoothstep S(u) on [0, 1] (clamped outside): S' = S'' = 0 at both ends."""
-    u = np.clip(u, 0.0, 1.0)
-    return u ** 3 * (10.0 - 15.0 * u + 6.0 * u ** 2)
-
-
 def _smoothstep_integral(u: np.ndarray) -> np.ndarray:
     """Integral of S from 0 to u (u >= 0; 1/2 + (u - 1) beyond 1), dimensionless."""
     uc = np.clip(u, 0.0, 1.0)
@@ -900,8 +894,8 @@ def _ramp_onto(ref: UniformBSpline, tau: float, offset: np.ndarray, t_a: float, 
     sigma = np.clip(tau + ramp * _smoothstep_integral(u), ref.t0, ref.t_end)
     fade = ramp if v_fade_s is None else v_fade_s
     w = (x - t_now) / fade
-    phi = np.where(w < 0.0, w, w * (1.0 - _smoothstep(w)))      # phi(0) = 0, phi'(0) = 1, 0 after 1
-    target = ref(sigma) + offset[None, :] * (1.0 - _smoothstep(u))[:, None] + fade * phi[:, None] * v[None, :]
+    phi = np.where(w < 0.0, w, w * (1.0 - smoothstep(w)))      # phi(0) = 0, phi'(0) = 1, 0 after 1
+    target = ref(sigma) + offset[None, :] * (1.0 - smoothstep(u))[:, None] + fade * phi[:, None] * v[None, :]
     b = collocation_matrix(x, t0_new, dt, n_new, d)
     rhs = target - b[:, i_fix:] @ ctrl[i_fix:] - b[:, :i_lo] @ ctrl[:i_lo]
     free, *_ = np.linalg.lstsq(b[:, i_lo:i_fix], rhs, rcond=None)

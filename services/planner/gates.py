@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from common.bspline import smoothstep
+
 
 @dataclass(frozen=True, eq=False)
 class MappedGate:
@@ -139,8 +141,7 @@ def shifted_course(course, shift, t_gate: float, hold_s: float = 0.25, fade_s: f
     ``t_gate`` s, then back onto itself over ``fade_s`` s (quintic smoothstep): the course
     through a gate the map shows moved, on the same knot grid.  Each control point moves by
     the weight at its Greville time."""
-    u = np.clip((course.greville() - t_gate - hold_s) / max(fade_s, 1e-9), 0.0, 1.0)
-    weight = 1.0 - u ** 3 * (10.0 - 15.0 * u + 6.0 * u ** 2)
+    weight = 1.0 - smoothstep((course.greville() - t_gate - hold_s) / max(fade_s, 1e-9))
     return course.with_ctrl(course.ctrl + weight[:, None] * np.asarray(shift, dtype=float)[None, :])
 
 

@@ -82,7 +82,7 @@ import nlopt
 import numpy as np
 from scipy.integrate import cumulative_trapezoid
 
-from common.bspline import UniformBSpline, collocation_matrix, segment_weights, smoothness_matrix
+from common.bspline import UniformBSpline, collocation_matrix, segment_weights, smoothness_matrix, smoothstep
 from common.geometry import GRAVITY
 from common.costs import (CostWeights, collision_samples, feasibility_samples, split_quadratic)
 
@@ -1024,12 +1024,6 @@ def _plan_horizon(traj: UniformBSpline, field, t_now: float, guidance: np.ndarra
     return _Plan(s, a, b, t_s, t_hg, t_e, (t_s, traj.t0 + (seg_b + 1) * traj.dt), t_col is not None)
 
 
-def _smoothstep(u: np.ndarray) -> np.ndarray:
-    """Quintic smoothstep on [0, 1] (clamped): 0 -> 1 with zero slope and curvature at both ends."""
-    u = np.clip(u, 0.0, 1.0)
-    return u ** 3 * (10.0 - 15.0 * u + 6.0 * u ** 2)
-
-
 def _across(offset: np.ndarray, velocity: np.ndarray) -> np.ndarray:
     """``offset`` (..., 3) m without its component along ``velocity`` (..., 3) m/s (kept
     whole where the speed is below 1 mm/s)."""
@@ -1314,11 +1308,11 @@ def _guided_tail(traj: UniformBSpline, plan: _Plan, guidance: np.ndarray,
     offsets, t_meet = _tail_offsets(traj, plan, guidance, origin, np.append(greville, plan.t_e), config, ray_hold,
                                     moved_gate_t)
     offset, offsets = offsets[-1], offsets[:-1]
-    rise = _smoothstep((greville - plan.t_s) / max(plan.t_e - plan.t_s, 1e-9))
+    rise = smoothstep((greville - plan.t_s) / max(plan.t_e - plan.t_s, 1e-9))
     hold_end = plan.t_e + config.tail_hold_s
     if t_meet is not None:
         hold_end = max(hold_end, min(t_meet, hold_end + ray_hold))
-    fade = 1.0 - _smoothstep((greville - hold_end) / config.tail_fade_s)
+    fade = 1.0 - smoothstep((greville - hold_end) / config.tail_fade_s)
     weight = np.minimum(rise, fade)
     old = traj.ctrl[plan.a:]
     shifted = old + weight[:, None] * offsets

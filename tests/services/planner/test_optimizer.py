@@ -8,10 +8,10 @@ import pytest
 from common.edf import TiledEdf
 from common.reference import build_reference
 from common.scenario import load_scenario
-from common.bspline import UniformBSpline
+from common.bspline import UniformBSpline, smoothstep
 from services.planner.optimizer import (Algorithm, Fallback, Mode, ReplanConfig, ReplanStatus, _build_problem, _FieldQuery,
                                         _Objective, _Plan, _on_gate_guidance, _past_the_gate, _plan_horizon, _ray_targets,
-                                        _smoothstep, _tail_offsets, replan)
+                                        _tail_offsets, replan)
 
 EPS = 0.25
 
@@ -703,7 +703,7 @@ def test_a_click_beside_a_pole_the_map_does_not_have_yet_keeps_the_drone_off_it(
     passes it by more than the vehicle's 0.2 m radius."""
     drop, pole = 1.5, np.array([6.0, -1.5])
     x = 4.0 * 0.2 * (np.arange(40) - 2.0)
-    traj = UniformBSpline(0.0, 0.2, np.column_stack([x, -drop * _smoothstep(x / 6.0), np.full(40, 1.5)]))
+    traj = UniformBSpline(0.0, 0.2, np.column_stack([x, -drop * smoothstep(x / 6.0), np.full(40, 1.5)]))
     gate = np.array([8.4, -drop, 1.5])
     o, aim = traj(0.0), gate + [0.0, 0.3, 0.0]
     g = o + 4.0 * (aim - o) / np.linalg.norm(aim - o)
