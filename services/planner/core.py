@@ -718,6 +718,8 @@ class PlannerCore:
             return None
         p = np.asarray(p, dtype=float)
         nearest = int(np.argmin(np.linalg.norm(self._gate_centres - p, axis=1)))
+        if np.linalg.norm(self._gate_centres[nearest] - p) > cfg.resume_gate_reach + cfg.resume_gate_moved_max:
+            return None      # no gate, moved or not, can stand within reach: skip reading the field
         prior = self._prior_gates[nearest]
         seen = mapped_gate(self._edf, p, prior.normal, prior.inner, prior.frame,
                            half_width=cfg.resume_gate_reach + 0.5 * max(prior.inner) + prior.frame)
