@@ -199,20 +199,23 @@ class ReplanConfig:
     #                                  towards the far bar.  The guidance becomes the course at t_hg
     #                                  moved by the ray's miss at the gate (_on_gate_guidance).  Needs
     #                                  the prior map's gates (replan(gates=); PlannerCore passes them)
-    on_gate_angle: float = 0.0       # deg, 0 = off (20 measured): ... but a click whose point lies
-    #                                  short of that gate, with its ray meeting the course there within
-    #                                  this angle of the course's direction, keeps its point: the
-    #                                  straight line to the gate comes in as the course does, so the
-    #                                  point's offset from the course says what the course does not --
-    #                                  an obstacle the map does not have yet (the pole 2.4 m before
-    #                                  gate 3 of soccer_field_changed, clicked beside at 14-17 deg;
-    #                                  re-cut onto the course, the drone hit it in 8 of 20 runs at
-    #                                  6 m/s, 3 with on_gate off); the clicks on the rotated gate 6
+    on_gate_angle: float = 20.0      # deg, 0 = off: ... but a click whose point lies short of that
+    #                                  gate, with its ray meeting the course there within this angle
+    #                                  of the course's direction, keeps its point: the straight line to
+    #                                  the gate comes in as the course does, so the point's offset from
+    #                                  the course says what the course does not -- an obstacle the map
+    #                                  does not have yet (the pole 2.4 m before gate 3 of
+    #                                  soccer_field_changed, clicked beside at 14-17 deg; re-cut onto
+    #                                  the course that runs through the pole, the plan passed 0.08 m
+    #                                  inside it, seed 11 at 6 m/s); the clicks on the rotated gate 6
     #                                  from the curve before it come in at 26-36 deg.  0: every such
-    #                                  click re-cut.  Off by default: in lockstep at 6 m/s the pole was
-    #                                  hit in 4 of 20 runs instead of 8, but through the processes at
-    #                                  4.3 m/s 26 of 32 flights were clean against 28 of 32 without it
-    #                                  the same day: not shown to be no worse (BENCHMARKS.md, "Flights")
+    #                                  click re-cut.  On since 24 Dec: in lockstep at 4.3 m/s 153 of 160
+    #                                  flights clean against 149 (gate 3 failed 0 times instead of 5),
+    #                                  at 6 m/s no rate moved (the pole hit in 16 of 80 flights instead
+    #                                  of 29, the flights then failing further on); through the
+    #                                  processes at 4.3 m/s as clean as without it (BENCHMARKS.md,
+    #                                  "Flights").  On 20 Dec, before the resume beside a gate's frame,
+    #                                  its brakes before gate 6 ended in misses through the processes
     on_gate_keep: float = 0.75       # m: ... and lies at most this far from where it would be re-cut to
     #                                  (a sidestep; those pole clicks: 0.15-0.7 m; farther, it is the
     #                                  straight line cutting the course's curve into a rotated gate --

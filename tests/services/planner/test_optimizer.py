@@ -719,7 +719,7 @@ def test_a_click_beside_a_pole_the_map_does_not_have_yet_keeps_the_drone_off_it(
     np.testing.assert_allclose(kept.guidance, g)
     assert np.linalg.norm(recut.guidance - g) > 0.2
     assert clearance(recut) < 0.0 and clearance(kept) > 0.2, (clearance(recut), clearance(kept))
-    assert ReplanConfig().on_gate_angle == 0.0 and ReplanConfig().on_gate_keep == 0.75    # the defaults: off
+    assert ReplanConfig().on_gate_angle == 20.0 and ReplanConfig().on_gate_keep == 0.75    # the defaults: on
 
 
 def test_a_click_on_a_rotated_gate_from_the_curve_before_it_keeps_the_courses_approach(empty_field):
