@@ -214,8 +214,9 @@ class ReplanConfig:
     #                                  at 6 m/s no rate moved (the pole hit in 16 of 80 flights instead
     #                                  of 29, the flights then failing further on); through the
     #                                  processes at 4.3 m/s as clean as without it (BENCHMARKS.md,
-    #                                  "Flights").  On 20 Dec, before the resume beside a gate's frame,
-    #                                  its brakes before gate 6 ended in misses through the processes
+    #                                  "Flights").  Off until then: on 20 Dec, before the resume beside
+    #                                  a gate's frame, its brakes before gate 6 ended in misses through
+    #                                  the processes (26 / 32 clean against 28)
     on_gate_keep: float = 0.75       # m: ... and lies at most this far from where it would be re-cut to
     #                                  (a sidestep; those pole clicks: 0.15-0.7 m; farther, it is the
     #                                  straight line cutting the course's curve into a rotated gate --

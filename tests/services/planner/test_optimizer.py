@@ -713,8 +713,8 @@ def test_a_click_beside_a_pole_the_map_does_not_have_yet_keeps_the_drone_off_it(
         p = result.trajectory(t)
         return float(np.min(np.hypot(p[:, 0] - pole[0], p[:, 1] - pole[1])) - 0.35)
 
-    kept, recut = (replan(traj, traj, empty_field, 0.0, "htp", g, ReplanConfig(on_gate_angle=angle),
-                          guidance_origin=o, gates=gate[None]) for angle in (20.0, 0.0))
+    kept, recut = (replan(traj, traj, empty_field, 0.0, "htp", g, config, guidance_origin=o, gates=gate[None])
+                   for config in (ReplanConfig(), ReplanConfig(on_gate_angle=0.0)))     # the defaults keep it
     assert kept.ok and recut.ok
     np.testing.assert_allclose(kept.guidance, g)
     assert np.linalg.norm(recut.guidance - g) > 0.2
