@@ -77,7 +77,7 @@ from common.messages import WORLD_MARGIN_M
 from common.reference import build_reference
 from common.scenario import Scenario
 from services.planner.config import PlannerConfig
-from services.planner.gates import mapped_gate, mapped_gate_normal, shifted_course, time_before
+from services.planner.gates import facing, mapped_gate, mapped_gate_normal, shifted_course, time_before
 from services.planner.optimizer import Mode, ReplanResult, ReplanStatus, field_bias, replan
 
 log = logging.getLogger("htp.planner")
@@ -729,7 +729,7 @@ class PlannerCore:
             if (np.linalg.norm(self._gate_centres[j] - seen.centre) <= cfg.resume_gate_moved_max
                     and np.linalg.norm(seen.centre - p) <= cfg.resume_gate_reach):
                 centre = seen.centre
-                normal = seen.normal if seen.normal @ self._prior_gates[j].normal >= 0.0 else -seen.normal
+                normal = facing(seen.normal, self._prior_gates[j].normal)
         if centre is None:
             j, centre = nearest, self._gate_centres[nearest]
             if np.linalg.norm(centre - p) > cfg.resume_gate_reach:

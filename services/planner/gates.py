@@ -51,8 +51,10 @@ def _frame_normal(points: np.ndarray, flatness: float) -> np.ndarray | None:
     return np.array([along[1], -along[0], 0.0])
 
 
-def _signed(normal: np.ndarray, prior_normal) -> np.ndarray:
-    return normal if normal @ np.asarray(prior_normal, dtype=float) >= 0.0 else -normal
+def facing(normal: np.ndarray, direction) -> np.ndarray:
+    """``normal`` (3,) or its opposite, whichever points along ``direction`` (3,) (a gate's
+    prior flight direction: a plane read from samples has either sign)."""
+    return normal if normal @ np.asarray(direction, dtype=float) >= 0.0 else -normal
 
 
 def mapped_gate_normal(edf, centre, prior_normal, half_width: float = 1.4, half_height: float = 1.2,
@@ -71,7 +73,7 @@ def mapped_gate_normal(edf, centre, prior_normal, half_width: float = 1.4, half_
     if int(occupied.sum()) < min_samples:
         return None
     normal = _frame_normal(grid[occupied], flatness)
-    return None if normal is None else _signed(normal, prior_normal)
+    return None if normal is None else facing(normal, prior_normal)
 
 
 def mapped_gate(edf, around, prior_normal, inner=(1.6, 1.6), frame: float = 0.2, half_width: float = 2.0,
@@ -102,7 +104,7 @@ def mapped_gate(edf, around, prior_normal, inner=(1.6, 1.6), frame: float = 0.2,
         points = grid[labels == lab]
         normal = _frame_normal(points, flatness)
         if normal is not None:
-            return _fit_ring(points, _signed(normal, prior_normal), inner, frame, step, min_fit, min_span)
+            return _fit_ring(points, facing(normal, prior_normal), inner, frame, step, min_fit, min_span)
     return None
 
 
